@@ -1,0 +1,43 @@
+"""`armdata` command line: thin dispatch to each subcommand's `main(argv) -> int`.
+
+Subcommand modules are imported lazily, so `armdata validate` does not pay for torch and `armdata --help` is instant.
+"""
+
+from __future__ import annotations
+
+import importlib
+import sys
+
+# name -> (module, one-line help). Each module defines `main(argv: list[str]) -> int`.
+COMMANDS: dict[str, tuple[str, str]] = {
+    "build": ("armdata.dataset.build", "build a LeRobot v3 dataset from a recipe (scripted demonstrations)"),
+    "validate": ("armdata.dataset.validate", "check every invariant of a dataset on disk"),
+    "inspect": ("armdata.dataset.inspect", "box plots and a summary of raw vs cleaned sensor data"),
+    "view": ("armdata.viz.view", "show episodes in rerun (or --save a .rrd)"),
+    "pretrain": ("policies.txl.train", "pretrain a Transformer-XL policy with cross-entropy on a dataset"),
+    "experts": ("armdata.experts.evaluate", "measure scripted-expert success over many seeds"),
+}
+
+
+def _usage() -> str:
+    lines = ["usage: armdata COMMAND [ARGS...]", "", "commands:"]
+    lines += [f"  {name:<10} {help_}" for name, (_, help_) in COMMANDS.items()]
+    lines += ["", "Run `armdata COMMAND --help` for the options of one command."]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if not argv or argv[0] in ("-h", "--help"):
+        print(_usage())
+        return 0
+    name, rest = argv[0], argv[1:]
+    if name not in COMMANDS:
+        print(f"armdata: unknown command {name!r}; choose one of: {', '.join(COMMANDS)}", file=sys.stderr)
+        return 2
+    module = importlib.import_module(COMMANDS[name][0])
+    return int(module.main(rest) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

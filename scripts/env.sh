@@ -1,0 +1,48 @@
+#!/usr/bin/env bash
+# Creates .venv on first use with a Python >= 3.12 and installs the project into it (editable, with dev extras).
+# Sourced by ./run.sh; safe to re-run: it only reinstalls when pyproject.toml changed.
+set -euo pipefail
+ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+VENV="$ROOT/.venv"
+
+find_python() {
+    local cands=()
+    [ -n "${PYTHON:-}" ] && cands+=("$PYTHON")
+    cands+=(python3.12 python3.13 python3.14 python3)
+    if command -v pyenv >/dev/null 2>&1; then
+        for v in $(pyenv versions --bare 2>/dev/null | grep -E '^3\.(1[2-9])' | sort -rV); do
+            cands+=("$(pyenv root)/versions/$v/bin/python")
+        done
+    fi
+    for c in "${cands[@]}"; do
+        local exe
+        exe=$(command -v "$c" 2>/dev/null) || continue
+        # pyenv shims answer only when a matching version is selected: try with each installed 3.12+
+        if "$exe" -c 'import sys; sys.exit(0 if sys.version_info >= (3, 12) else 1)' 2>/dev/null; then
+            echo "$exe"; return 0
+        fi
+        if command -v pyenv >/dev/null 2>&1; then
+            for v in $(pyenv versions --bare 2>/dev/null | grep -E '^3\.(1[2-9])'); do
+                if PYENV_VERSION=$v "$exe" -c 'import sys; sys.exit(0 if sys.version_info >= (3, 12) else 1)' 2>/dev/null; then
+                    PYENV_VERSION=$v "$exe" -c 'import sys; print(sys.executable)'; return 0
+                fi
+            done
+        fi
+    done
+    return 1
+}
+
+if [ ! -x "$VENV/bin/python" ]; then
+    PY=$(find_python) || { echo "error: need Python >= 3.12 (set \$PYTHON, or install python3.12)" >&2; exit 1; }
+    echo "[env] creating $VENV with $PY ($("$PY" --version))" >&2
+    "$PY" -m venv "$VENV"
+    "$VENV/bin/python" -m pip install -q --upgrade pip
+fi
+STAMP="$VENV/.installed-$(sha1sum "$ROOT/pyproject.toml" | cut -c1-12)"
+if [ ! -f "$STAMP" ]; then
+    echo "[env] installing the project and its dependencies (first run: a few minutes, ~6 GB)" >&2
+    "$VENV/bin/python" -m pip install -q -e "$ROOT[dev]"
+    rm -f "$VENV"/.installed-*; touch "$STAMP"
+fi
+export PATH="$VENV/bin:$PATH"
+export HF_HUB_OFFLINE=1 HF_DATASETS_OFFLINE=1 MUJOCO_GL="${MUJOCO_GL:-egl}" PYOPENGL_PLATFORM="${PYOPENGL_PLATFORM:-egl}"
