@@ -6,6 +6,8 @@ The paper's steps, in the order this module applies them to each kept channel:
 2. Mark outliers outside [Q1 - k IQR, Q3 + k IQR] (formulas 3-4, k = `iqr_k`) and, per `outliers`:
    "keep" them, "clip" them to the bounds, or "drop" them. Frames of a fixed-fps episode cannot be deleted
    (every frame has an action and a timestamp), so "drop" treats the value as missing and step 3 fills it.
+   A channel whose IQR is zero (constant, or an indicator such as DelayedReach's cue that is off most of the
+   time) has no outliers: the rule would mark every "on" reading and erase the signal.
 3. Fill missing values (formula 1). The paper's X_t = (X_{t-1} + X_{t+1}) / 2 is the single-gap case of
    linear interpolation between the nearest valid readings on both sides; runs of gaps are interpolated
    linearly, gaps at an episode's start or end take the nearest valid reading, and a channel with no valid
@@ -104,7 +106,7 @@ class CleaningStats:
     names_out: list[str]
     interpolate: bool
     outliers: str
-    iqr_low: np.ndarray
+    iqr_low: np.ndarray  # formulas 3-4 (+-inf where the IQR is zero: no outliers there)
     iqr_high: np.ndarray
     median: np.ndarray  # fill value where a channel has no valid reading yet
     clip_low: np.ndarray  # mu - k sigma (-inf when sigma_k == 0)
@@ -125,7 +127,7 @@ class CleaningStats:
         span = self.max - self.min
         self._scale = np.where(span > 0, 1.0 / np.where(span > 0, span, 1.0), 0.0)
 
-    # --- serialisation (strict JSON: an unbounded clip, sigma_k = 0, is stored as null) ----------------------
+    # --- serialisation (strict JSON: an unbounded low/high bound is stored as null) ----------------------------
     def to_dict(self) -> dict:
         d = {"version": _STATS_VERSION, "names_in": list(self.names_in), "names_out": list(self.names_out),
              "interpolate": self.interpolate, "outliers": self.outliers}
@@ -139,8 +141,8 @@ class CleaningStats:
             raise ValueError(f"cleaning stats version {d.get('version')!r} is not supported "
                              f"(this armdata reads version {_STATS_VERSION})")
         kw = {k: v for k, v in d.items() if k != "version"}
-        for k in ("clip_low", "clip_high"):
-            unbounded = -np.inf if k == "clip_low" else np.inf
+        for k in _ARRAYS:
+            unbounded = -np.inf if k.endswith("_low") else np.inf
             kw[k] = [unbounded if x is None else x for x in kw[k]]
         return cls(**kw)
 
@@ -231,7 +233,10 @@ def fit_cleaning(cfg: CleaningConfig, episodes: list[np.ndarray],
     # formulas 3-4 on the valid readings
     q1, q3 = np.nanpercentile(x, [25, 75], axis=0)
     iqr = q3 - q1
-    iqr_low, iqr_high = q1 - cfg.iqr_k * iqr, q3 + cfg.iqr_k * iqr
+    # A zero IQR (a constant channel, or an indicator such as DelayedReach's cue, off > 75 % of the time) would
+    # make every other reading an "outlier" and erase the signal: the rule is not applied there.
+    iqr_low = np.where(iqr > 0, q1 - cfg.iqr_k * iqr, -np.inf)
+    iqr_high = np.where(iqr > 0, q3 + cfg.iqr_k * iqr, np.inf)
     with np.errstate(invalid="ignore"):
         n_out = ((x < iqr_low) | (x > iqr_high)).sum(axis=0)
 

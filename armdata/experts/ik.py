@@ -47,6 +47,7 @@ class IKSolver:
         q = np.array(q0, dtype=float)
         err = np.zeros(6)
         cur = np.empty(4)
+        rot = np.empty(3)
         for _ in range(iters):
             d.qpos[p.qpos_idx] = q
             mujoco.mj_kinematics(p.model, d)
@@ -54,8 +55,9 @@ class IKSolver:
             err[:3] = pos - d.site_xpos[p.tcp]
             if quat is not None:
                 mujoco.mju_mat2Quat(cur, d.site_xmat[p.tcp])
-                mujoco.mju_subQuat(err[3:], quat, cur)
-                err[3:] *= rot_weight
+                mujoco.mju_subQuat(rot, quat, cur)
+                # subQuat gives the rotation in the current TCP frame; the Jacobian is in world coordinates
+                err[3:] = rot_weight * (d.site_xmat[p.tcp].reshape(3, 3) @ rot)
             else:
                 err[3:] = 0
             if np.linalg.norm(err[:3]) < tol_pos and (quat is None or np.linalg.norm(err[3:]) < tol_rot):

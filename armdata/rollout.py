@@ -1,0 +1,99 @@
+"""Run one expert episode and record everything a dataset frame needs.
+
+Frame t holds the observation before action t, action t, and what followed it (`next.*`), as LeRobot does.
+`run_expert_episode` is a pure function of its arguments: same (config, seed) -> bit-identical Episode. Safe in
+worker processes (each builds its own env).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from armdata.config import EnvConfig
+from armdata.constants import REWARD_TERM_NAMES
+
+CAMERAS = ("front", "wrist")
+
+
+@dataclass
+class Episode:
+    seed: int
+    task: str  # task description (LeRobot's per-frame `task`)
+    success: bool  # the env's success check at the end (never faked)
+    sensor_names: list[str]
+    sensors: np.ndarray  # (T, D_raw) float32 raw readings; NaN = dropped
+    qpos: np.ndarray  # (T, nq) float64, before the step's action
+    qvel: np.ndarray  # (T, nv) float64
+    mocap_pos: np.ndarray  # (T, nmocap * 3) float64
+    action: np.ndarray  # (T, 7) int64
+    joint_target: np.ndarray  # (T, 7) float32, servo targets after the action
+    reward: np.ndarray  # (T,) float32
+    reward_terms: np.ndarray  # (T, len(REWARD_TERM_NAMES)) float32
+    done: np.ndarray  # (T,) bool, True on the last frame
+    success_flags: np.ndarray  # (T,) bool
+    images: dict[str, np.ndarray] = field(default_factory=dict)  # camera -> (T, H, W, 3) uint8
+    reason: str = ""  # why it failed, if it did
+
+    @property
+    def length(self) -> int:
+        return len(self.action)
+
+
+def episode_seed(base_seed: int, index: int) -> int:
+    """Per-episode seed: independent streams for every (recipe seed, episode index), whatever the worker count."""
+    return int(np.random.SeedSequence([base_seed, index]).generate_state(1, np.uint32)[0])
+
+
+def run_expert_episode(env_cfg: EnvConfig, seed: int, cameras: tuple[str, ...] = (),
+                       image_size: tuple[int, int] = (96, 96), env=None) -> Episode:
+    from armdata.envs import make_env
+    from armdata.experts import make_expert
+
+    for c in cameras:
+        if c not in CAMERAS:
+            raise ValueError(f"camera {c!r} is invalid: choose from {CAMERAS}")
+    own = env is None
+    env = make_env(env_cfg) if own else env
+    try:
+        expert = make_expert(env)
+        obs, _ = env.reset(seed=seed)
+        expert.reset()
+        d = env.physics.data
+        rec: dict[str, list] = {k: [] for k in ("sensors", "qpos", "qvel", "mocap", "action", "target", "reward",
+                                                "terms", "success")}
+        images: dict[str, list] = {c: [] for c in cameras}
+        w, h = image_size
+        info: dict = {}
+        while True:
+            rec["sensors"].append(obs)
+            rec["qpos"].append(d.qpos.copy())
+            rec["qvel"].append(d.qvel.copy())
+            rec["mocap"].append(d.mocap_pos.ravel().copy())
+            for c in cameras:
+                images[c].append(env.render_camera(c, w, h))
+            action = expert.act()
+            obs, reward, terminated, truncated, info = env.step(action)
+            rec["action"].append(action)
+            rec["target"].append(info["joint_target"])
+            rec["reward"].append(reward)
+            rec["terms"].append(info["reward_terms_vec"])
+            rec["success"].append(info["is_success"])
+            if terminated or truncated:
+                break
+        T = len(rec["action"])
+        done = np.zeros(T, bool)
+        done[-1] = True
+        return Episode(
+            seed=seed, task=env.task.description, success=bool(info["is_success"]),
+            sensor_names=list(env.sensor_names),
+            sensors=np.array(rec["sensors"], np.float32), qpos=np.array(rec["qpos"]), qvel=np.array(rec["qvel"]),
+            mocap_pos=np.array(rec["mocap"]).reshape(T, -1), action=np.array(rec["action"], np.int64),
+            joint_target=np.array(rec["target"], np.float32), reward=np.array(rec["reward"], np.float32),
+            reward_terms=np.array(rec["terms"], np.float32).reshape(T, len(REWARD_TERM_NAMES)), done=done,
+            success_flags=np.array(rec["success"], bool),
+            images={c: np.stack(v) for c, v in images.items()}, reason=info.get("reason", ""))
+    finally:
+        if own:
+            env.close()

@@ -1,0 +1,131 @@
+"""Configuration of the Transformer-XL policy (paper 3.2; Dai et al. 2019; optional GTrXL gating, Parisotto et al.).
+
+One dataclass, registered with LeRobot's policy registry as type "txl": it is the `config.json` of a saved policy
+folder, the `policy:` block of a pretraining recipe (recipes/pretrain_<task>.yaml) and `--policy.<field>=value` on
+the command line.
+
+The default size is chosen for a 2-core CPU (README, "Transformer-XL policy"): 4 layers x d_model 128 with
+mem_len 256 cached states per layer. Transformer-XL's receptive field grows by mem_len per layer
+(Dai et al. 3.2), so 4 x 256 = 1024 steps covers DelayedReach's longest episode (1 s cue + 90 s delay + 8 s
+reach at 10 Hz = 990 steps).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from lerobot.configs import NormalizationMode, PreTrainedConfig
+from lerobot.optim import AdamConfig
+
+from armdata.constants import ACTION, OBS_STATE
+from armdata.errors import ConfigError, check, check_choice
+
+GATINGS = ("residual", "gru")
+
+
+@PreTrainedConfig.register_subclass("txl")
+@dataclass
+class TXLConfig(PreTrainedConfig):
+    # --- network -------------------------------------------------------------------------------------------------
+    d_model: int = 128  # width of the residual stream
+    n_layers: int = 4  # the paper uses 6 (3.2.1); 4 keeps one decision well under 1 ms on one CPU thread
+    n_heads: int = 4
+    d_head: int = 32  # per head; n_heads * d_head need not equal d_model (Dai et al. keep them separate)
+    d_inner: int = 512  # position-wise FFN width (formula 15)
+    mem_len: int = 256  # cached hidden states per layer (segment recurrence); receptive field n_layers * mem_len
+    dropout: float = 0.1  # on embeddings, attention output and FFN (paper 3.2.3: dropout against overfitting)
+    dropatt: float = 0.0  # on attention probabilities
+    # "residual": Transformer-XL as published (post-LayerNorm residuals).
+    # "gru": GTrXL, identity-map reordering (LayerNorm on each submodule's input, ReLU on its output) and a
+    #        GRU-type gate in place of each residual connection.
+    gating: str = "residual"
+    gate_bias: float = 2.0  # GTrXL's b_g: z starts near 0, so each layer starts close to the identity
+
+    # --- inputs and outputs (filled from the dataset by `armdata pretrain`, or by lerobot's make_policy) -------------
+    # Classes per action dimension: K command bins per joint, then 2 for the gripper (CommandCodec.nvec).
+    action_nvec: list[int] = field(default_factory=list)
+
+    # --- LeRobot integration -----------------------------------------------------------------------------------
+    device: str | None = "cpu"
+    push_to_hub: bool = False
+    # The state is already min-max normalised to [0, 1] by armdata's cleaning stage (paper formula 5); the command
+    # bins are int64 class indices, which MEAN_STD or MIN_MAX would turn into floats.
+    normalization_mapping: dict[str, NormalizationMode] = field(
+        default_factory=lambda: {
+            "STATE": NormalizationMode.IDENTITY,
+            "VISUAL": NormalizationMode.IDENTITY,
+            "ENV": NormalizationMode.IDENTITY,
+            "ACTION": NormalizationMode.IDENTITY,
+        }
+    )
+    optimizer_lr: float = 1e-3  # Adam, paper 3.2.3 (used by lerobot-train; `armdata pretrain` has its own)
+
+    def __post_init__(self):
+        super().__post_init__()
+        for name in ("d_model", "n_layers", "n_heads", "d_head", "d_inner", "mem_len"):
+            v = getattr(self, name)
+            check(isinstance(v, int) and not isinstance(v, bool) and v >= 1, f"policy.{name}", v, "an integer >= 1")
+        for name in ("dropout", "dropatt"):
+            v = getattr(self, name)
+            check(isinstance(v, int | float) and 0 <= v < 1, f"policy.{name}", v, "a number in [0, 1)")
+        check_choice("policy.gating", self.gating, GATINGS)
+        check(isinstance(self.gate_bias, int | float), "policy.gate_bias", self.gate_bias, "a number (GTrXL: 2)")
+        check(isinstance(self.action_nvec, list) and all(isinstance(k, int) and k >= 2 for k in self.action_nvec),
+              "policy.action_nvec", self.action_nvec, "a list of class counts >= 2 (e.g. [11]*6 + [2])")
+        check(self.optimizer_lr > 0, "policy.optimizer_lr", self.optimizer_lr, "> 0")
+        if self.n_obs_steps != 1:
+            raise ConfigError(f"policy.n_obs_steps={self.n_obs_steps!r} is invalid: allowed 1 (the policy keeps "
+                              "its own history in the Transformer-XL memory)")
+
+    # --- derived sizes -----------------------------------------------------------------------------------------
+    @property
+    def state_dim(self) -> int:
+        """Width of `observation.state`, from `input_features`."""
+        ft = (self.input_features or {}).get(OBS_STATE)
+        if ft is None:
+            raise ConfigError(f"policy.input_features has no {OBS_STATE!r} (got {list(self.input_features or {})}):"
+                              " the Transformer-XL policy reads the cleaned, normalised state vector")
+        return int(ft.shape[0])
+
+    @property
+    def receptive_field(self) -> int:
+        """Steps of history one decision can depend on: mem_len per layer, plus the current step."""
+        return self.n_layers * self.mem_len + 1
+
+    # --- PreTrainedConfig interface ----------------------------------------------------------------------------
+    def validate_features(self) -> None:
+        problems = []
+        ins = self.input_features or {}
+        outs = self.output_features or {}
+        if OBS_STATE not in ins:
+            problems.append(f"input_features lacks {OBS_STATE!r} (has {sorted(ins)})")
+        elif len(ins[OBS_STATE].shape) != 1:
+            problems.append(f"input_features[{OBS_STATE!r}] must be 1-D, got shape {tuple(ins[OBS_STATE].shape)}")
+        if ACTION not in outs:
+            problems.append(f"output_features lacks {ACTION!r} (has {sorted(outs)})")
+        if not self.action_nvec:
+            problems.append("action_nvec is empty: give the class count of each action dimension "
+                            "(armdata pretrain reads it from the dataset's meta/armdata.json)")
+        elif ACTION in outs and tuple(outs[ACTION].shape) != (len(self.action_nvec),):
+            problems.append(f"output_features[{ACTION!r}] has shape {tuple(outs[ACTION].shape)} but action_nvec "
+                            f"{self.action_nvec} has {len(self.action_nvec)} entries")
+        if problems:
+            raise ConfigError("TXLConfig features are invalid: " + "; ".join(problems))
+
+    def get_optimizer_preset(self) -> AdamConfig:
+        return AdamConfig(lr=self.optimizer_lr)
+
+    def get_scheduler_preset(self):
+        return None
+
+    @property
+    def observation_delta_indices(self) -> None:
+        return None
+
+    @property
+    def action_delta_indices(self) -> None:
+        return None
+
+    @property
+    def reward_delta_indices(self) -> None:
+        return None
