@@ -36,12 +36,16 @@ if [ ! -x "$VENV/bin/python" ]; then
     PY=$(find_python) || { echo "error: need Python >= 3.12 (set \$PYTHON, or install python3.12)" >&2; exit 1; }
     echo "[env] creating $VENV with $PY ($("$PY" --version))" >&2
     "$PY" -m venv "$VENV"
-    "$VENV/bin/python" -m pip install -q --upgrade pip
+    "$VENV/bin/python" -m pip install -q --upgrade pip >/dev/null 2>&1 || true
 fi
 STAMP="$VENV/.installed-$(sha1sum "$ROOT/pyproject.toml" | cut -c1-12)"
 if [ ! -f "$STAMP" ]; then
     echo "[env] installing the project and its dependencies (first run: a few minutes, ~6 GB)" >&2
-    "$VENV/bin/python" -m pip install -q -e "$ROOT[dev]"
+    if ! "$VENV/bin/python" -m pip install -q -e "$ROOT[dev]" >"$VENV/pip-install.log" 2>&1; then
+        tail -40 "$VENV/pip-install.log" >&2
+        echo "error: installing the project failed (full log: $VENV/pip-install.log)" >&2
+        exit 1
+    fi
     rm -f "$VENV"/.installed-*; touch "$STAMP"
 fi
 export PATH="$VENV/bin:$PATH"

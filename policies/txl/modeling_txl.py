@@ -1,0 +1,536 @@
+"""Transformer-XL policy: sensor-state sequence -> factorised joint-command logits (paper 3.2).
+
+Z. Dai et al., "Transformer-XL: Attentive Language Models Beyond a Fixed-Length Context", ACL 2019
+(arXiv 1901.02860): relative positional attention with the global biases u, v and the relative-shift trick,
+sinusoidal relative encodings, segment-level recurrence with a stop-gradient memory. Optional GRU gating from
+E. Parisotto et al., "Stabilizing Transformers for Reinforcement Learning", ICML 2020 (GTrXL).
+The reference is kimiyoung/transformer-xl `mem_transformer.py` (RelPartialLearnableMultiHeadAttn); deviations
+are commented where they happen.
+
+Read top to bottom:
+  TXLPolicy         LeRobot wrapper: reset / select_action / forward -> (loss, info), hub-style loading
+  TransformerXL     the core nn.Module: forward(states, memory) -> (logits, memory)
+  TXLLayer, RelMultiHeadAttention, PositionwiseFF, GRUGate, SinusoidalEmbedding   its layers
+  TXLMemory         per-layer stop-gradient memory of the training forward, with per-lane validity
+  TXLStepper        one-step inference with cached keys/values in preallocated ring buffers
+  txl_cross_entropy, argmax_commands, rel_shift   pure helpers
+
+Shapes: B lanes (episodes in parallel), T steps in the segment, M memory steps, K = M + T keys, D state width,
+d = d_model, H heads of width dh, C = sum(action_nvec) logits, A = len(action_nvec) action dimensions.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+from lerobot.policies.pretrained import PreTrainedPolicy
+from torch import Tensor, nn
+
+from armdata.constants import ACTION, OBS_STATE
+from policies.txl.configuration_txl import TXLConfig
+
+# ================================================================================================================
+# Policy wrapper
+# ================================================================================================================
+
+
+class TXLPolicy(PreTrainedPolicy):
+    """LeRobot policy around `TransformerXL`.
+
+    `select_action` runs one step with the cached memory (`TXLStepper`): O(mem_len) work per decision, never a
+    recompute of the history. Call `reset()` at every episode start (it clears the memory; LeRobot's rollout
+    loops do). `forward(batch)` is the cross-entropy of formula 17 for LeRobot's trainer (whole sequences, no
+    memory); `armdata pretrain` trains segment by segment with memory through `forward_segment`.
+    """
+
+    config_class = TXLConfig
+    name = "txl"
+
+    def __init__(self, config: TXLConfig, dataset_stats=None, dataset_meta=None, **kwargs):
+        if not isinstance(config, TXLConfig):
+            raise TypeError(f"TXLPolicy needs a TXLConfig (policy type 'txl'), got {type(config).__name__} "
+                            f"(policy type {getattr(config, 'type', '?')!r})")
+        super().__init__(config)
+        if not config.action_nvec and dataset_meta is not None:  # lerobot's make_policy on an armdata dataset
+            config.action_nvec = _nvec_from_dataset_root(getattr(dataset_meta, "root", None))
+        config.validate_features()
+        self.model = TransformerXL(config)
+        self._stepper: TXLStepper | None = None
+        self._stepper_version: tuple | None = None
+
+    # --- LeRobot interface -------------------------------------------------------------------------------------
+    def get_optim_params(self):
+        return self.parameters()
+
+    def reset(self) -> None:
+        """Clear the memory (episode boundary). Cached fused weights are rebuilt if the weights changed."""
+        if self._stepper is not None and self._stepper_version == self._weights_version():
+            self._stepper.reset()
+        else:
+            self._stepper = None
+
+    @torch.no_grad()
+    def select_action(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
+        """One decision per lane: batch[OBS_STATE] (B, D) -> command bins (B, A) int64 (argmax per head)."""
+        return argmax_commands(self.step_logits(batch[OBS_STATE]), self.config.action_nvec)
+
+    @torch.no_grad()
+    def predict_action_chunk(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
+        """(B, 1, A): this policy decides one step at a time (it advances the memory like select_action)."""
+        return self.select_action(batch)[:, None]
+
+    def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict]:
+        """Cross-entropy on whole sequences without memory (LeRobot trainer path).
+
+        batch[OBS_STATE] (B, T, D) or (B, D); batch[ACTION] (B, T, A) or (B, A); optional "action_is_pad" (B, T).
+        """
+        states, actions = batch[OBS_STATE], batch[ACTION]
+        if states.dim() == 2:
+            states, actions = states[:, None], actions[:, None]
+        valid = ~batch["action_is_pad"] if "action_is_pad" in batch else None
+        if valid is not None and valid.dim() == 1:
+            valid = valid[:, None]
+        logits, _ = self.model(states)
+        loss, per_head = txl_cross_entropy(logits, actions, self.config.action_nvec, valid)
+        return loss, {"ce": loss.item(), **{f"ce_{i}": v for i, v in enumerate(per_head.tolist())}}
+
+    # --- Transformer-XL training and inference -----------------------------------------------------------------
+    def forward_segment(self, states: Tensor, actions: Tensor, valid: Tensor,
+                        memory: TXLMemory | None) -> tuple[Tensor, Tensor, TXLMemory]:
+        """One training segment with recurrence: (loss, per-head CE (A,), memory for the next segment).
+
+        states (B, T, D) float; actions (B, T, A) int64; valid (B, T) bool (False = padding after an episode end);
+        memory from the previous segment (lanes reset by the caller at episode starts), or None for a fresh one.
+        """
+        if memory is None:
+            memory = TXLMemory.empty(self.config, states.size(0), states.device, states.dtype)
+        logits, memory = self.model(states, memory, valid)
+        loss, per_head = txl_cross_entropy(logits, actions, self.config.action_nvec, valid)
+        return loss, per_head, memory
+
+    @torch.no_grad()
+    def step_logits(self, states: Tensor) -> Tensor:
+        """One step with the cached memory: states (B, D) -> logits (B, C). Lanes = rows of `states`."""
+        if states.dim() != 2:
+            raise ValueError(f"select_action takes one observation per lane, {OBS_STATE} of shape (B, D); "
+                             f"got {tuple(states.shape)}")
+        if self._stepper is None or self._stepper.batch_size != states.size(0):
+            self._stepper = TXLStepper(self.model, batch_size=states.size(0))
+            self._stepper_version = self._weights_version()
+        with torch.inference_mode():
+            return self._stepper.step(states)
+
+    def _weights_version(self) -> tuple:
+        # Tensor._version counts in-place writes (optimizer steps, load_state_dict): a cheap "weights changed" test.
+        return tuple(p._version for p in self.parameters())
+
+    # --- hub-style folders ---------------------------------------------------------------------------------------
+    @classmethod
+    def from_pretrained(cls, pretrained_name_or_path: str | Path, *, config: TXLConfig | None = None,
+                        strict: bool = True, **kwargs) -> TXLPolicy:
+        """Load a policy folder (or Hub repo id), checking it first so that a bad folder says what is wrong.
+
+        Raises `PolicyFolderError` for a missing file, unknown or invalid config keys, a config for another policy
+        type, or weights whose names or shapes do not match the config.
+        """
+        from policies.txl.folder import check_weights, load_config
+
+        path = Path(pretrained_name_or_path)
+        if path.is_dir():
+            if config is None:
+                config = load_config(path)
+            check_weights(path, cls(config))
+        return super().from_pretrained(pretrained_name_or_path, config=config, strict=strict, **kwargs)
+
+
+def _nvec_from_dataset_root(root) -> list[int]:
+    from policies.txl.data import read_armdata_meta
+
+    if root is None:
+        return []
+    try:
+        return read_armdata_meta(Path(root)).nvec
+    except FileNotFoundError:
+        return []
+
+
+# ================================================================================================================
+# Core model
+# ================================================================================================================
+
+
+class TransformerXL(nn.Module):
+    def __init__(self, config: TXLConfig):
+        super().__init__()
+        self.config = config
+        d, H, dh = config.d_model, config.n_heads, config.d_head
+        self.inp = nn.Linear(config.state_dim, d)  # continuous state -> d (no sqrt(d) scale: not a lookup table)
+        self.pos_emb = SinusoidalEmbedding(d)
+        # u and v of Dai et al. 3.3, shared by all layers as in the reference implementation (r_w_bias, r_r_bias)
+        self.u = nn.Parameter(torch.randn(H, dh) * 0.02)
+        self.v = nn.Parameter(torch.randn(H, dh) * 0.02)
+        self.layers = nn.ModuleList(TXLLayer(config) for _ in range(config.n_layers))
+        self.drop = nn.Dropout(config.dropout)
+        # GTrXL's reordering leaves the residual stream un-normalised: normalise it once before the heads
+        self.out_norm = nn.LayerNorm(d) if config.gating == "gru" else nn.Identity()
+        self.head = nn.Linear(d, sum(config.action_nvec))  # all factorised heads in one matmul, split by nvec
+
+    def forward(self, states: Tensor, memory: TXLMemory | None = None,
+                valid: Tensor | None = None) -> tuple[Tensor, TXLMemory | None]:
+        """states (B, T, D) -> logits (B, T, C) and the next segment's memory (None when memory is None).
+
+        Without memory this is a plain causal forward over the T steps (the full-sequence reference for tests and
+        the full-recompute baseline). `valid` (B, T) marks real steps; padded ones never enter the memory as keys.
+        """
+        B, T, _ = states.shape
+        M = 0 if memory is None else memory.length
+        h = self.drop(self.inp(states))  # (B, T, d)
+        # relative distances of the K = M + T keys, oldest first: K-1, ..., 0 (rel_shift aligns them per query)
+        pos = torch.arange(M + T - 1, -1, -1, device=states.device, dtype=states.dtype)
+        r = self.drop(self.pos_emb(pos))  # (K, d)
+        allowed = torch.ones(T, M + T, dtype=torch.bool, device=states.device).tril(M)  # key j <= query i + M
+        if memory is None:
+            allowed = allowed[None]  # (1, T, K)
+        else:
+            keys_valid = torch.cat([memory.valid, torch.ones(B, T, dtype=torch.bool, device=states.device)], 1)
+            allowed = allowed[None] & keys_valid[:, None, :]  # (B, T, K); a query always sees itself
+        hids = []
+        for i, layer in enumerate(self.layers):
+            hids.append(h)  # memory of layer i = its input (Dai et al. 3.2: h^{n-1})
+            h = layer(h, None if memory is None else memory.hids[i], r, self.u, self.v, allowed)
+        logits = self.head(self.drop(self.out_norm(h)))  # (B, T, C)
+        if memory is None:
+            return logits, None
+        if valid is None:
+            valid = torch.ones(B, T, dtype=torch.bool, device=states.device)
+        return logits, memory.update(hids, valid)
+
+
+class TXLLayer(nn.Module):
+    """One Transformer-XL layer: relative MHA and position-wise FFN, each with a residual (or GRU gate) and norm."""
+
+    def __init__(self, config: TXLConfig):
+        super().__init__()
+        d = config.d_model
+        self.gru = config.gating == "gru"
+        self.attn = RelMultiHeadAttention(d, config.n_heads, config.d_head, config.dropatt)
+        self.ff = PositionwiseFF(d, config.d_inner, config.dropout)
+        self.norm1 = nn.LayerNorm(d)
+        self.norm2 = nn.LayerNorm(d)
+        self.drop = nn.Dropout(config.dropout)
+        if self.gru:
+            self.gate1 = GRUGate(d, config.gate_bias)
+            self.gate2 = GRUGate(d, config.gate_bias)
+
+    def forward(self, h: Tensor, mem: Tensor | None, r: Tensor, u: Tensor, v: Tensor, allowed: Tensor) -> Tensor:
+        """h (B, T, d), mem (B, M, d) or None, r (K, d), u/v (H, dh), allowed (B|1, T, K) -> (B, T, d)."""
+        if not self.gru:  # Dai et al.: o = LayerNorm(Linear(a) + h); h' = LayerNorm(FFN(o) + o)
+            h = self.norm1(h + self.drop(self.attn(h, mem, r, u, v, allowed)))
+            return self.norm2(h + self.ff(h))
+        # GTrXL: LayerNorm on the submodule input (memory included), ReLU on its output, gate instead of residual
+        y = self.attn(self.norm1(h), None if mem is None else self.norm1(mem), r, u, v, allowed)
+        h = self.gate1(h, F.relu(self.drop(y)))
+        return self.gate2(h, F.relu(self.ff(self.norm2(h))))
+
+
+class RelMultiHeadAttention(nn.Module):
+    """Relative multi-head attention, Dai et al. 3.3 (the reference's RelPartialLearnableMultiHeadAttn).
+
+    score_ij = (q_i + u) . k_j  [terms (a) + (c)]  +  (q_i + v) . W_kR R_{i-j}  [terms (b) + (d)], scaled by
+    1/sqrt(dh). Queries come from the segment only; keys and values from [SG(memory), segment].
+    """
+
+    def __init__(self, d_model: int, n_heads: int, d_head: int, dropatt: float):
+        super().__init__()
+        self.n_heads, self.d_head = n_heads, d_head
+        self.q_net = nn.Linear(d_model, n_heads * d_head, bias=False)
+        self.kv_net = nn.Linear(d_model, 2 * n_heads * d_head, bias=False)
+        self.r_net = nn.Linear(d_model, n_heads * d_head, bias=False)  # W_kR
+        self.o_net = nn.Linear(n_heads * d_head, d_model, bias=False)
+        self.dropatt = nn.Dropout(dropatt)
+        self.scale = 1.0 / math.sqrt(d_head)
+
+    def forward(self, h: Tensor, mem: Tensor | None, r: Tensor, u: Tensor, v: Tensor, allowed: Tensor) -> Tensor:
+        B, T, _ = h.shape
+        H, dh = self.n_heads, self.d_head
+        cat = h if mem is None else torch.cat([mem, h], 1)  # (B, K, d); mem is already detached (stop-gradient)
+        K = cat.size(1)
+        q = self.q_net(h).view(B, T, H, dh).transpose(1, 2)  # (B, H, T, dh)
+        k, val = self.kv_net(cat).view(B, K, 2, H, dh).permute(2, 0, 3, 1, 4).unbind(0)  # 2 x (B, H, K, dh)
+        rk = self.r_net(r).view(K, H, dh).transpose(0, 1)  # (H, K, dh)
+        ac = (q + u[:, None]) @ k.transpose(-1, -2)  # (B, H, T, K)
+        bd = rel_shift((q + v[:, None]) @ rk.transpose(-1, -2)[None])  # (B, H, T, K)
+        score = (ac + bd) * self.scale
+        score = score.masked_fill(~allowed[:, None], float("-inf"))
+        p = self.dropatt(torch.softmax(score, dim=-1))
+        a = (p @ val).transpose(1, 2).reshape(B, T, H * dh)  # (B, T, H*dh)
+        return self.o_net(a)
+
+
+class PositionwiseFF(nn.Module):
+    """Formula 15: FFN(x) = ReLU(x W1 + b1) W2 + b2, with dropout after each linear map (as the reference)."""
+
+    def __init__(self, d_model: int, d_inner: int, dropout: float):
+        super().__init__()
+        self.fc1 = nn.Linear(d_model, d_inner)
+        self.fc2 = nn.Linear(d_inner, d_model)
+        self.drop = nn.Dropout(dropout)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.drop(self.fc2(self.drop(F.relu(self.fc1(x)))))
+
+
+class GRUGate(nn.Module):
+    """GTrXL's gate g(x, y): x the residual stream, y the submodule output (Parisotto et al. 3.2).
+
+    r = s(W_r y + U_r x); z = s(W_z y + U_z x - b_g); h = tanh(W_g y + U_g (r * x)); g = (1 - z) * x + z * h.
+    """
+
+    def __init__(self, d: int, bias: float):
+        super().__init__()
+        self.w = nn.Linear(d, 3 * d, bias=False)  # W_r, W_z, W_g (on y)
+        self.u = nn.Linear(d, 2 * d, bias=False)  # U_r, U_z (on x)
+        self.ug = nn.Linear(d, d, bias=False)  # U_g (on r * x)
+        self.bg = nn.Parameter(torch.full((d,), float(bias)))
+
+    def forward(self, x: Tensor, y: Tensor) -> Tensor:
+        wr, wz, wg = self.w(y).chunk(3, dim=-1)
+        ur, uz = self.u(x).chunk(2, dim=-1)
+        r = torch.sigmoid(wr + ur)
+        z = torch.sigmoid(wz + uz - self.bg)
+        hh = torch.tanh(wg + self.ug(r * x))
+        return x + z * (hh - x)
+
+
+class SinusoidalEmbedding(nn.Module):
+    """R of Dai et al.: [sin(p / 10000^(2i/d)), cos(p / 10000^(2i/d))] for relative distances p (no parameters)."""
+
+    def __init__(self, d: int):
+        super().__init__()
+        self.register_buffer("inv_freq", 1.0 / (10000 ** (torch.arange(0.0, d, 2.0) / d)), persistent=False)
+
+    def forward(self, pos: Tensor) -> Tensor:
+        x = pos[:, None] * self.inv_freq[None].to(pos.dtype)  # (K, d/2)
+        return torch.cat([x.sin(), x.cos()], dim=-1)  # (K, d)
+
+
+# ================================================================================================================
+# Memory of the training forward
+# ================================================================================================================
+
+
+@dataclass
+class TXLMemory:
+    """Stop-gradient memory: the last `length` inputs of every layer, per lane, with a validity mask.
+
+    hids: n_layers x (B, M, d); valid (B, M) bool. A lane whose episode ends is `reset` (all invalid) so that the
+    next episode never attends to it; the fixed length M keeps the batch rectangular.
+    """
+
+    hids: list[Tensor]
+    valid: Tensor
+
+    @classmethod
+    def empty(cls, config: TXLConfig, batch_size: int, device=None, dtype=torch.float32) -> TXLMemory:
+        M, d = config.mem_len, config.d_model
+        return cls([torch.zeros(batch_size, M, d, device=device, dtype=dtype) for _ in range(config.n_layers)],
+                   torch.zeros(batch_size, M, dtype=torch.bool, device=device))
+
+    @property
+    def length(self) -> int:
+        return self.valid.size(1)
+
+    def update(self, hids: list[Tensor], valid: Tensor) -> TXLMemory:
+        """Append the segment (per-layer inputs (B, T, d), valid (B, T)) and keep the last M steps, detached."""
+        M = self.length
+        with torch.no_grad():
+            new = [torch.cat([m, h], 1)[:, -M:].detach() for m, h in zip(self.hids, hids)]
+            return TXLMemory(new, torch.cat([self.valid, valid], 1)[:, -M:])
+
+    def reset_lanes(self, lanes: Tensor) -> None:
+        """Forget lanes (B,) bool in place: they start a new episode."""
+        if lanes.any():
+            self.valid[lanes] = False
+            for m in self.hids:
+                m[lanes] = 0.0
+
+
+# ================================================================================================================
+# One-step inference with cached keys/values
+# ================================================================================================================
+
+
+class TXLStepper:
+    """`TransformerXL` one step at a time, for acting: O(mem_len) per step, no recompute.
+
+    At inference the memory is stop-gradient and the weights are fixed, so the keys and values of a cached step
+    never change: each layer keeps them in a preallocated buffer instead of re-projecting hidden states (the
+    reference implementation's evaluation path) or growing a cache with torch.cat (which copies it every step).
+
+    * Double-written ring buffer: step t goes to slots s = t mod W and s + W of a (2W)-slot buffer, so the last W
+      steps are always the contiguous slice [s + 1, s + W] in time order (oldest first), W = mem_len + 1 (the
+      memory plus the current step, as in training).
+    * Time order in the window means the relative distances are fixed (W-1, ..., 0): the positional keys
+      W_kR R and the scale are projected once per layer.
+    * Fused: one matmul gives (q + u), (q + v), k and v (u, v and 1/sqrt(dh) folded into the weights and bias);
+      the content scores are added onto the positional ones by baddbmm; residual adds fold into addmm.
+    Weights are copied at construction: build a new stepper (TXLPolicy.reset does) after changing them.
+    """
+
+    def __init__(self, model: TransformerXL, batch_size: int = 1, mem_len: int | None = None):
+        cfg = model.config
+        self.batch_size, self.gru = batch_size, cfg.gating == "gru"
+        self.H, self.dh = cfg.n_heads, cfg.d_head
+        self.W = W = (cfg.mem_len if mem_len is None else mem_len) + 1
+        H, dh, HD = self.H, self.dh, cfg.n_heads * cfg.d_head
+        p = next(model.parameters())
+        dev, dt = p.device, p.dtype
+        s = 1.0 / math.sqrt(dh)
+        with torch.no_grad():
+            self.w_inp, self.b_inp = model.inp.weight.t().contiguous(), model.inp.bias.clone()
+            dist = torch.arange(W - 1, -1, -1, device=dev, dtype=dt)  # window position w has distance W-1-w
+            r = model.pos_emb(dist)  # (W, d)
+            self.layers = []
+            for layer in model.layers:
+                at = layer.attn
+                wq = at.q_net.weight * s  # (HD, d)
+                wk, wv = at.kv_net.weight.view(2, H, dh, -1).unbind(0)  # (H, dh, d) each
+                wkv = torch.cat([wk, wv], 1).reshape(2 * HD, -1)  # per head [k | v] -> one (H, 2dh) row write
+                w_in = torch.cat([wq, wq, wkv], 0).t().contiguous()  # (d, 4HD)
+                b_in = torch.cat([(model.u * s).reshape(-1), (model.v * s).reshape(-1),
+                                  torch.zeros(2 * HD, device=dev, dtype=dt)])
+                rk = at.r_net(r).view(W, H, dh).permute(1, 2, 0).contiguous()  # (H, dh, W)
+                L = {"w_in": w_in, "b_in": b_in, "rk": rk, "w_o": at.o_net.weight.t().contiguous(),
+                     "kv": torch.zeros(H * batch_size, 2 * W, 2 * dh, device=dev, dtype=dt),
+                     "w1": layer.ff.fc1.weight.t().contiguous(), "b1": layer.ff.fc1.bias.clone(),
+                     "w2": layer.ff.fc2.weight.t().contiguous(), "b2": layer.ff.fc2.bias.clone(),
+                     "n1": (layer.norm1.weight.clone(), layer.norm1.bias.clone()),
+                     "n2": (layer.norm2.weight.clone(), layer.norm2.bias.clone())}
+                if self.gru:
+                    for g in ("gate1", "gate2"):
+                        gate = getattr(layer, g)
+                        L[g] = (gate.w.weight.t().contiguous(), gate.u.weight.t().contiguous(),
+                                gate.ug.weight.t().contiguous(), gate.bg.clone())
+                self.layers.append(L)
+            self.out_norm = ((model.out_norm.weight.clone(), model.out_norm.bias.clone())
+                             if self.gru else None)
+            self.w_head, self.b_head = model.head.weight.t().contiguous(), model.head.bias.clone()
+            # additive mask over the window while fewer than W steps exist: slice [n, n + W) of [-inf]*W + [0]*W
+            self._ramp = torch.cat([torch.full((W,), float("-inf"), device=dev, dtype=dt),
+                                    torch.zeros(W, device=dev, dtype=dt)])
+        self.d = cfg.d_model
+        self.t = 0
+
+    def reset(self) -> None:
+        self.t = 0  # stale buffer entries stay finite and are masked until overwritten
+
+    def step(self, x: Tensor) -> Tensor:
+        """x (B, D) -> logits (B, C) of this step; appends the step to every layer's key/value buffer."""
+        B, H, dh, W, d = self.batch_size, self.H, self.dh, self.W, self.d
+        HD = H * dh
+        s = self.t % W
+        n = self.t + 1  # steps in the window, once >= W the window is full and unmasked
+        mask = self._ramp[n:n + W] if n < W else None
+        h = torch.addmm(self.b_inp, x, self.w_inp)  # (B, d)
+        for L in self.layers:
+            hin = F.layer_norm(h, (d,), *L["n1"]) if self.gru else h
+            proj = torch.addmm(L["b_in"], hin, L["w_in"])  # (B, 4HD) = [(q+u)s | (q+v)s | per head (k | v)]
+            qu = proj[:, :HD].view(B, H, dh).transpose(0, 1).reshape(H * B, 1, dh)
+            qv = proj[:, HD:2 * HD].view(B, H, dh).transpose(0, 1)  # (H, B, dh)
+            kv = proj[:, 2 * HD:].view(B, H, 2 * dh).transpose(0, 1).reshape(H * B, 2 * dh)
+            buf = L["kv"]  # (H*B, 2W, 2dh)
+            buf[:, s] = kv
+            buf[:, s + W] = kv
+            win = buf[:, s + 1:s + 1 + W]  # (H*B, W, 2dh), oldest first, this step last
+            bd = torch.bmm(qv, L["rk"]).view(H * B, 1, W)  # positional terms (b) + (d), already scaled
+            if mask is not None:
+                bd = bd + mask
+            score = torch.baddbmm(bd, qu, win[:, :, :dh].transpose(1, 2))  # + content terms (a) + (c)
+            a = torch.bmm(torch.softmax(score, dim=-1), win[:, :, dh:])  # (H*B, 1, dh)
+            a = a.view(H, B, dh).transpose(0, 1).reshape(B, HD)
+            if not self.gru:
+                h = F.layer_norm(torch.addmm(h, a, L["w_o"]), (d,), *L["n1"])
+                f = torch.addmm(L["b1"], h, L["w1"]).relu_()
+                h = F.layer_norm(torch.addmm(h, f, L["w2"]).add_(L["b2"]), (d,), *L["n2"])
+            else:
+                h = _gru_gate(h, torch.mm(a, L["w_o"]).relu_(), L["gate1"])
+                f = torch.addmm(L["b1"], F.layer_norm(h, (d,), *L["n2"]), L["w1"]).relu_()
+                h = _gru_gate(h, torch.addmm(L["b2"], f, L["w2"]).relu_(), L["gate2"])
+        if self.out_norm is not None:
+            h = F.layer_norm(h, (d,), *self.out_norm)
+        self.t += 1
+        return torch.addmm(self.b_head, h, self.w_head)  # (B, C)
+
+
+def _gru_gate(x: Tensor, y: Tensor, w: tuple[Tensor, Tensor, Tensor, Tensor]) -> Tensor:
+    w_y, u_x, u_g, bg = w
+    wr, wz, wg = torch.mm(y, w_y).chunk(3, dim=-1)
+    ur, uz = torch.mm(x, u_x).chunk(2, dim=-1)
+    r = torch.sigmoid(wr + ur)
+    z = torch.sigmoid(wz + uz - bg)
+    hh = torch.tanh(wg + torch.mm(r * x, u_g))
+    return x + z * (hh - x)
+
+
+# ================================================================================================================
+# Helpers
+# ================================================================================================================
+
+
+def rel_shift(x: Tensor) -> Tensor:
+    """Relative-shift trick (Dai et al. App. B): row i of x (..., T, K) holds scores against distances K-1..0;
+    the result holds at [i, j] the score against distance i + (K - T) - j (entries with j > i + K - T are junk and
+    must be masked). Pad a zero column on the left, view (K+1, T), drop the first row, view back."""
+    *lead, T, K = x.shape
+    x = F.pad(x, (1, 0))  # (..., T, K+1)
+    return x.view(*lead, K + 1, T)[..., 1:, :].reshape(*lead, T, K)
+
+
+def txl_cross_entropy(logits: Tensor, target: Tensor, nvec: list[int],
+                      valid: Tensor | None = None) -> tuple[Tensor, Tensor]:
+    """Formula 17 for factorised heads: loss = sum over heads of the mean CE over valid steps.
+
+    The sum over heads is the negative log-likelihood of the whole command under the factorised model.
+    logits (B, T, C) with C = sum(nvec); target (B, T, A) int64 class per head; valid (B, T) bool or None.
+    Returns (loss scalar, per-head mean CE (A,)).
+    """
+    C, A = logits.size(-1), target.size(-1)
+    if C != sum(nvec) or A != len(nvec):
+        raise ValueError(f"logits have {C} classes and targets {A} heads, but nvec {nvec} needs "
+                         f"{sum(nvec)} and {len(nvec)}")
+    flat, tgt = logits.reshape(-1, C), target.reshape(-1, A)
+    if valid is not None:
+        keep = valid.reshape(-1)
+        flat, tgt = flat[keep], tgt[keep]
+    N = flat.size(0)
+    if N == 0:
+        raise ValueError("txl_cross_entropy: no valid steps in the batch")
+    # equal-sized leading heads (the joints) in one call, the rest (the gripper) one by one
+    k0 = nvec[0]
+    n_eq = next((i for i, k in enumerate(nvec) if k != k0), len(nvec))
+    per_head = [F.cross_entropy(flat[:, :n_eq * k0].reshape(N, n_eq, k0).transpose(1, 2), tgt[:, :n_eq],
+                                reduction="none").mean(0)]
+    off = n_eq * k0
+    for i in range(n_eq, A):
+        per_head.append(F.cross_entropy(flat[:, off:off + nvec[i]], tgt[:, i]).reshape(1))
+        off += nvec[i]
+    per_head = torch.cat(per_head)
+    return per_head.sum(), per_head.detach()
+
+
+def argmax_commands(logits: Tensor, nvec: list[int]) -> Tensor:
+    """(..., C) logits -> (..., A) int64: the most likely class of each head."""
+    out, off = [], 0
+    k0 = nvec[0]
+    n_eq = next((i for i, k in enumerate(nvec) if k != k0), len(nvec))
+    lead = logits.shape[:-1]
+    out.append(logits[..., :n_eq * k0].reshape(*lead, n_eq, k0).argmax(-1))
+    off = n_eq * k0
+    for k in nvec[n_eq:]:
+        out.append(logits[..., off:off + k].argmax(-1, keepdim=True))
+        off += k
+    return torch.cat(out, dim=-1)

@@ -1,0 +1,66 @@
+"""Scripted experts for grasp and delayed reach: succeed honestly, emit valid discrete commands, deterministic."""
+
+import numpy as np
+import pytest
+
+from armdata.config import EnvConfig, task_config
+from armdata.rollout import episode_seed, run_expert_episode
+
+
+@pytest.mark.parametrize("task, kw", [("grasp", {}), ("delayed_reach", {"delay_s": 3.0})])
+def test_expert_succeeds_with_valid_commands(task, kw):
+    cfg = EnvConfig(task=task_config(task, **kw))
+    for seed in range(4):
+        ep = run_expert_episode(cfg, seed)
+        assert ep.success, (seed, ep.reason)
+        assert ep.success_flags[-1] and ep.done[-1] and not ep.done[:-1].any()
+        assert ep.action.dtype == np.int64 and ep.action.shape == (ep.length, 7)
+        assert ep.action[:, :6].min() >= 0 and ep.action[:, :6].max() < cfg.actions.bins
+        assert ep.reward_terms[-1, 0] == cfg.rewards.success
+
+
+def test_grasp_expert_lifts_the_object():
+    cfg = EnvConfig(task=task_config("grasp"))
+    ep = run_expert_episode(cfg, 11)
+    from armdata.envs import make_env
+
+    obj_z = ep.qpos[:, make_env(cfg).physics.object_qpos + 2]  # the cube's free joint: x, y, z, quaternion
+    assert obj_z[0] == pytest.approx(0.02, abs=1e-3)
+    assert obj_z[-1] > 0.02 + 0.095
+
+
+def test_joint_targets_integrate_the_discrete_commands():
+    from armdata.actions import CommandCodec
+
+    cfg = EnvConfig(task=task_config("grasp"))
+    ep = run_expert_episode(cfg, 2)
+    codec = CommandCodec(cfg.actions)
+    q = ep.qpos[0, :6] + np.cumsum(codec.deltas[ep.action[:, :6]], axis=0)
+    np.testing.assert_allclose(ep.joint_target[:, :6], q, atol=1e-5)
+    assert np.array_equal(ep.joint_target[:, 6], ep.action[:, 6].astype(np.float32))
+
+
+def test_expert_episode_is_deterministic_per_seed():
+    cfg = EnvConfig(task=task_config("grasp"))
+    a, b = run_expert_episode(cfg, 7), run_expert_episode(cfg, 7)
+    for f in ("sensors", "qpos", "action", "reward"):
+        assert getattr(a, f).tobytes() == getattr(b, f).tobytes()
+
+
+def test_failed_episode_is_reported_as_failed():
+    # a time limit too short to lift the cube: the expert must not be credited
+    cfg = EnvConfig(task=task_config("grasp", max_seconds=2.0, time_threshold_s=1.0))
+    ep = run_expert_episode(cfg, 0)
+    assert not ep.success and not ep.success_flags.any()
+
+
+def test_episode_seeds_are_distinct_and_stable():
+    seeds = [episode_seed(0, i) for i in range(1000)]
+    assert len(set(seeds)) == 1000
+    assert episode_seed(0, 5) == episode_seed(0, 5) != episode_seed(1, 5)
+
+
+def test_camera_frames_are_recorded():
+    cfg = EnvConfig(task=task_config("grasp", max_seconds=0.5))
+    ep = run_expert_episode(cfg, 0, cameras=("front", "wrist"), image_size=(32, 24))
+    assert ep.images["front"].shape == (ep.length, 24, 32, 3) and ep.images["wrist"].dtype == np.uint8
