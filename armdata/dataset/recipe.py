@@ -149,9 +149,10 @@ def recipe_to_dict(cfg: RecipeConfig) -> dict:
     return draccus.encode(cfg)
 
 
-def recipe_hash(cfg: RecipeConfig) -> str:
+def recipe_hash(cfg: RecipeConfig | dict) -> str:
     """Identifies the dataset a recipe produces (fields that only affect where/how fast are left out)."""
-    d = {k: v for k, v in recipe_to_dict(cfg).items() if k not in _NOT_HASHED}
+    d = recipe_to_dict(cfg) if isinstance(cfg, RecipeConfig) else cfg
+    d = {k: v for k, v in d.items() if k not in _NOT_HASHED}
     return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:16]
 
 

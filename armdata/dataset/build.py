@@ -1,0 +1,389 @@
+"""`armdata build RECIPE [--field=value ...]`: simulate expert episodes, clean and normalise, write a dataset.
+
+    armdata build recipes/grasp.yaml --episodes=4 --root=out/grasp
+    armdata build recipes/paper.yaml              # a suite: every dataset of the paper's experiments
+
+Steps (each recipe):
+1. Check the recipe and the output path; nothing is simulated or written if either is wrong.
+2. Worker processes simulate attempts 0, 1, 2, ... (seed `episode_seed(recipe.seed, attempt)`) and stage each
+   finished episode atomically in `<root>.partial/` (see `staging`). The dataset holds the first `episodes`
+   attempts that are kept (successful, or all with `keep_failed`), in attempt order, so it does not depend on
+   the number of workers nor on interruptions: rerunning an interrupted build reuses every staged episode.
+3. Fit the cleaning stage (armdata.cleaning) on the raw sensors of the kept episodes, write the whole dataset
+   into a temporary sibling of `root`, validate it, and rename it to `root`. `root` never holds a partial dataset.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import contextlib
+import ctypes
+import dataclasses
+import fcntl
+import importlib.metadata
+import io
+import json
+import multiprocessing
+import os
+import platform
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import draccus
+
+from armdata.actions import CommandCodec
+from armdata.cleaning import fit_cleaning
+from armdata.constants import ARMDATA_META, OBS_SENSORS, OBS_STATE
+from armdata.dataset.recipe import RecipeConfig, load_build_plan, recipe_hash, recipe_to_dict
+from armdata.dataset.staging import EpisodeStore, StagedEpisode, simulation_key
+from armdata.errors import ConfigError
+
+USAGE = """usage: armdata build RECIPE [--field=value ...]
+
+Build the LeRobot v3 dataset(s) a recipe describes (recipes/*.yaml). Any recipe field can be overridden:
+  --episodes=4 --root=out/grasp --workers=2 --seed=1 --keep_failed=true --overwrite=true
+  --env.task.delay_s=60 --env.sensors.noise_std=0.02 --cleaning.outliers=drop --camera.enabled=true
+The default output is datasets/<name>/. An interrupted build resumes when rerun with the same command."""
+
+
+class BuildError(RuntimeError):
+    """The build ran but could not produce a dataset (too many failed experts, invalid output)."""
+
+
+# --- output path ---------------------------------------------------------------------------------------------
+def staging_root(root: Path) -> Path:
+    return root.with_name(root.name + ".partial")
+
+
+def _tmp_prefix(root: Path) -> str:
+    return f".{root.name}.building-"
+
+
+def output_state(recipe: RecipeConfig) -> str:
+    """'new', 'up_to_date' or 'replace' for the recipe's root; ConfigError if it holds something else."""
+    root = recipe.root_path
+    if not root.exists():
+        return "new"
+    if not root.is_dir():
+        raise ConfigError(f"root={str(root)!r} is invalid: it is a file; allowed a new or empty directory, or one "
+                          "holding this recipe's dataset")
+    if not any(root.iterdir()):
+        return "new"
+    meta = root / ARMDATA_META
+    existing = None
+    with contextlib.suppress(OSError, ValueError, KeyError):
+        existing = json.loads(meta.read_text())["recipe_hash"]
+    if existing == recipe_hash(recipe):
+        return "up_to_date"
+    is_dataset = (root / "meta" / "info.json").is_file()
+    if recipe.overwrite and is_dataset:
+        return "replace"
+    what = (f"a different dataset (recipe hash {existing}, this recipe's is {recipe_hash(recipe)})" if existing
+            else "a dataset not built from this recipe" if is_dataset else "files that are not a dataset")
+    hint = ("choose another --root, or pass --overwrite=true to replace it once the new one is complete"
+            if is_dataset else "choose another --root (armdata only replaces datasets)")
+    raise ConfigError(f"root={str(root)!r} is invalid: it already holds {what}; allowed: {hint}")
+
+
+# --- workers -------------------------------------------------------------------------------------------------
+def _worker_init() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is handled by the parent, which stops the pool
+    with contextlib.suppress(Exception):  # Linux: die with the parent, even on kill -9
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+    os.environ.setdefault("SVT_LOG", "1")
+
+
+def simulate_attempt(store_dir: str, env_cfg, seed_base: int, attempt: int, cameras: tuple[str, ...],
+                     image_size: tuple[int, int], fps: int) -> tuple[int, bool, int]:
+    """Simulate and stage one expert attempt; returns (attempt, success, length)."""
+    from armdata.rollout import episode_seed, run_expert_episode
+
+    ep = run_expert_episode(env_cfg, episode_seed(seed_base, attempt), cameras=cameras, image_size=image_size)
+    staged = EpisodeStore(Path(store_dir)).save(attempt, ep, fps)
+    return attempt, staged.success, staged.length
+
+
+class _InlineExecutor(cf.Executor):
+    """workers=1: run in this process (no start-up cost, same code path)."""
+
+    def submit(self, fn, /, *args, **kwargs):
+        f = cf.Future()
+        try:
+            f.set_result(fn(*args, **kwargs))
+        except Exception as e:  # noqa: BLE001 - delivered through the future, as a pool would
+            f.set_exception(e)
+        return f
+
+
+def n_workers(recipe: RecipeConfig) -> int:
+    return recipe.workers or len(os.sched_getaffinity(0))
+
+
+def _progress(total: int, initial: int, enabled: bool):
+    from tqdm import tqdm
+
+    return tqdm(total=total, initial=initial, unit="ep", desc="episodes", disable=not enabled, dynamic_ncols=True,
+                file=sys.stderr)
+
+
+def simulate(recipe: RecipeConfig, store: EpisodeStore, *, progress: bool = True) -> list[StagedEpisode]:
+    """Stage attempts until the first `recipe.episodes` kept ones are known; returns them in attempt order."""
+    done = store.finished()
+    target, limit = recipe.episodes, recipe.attempts_limit
+
+    def kept(a: int) -> bool:
+        return recipe.keep_failed or done[a].success
+
+    def selection() -> list[int] | None:
+        sel = []
+        for a in range(limit):
+            if a not in done:
+                return None
+            if kept(a):
+                sel.append(a)
+                if len(sel) == target:
+                    return sel
+        return sel  # every attempt is done and there are too few kept ones
+
+    workers = n_workers(recipe)
+    cameras = recipe.camera.active
+    image_size = (recipe.camera.width, recipe.camera.height)
+    args = (str(store.directory), recipe.env, recipe.seed)
+    pending: dict[cf.Future, int] = {}
+    bar = _progress(target, min(target, sum(kept(a) for a in done)), progress)
+    t0, n_new = time.monotonic(), 0
+
+    def needed(a: int) -> bool:  # could attempt `a` still be among the first `target` kept ones?
+        ahead = sum(1 for b in done if b < a and kept(b)) + sum(1 for b in pending.values() if b < a)
+        return ahead < target
+
+    executor = (_InlineExecutor() if workers == 1 else
+                cf.ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
+                                       initializer=_worker_init))
+    try:
+        while (sel := selection()) is None or len(sel) < target:
+            candidates = (a for a in range(limit) if a not in done and a not in pending.values())
+            for a in candidates:
+                if len(pending) >= 2 * workers or not needed(a):
+                    break
+                pending[executor.submit(simulate_attempt, *args, a, cameras, image_size, recipe.fps)] = a
+            if not pending:
+                n_ok = sum(done[a].success for a in done)
+                raise BuildError(
+                    f"only {len(sel or [])} of the {target} episodes asked for: the expert succeeded in {n_ok} of "
+                    f"{len(done)} attempts (max_attempts={limit}). Raise --max_attempts, or pass "
+                    "--keep_failed=true to keep failed episodes (marked as failed)")
+            finished, _ = cf.wait(list(pending), return_when=cf.FIRST_COMPLETED)
+            for f in finished:
+                a = pending.pop(f)
+                f.result()  # a worker's exception stops the build here
+                done[a] = store.get(a)
+                n_new += 1
+                n_kept = min(target, sum(kept(b) for b in done))
+                bar.update(n_kept - bar.n)
+                n_ok = sum(done[b].success for b in done)
+                bar.set_postfix_str(f"tried {len(done)}, expert success {n_ok / len(done):.0%}", refresh=True)
+    except BaseException:
+        for f in pending:
+            f.cancel()
+        if isinstance(executor, cf.ProcessPoolExecutor):
+            for p in list((executor._processes or {}).values()):  # stop episodes in flight now
+                with contextlib.suppress(Exception):
+                    p.kill()
+        raise
+    finally:
+        executor.shutdown(wait=True, cancel_futures=True)
+        bar.close()
+    if n_new and progress:
+        dt = time.monotonic() - t0
+        print(f"simulated {n_new} episodes in {dt:.1f} s ({n_new / dt:.2f} episodes/s, {workers} workers)",
+              file=sys.stderr)
+    return [done[a] for a in sel]
+
+
+# --- provenance ----------------------------------------------------------------------------------------------
+def _git(*args: str) -> str | None:
+    here = Path(__file__).resolve().parent
+    try:
+        r = subprocess.run(["git", *args], cwd=here, capture_output=True, text=True, timeout=10, check=True)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return r.stdout.strip()
+
+
+def provenance() -> dict:
+    versions = {"python": platform.python_version()}
+    for pkg in ("armdata", "lerobot", "mujoco", "numpy", "pyarrow", "datasets", "gymnasium", "draccus", "av",
+                "torch"):
+        with contextlib.suppress(importlib.metadata.PackageNotFoundError):
+            versions[pkg] = importlib.metadata.version(pkg)
+    status = _git("status", "--porcelain", "--untracked-files=no")
+    return {"git_commit": _git("rev-parse", "HEAD"), "git_dirty": None if status is None else bool(status),
+            "versions": versions}
+
+
+def dataset_card(recipe: RecipeConfig, episodes: list[StagedEpisode], attempts: int, successes: int,
+                 report, names_out: list[str]) -> str:
+    frames = sum(e.length for e in episodes)
+    failed = sum(not e.success for e in episodes)
+    cams = ", ".join(recipe.camera.active) or "none"
+    dropped = ", ".join(report.dropped) or "none"
+    return f"""Scripted-expert demonstrations of the **{recipe.task}** task ("{episodes[0].task}") for a 6-joint \
+arm simulated in MuJoCo, built by `armdata build` from a recipe.
+
+| | |
+|---|---|
+| episodes | {len(episodes)} ({frames} frames at {recipe.fps} fps) |
+| expert success | {successes} of {attempts} attempts; {failed} failed episodes kept (`keep_failed={recipe.keep_failed}`) |
+| cameras | {cams} |
+| `observation.state` | {len(names_out)} cleaned, min-max normalised sensor channels in [0, 1] (paper 3.1) |
+| dropped channels | {dropped} |
+| recipe hash | `{recipe_hash(recipe)}` |
+
+Per frame: `observation.state` (cleaned), `observation.sensors` (raw readings, NaN = dropped), `sim.qpos` /
+`sim.qvel` / `sim.mocap_pos` (exact replay), `action` (discrete command bins per joint, gripper last),
+`command.joint_target`, `next.reward`, `next.reward_terms`, `next.done`, `next.success`, the task string.
+Each episode's row in `meta/episodes` also has `seed`, `attempt` and `expert_success`.
+
+```python
+from lerobot.datasets import LeRobotDataset
+ds = LeRobotDataset("{recipe.dataset_repo_id}", root="<this directory>")
+ok = LeRobotDataset("{recipe.dataset_repo_id}", root="<this directory>", episode_filter=lambda ep: ep["expert_success"])
+```
+
+Provenance (full recipe, per-episode seeds, git commit, package versions, cleaning statistics, command bins) is in
+`meta/armdata.json`; the cleaning transform for live observations is
+`armdata.cleaning.CleaningStats.from_dict(meta["cleaning"]["stats"])` with `OnlineCleaner`. `meta/recipe.yaml`
+rebuilds this dataset: `armdata build meta/recipe.yaml --root=<new dir>`. (A dataset recipe, not a LeRobot
+"recipe", which is a chat template for language annotations.)
+"""
+
+
+# --- the build -----------------------------------------------------------------------------------------------
+@contextlib.contextmanager
+def _lock(partial: Path):
+    partial.mkdir(parents=True, exist_ok=True)
+    fh = open(partial / "lock", "w")  # noqa: SIM115 - held for the whole build
+    try:
+        fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        fh.close()
+        raise ConfigError(f"root={str(partial.with_name(partial.name[:-8]))!r} is invalid: another build is "
+                          f"writing it (lock {partial / 'lock'}); allowed: wait for it, or choose another --root") from None
+    try:
+        yield
+    finally:
+        fh.close()
+
+
+def build(recipe: RecipeConfig, *, progress: bool = True) -> Path:
+    """Build one recipe's dataset; returns its root. Idempotent: an up-to-date dataset is left as it is."""
+    from armdata.dataset.validate import validate_dataset
+    from armdata.dataset.writer import write_dataset
+
+    state = output_state(recipe)
+    root = recipe.root_path
+    if state == "up_to_date":
+        print(f"{root}: up to date (recipe hash {recipe_hash(recipe)})", file=sys.stderr)
+        return root
+    partial = staging_root(root)
+    cameras = recipe.camera.active
+    image_size = (recipe.camera.width, recipe.camera.height)
+    key = simulation_key(draccus.encode(recipe.env), recipe.seed, cameras, image_size)
+    with _lock(partial):
+        for stale in root.parent.glob(_tmp_prefix(root) + "*"):  # left by a killed build (we hold the lock)
+            shutil.rmtree(stale, ignore_errors=True)
+        store = EpisodeStore(partial / key)
+        for stale in store.directory.glob(".tmp-ep-*"):
+            shutil.rmtree(stale, ignore_errors=True)
+        if progress:
+            print(f"building {root} ({recipe.episodes} {recipe.task} episodes, {n_workers(recipe)} workers)",
+                  file=sys.stderr)
+        episodes = simulate(recipe, store, progress=progress)
+        done = store.finished()
+        last = episodes[-1].attempt
+        attempts = [done[a] for a in range(last + 1)]
+
+        stats, report = fit_cleaning(recipe.cleaning, [e.arrays()["sensors"] for e in episodes],
+                                     episodes[0].sensor_names)
+        recipe_dict = recipe_to_dict(recipe)
+        meta = {
+            "format": "armdata/1",
+            "task": recipe.task,
+            "recipe": recipe_dict,
+            "recipe_hash": recipe_hash(recipe),
+            "simulation_key": key,
+            **provenance(),
+            "episodes": [{"episode_index": i, "attempt": e.attempt, "seed": e.seed, "success": e.success,
+                          "length": e.length} for i, e in enumerate(episodes)],
+            "attempts": {"total": len(attempts), "succeeded": sum(e.success for e in attempts)},
+            "features": {OBS_STATE: stats.names_out, OBS_SENSORS: episodes[0].sensor_names},
+            "cleaning": {"config": dataclasses.asdict(recipe.cleaning), "stats": stats.to_dict(),
+                         "report": report.to_dict()},
+            "actions": CommandCodec(recipe.env.actions).to_dict(),
+        }
+        card = dataset_card(recipe, episodes, len(attempts), meta["attempts"]["succeeded"], report, stats.names_out)
+        tmp = root.parent / f"{_tmp_prefix(root)}{os.getpid()}"
+        root.parent.mkdir(parents=True, exist_ok=True)
+        t0 = time.monotonic()
+        try:
+            write_dataset(tmp, episodes, stats, fps=recipe.fps, repo_id=recipe.dataset_repo_id,
+                          robot_type=f"armdata_{recipe.env.sim.arm}", armdata_meta=meta, card=card)
+            buf = io.StringIO()
+            draccus.dump(recipe, buf)
+            (tmp / "meta" / "recipe.yaml").write_text(buf.getvalue())
+            problems = validate_dataset(tmp)
+            if problems:
+                raise BuildError("the written dataset failed validation:\n  " + "\n  ".join(problems))
+            if state == "replace":
+                old = root.parent / f"{_tmp_prefix(root)}{os.getpid()}.old"
+                os.rename(root, old)
+                os.rename(tmp, root)
+                shutil.rmtree(old)
+            else:
+                if root.exists():
+                    root.rmdir()  # an empty directory
+                os.rename(tmp, root)
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
+        if progress:
+            frames = sum(e.length for e in episodes)
+            print(f"wrote {root}: {len(episodes)} episodes, {frames} frames in {time.monotonic() - t0:.1f} s; "
+                  f"expert success {meta['attempts']['succeeded']}/{len(attempts)}; "
+                  f"{len(stats.names_out)}/{len(stats.names_in)} sensor channels kept", file=sys.stderr)
+    shutil.rmtree(partial, ignore_errors=True)
+    return root
+
+
+def main(argv: list[str]) -> int:
+    if not argv or argv[0] in ("-h", "--help"):
+        print(USAGE)
+        return 0 if argv else 2
+    path, rest = argv[0], argv[1:]
+    try:
+        recipes = load_build_plan(path, rest)
+        for r in recipes:  # every output path is checked before the first simulation starts
+            output_state(r)
+    except ConfigError as e:
+        print(f"armdata build: error: {e}", file=sys.stderr)
+        return 2
+    try:
+        for r in recipes:
+            build(r)
+    except ConfigError as e:
+        print(f"armdata build: error: {e}", file=sys.stderr)
+        return 2
+    except BuildError as e:
+        print(f"armdata build: error: {e}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("\narmdata build: interrupted; finished episodes are kept - rerun the same command to resume",
+              file=sys.stderr)
+        return 130
+    return 0
+

@@ -1,0 +1,232 @@
+"""Whole-episode loading of armdata datasets and Transformer-XL segment batches for pretraining.
+
+Datasets are read once, column by column, straight from their parquet files (`<root>/data/**/*.parquet`, with
+pyarrow): LeRobot's per-item `delta_timestamps` path is pure Python per item (~375 frames/s here), far too slow
+for long contexts. The batcher then walks several episodes in parallel lanes, segment after segment in time order,
+so the model's memory can be carried from one segment to the next (true Transformer-XL training, not independent
+random windows).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+
+from armdata.actions import CommandCodec
+from armdata.cleaning import CleaningStats
+from armdata.constants import ACTION, ARMDATA_META, OBS_SENSORS, OBS_STATE
+
+
+class DatasetError(ValueError):
+    """A dataset given to pretraining is missing, malformed or inconsistent with the others."""
+
+
+@dataclass
+class DatasetMeta:
+    """What pretraining needs from a dataset's meta/info.json and meta/armdata.json."""
+
+    root: Path
+    fps: int
+    state_names: list[str]
+    n_actions: int
+    codec: CommandCodec
+    cleaning: CleaningStats | None
+    armdata: dict  # the whole meta/armdata.json (recipe, provenance, ...)
+
+    @property
+    def nvec(self) -> list[int]:
+        return [int(k) for k in self.codec.nvec]
+
+    @property
+    def task(self) -> str | None:
+        env = (self.armdata.get("recipe") or {}).get("env") or {}
+        return (env.get("task") or {}).get("type") or self.armdata.get("task")
+
+
+def read_armdata_meta(root: Path) -> DatasetMeta:
+    root = Path(root)
+    info_path, meta_path = root / "meta" / "info.json", root / ARMDATA_META
+    missing = [str(p) for p in (info_path, meta_path) if not p.is_file()]
+    if missing:
+        raise FileNotFoundError(f"{root} is not an armdata dataset: missing {', '.join(missing)} "
+                                "(build one with `armdata build recipes/<task>.yaml`)")
+    info = json.loads(info_path.read_text())
+    meta = json.loads(meta_path.read_text())
+    feats = info.get("features", {})
+    problems = []
+    if OBS_STATE not in feats or feats[OBS_STATE].get("dtype") != "float32":
+        problems.append(f"feature {OBS_STATE!r} (float32) is missing from meta/info.json")
+    if ACTION not in feats or feats[ACTION].get("dtype") != "int64":
+        problems.append(f"feature {ACTION!r} (int64 command bins) is missing from meta/info.json")
+    if "actions" not in meta:
+        problems.append(f"{ARMDATA_META} has no 'actions' (the command codec)")
+    if problems:
+        raise DatasetError(f"dataset {root}: " + "; ".join(problems))
+    codec = CommandCodec.from_dict(meta["actions"])
+    n_actions = int(feats[ACTION]["shape"][0])
+    if n_actions != len(codec.nvec):
+        raise DatasetError(f"dataset {root}: {ACTION} has {n_actions} entries but the command codec has "
+                           f"{len(codec.nvec)} heads ({codec.nvec.tolist()})")
+    state_names = feats[OBS_STATE].get("names") or [f"s{i}" for i in range(feats[OBS_STATE]["shape"][0])]
+    cleaning = CleaningStats.from_dict(meta["cleaning"]) if meta.get("cleaning") else None
+    return DatasetMeta(root=root, fps=int(info["fps"]), state_names=list(state_names), n_actions=n_actions,
+                       codec=codec, cleaning=cleaning, armdata=meta)
+
+
+@dataclass
+class Episode:
+    states: np.ndarray  # (T, D) float32, cleaned and normalised
+    actions: np.ndarray  # (T, A) int64
+    dataset: int  # index of its dataset in the list given to pretraining
+    index: int  # episode_index within its dataset
+
+    def __len__(self) -> int:
+        return len(self.states)
+
+
+def _fixed_list(col, dtype) -> np.ndarray:
+    col = col.combine_chunks()
+    width = col.type.list_size
+    return np.asarray(col.values.to_numpy(zero_copy_only=False), dtype=dtype).reshape(-1, width)
+
+
+def load_episodes(meta: DatasetMeta, dataset_id: int = 0, reference: CleaningStats | None = None) -> list[Episode]:
+    """Every episode of a dataset, in episode order. With `reference` cleaning statistics that differ from the
+    dataset's own, the state is recomputed from the raw sensors with the reference transform."""
+    files = sorted((meta.root / "data").glob("**/*.parquet"))
+    if not files:
+        raise DatasetError(f"dataset {meta.root}: no parquet files under data/")
+    reclean = reference is not None and meta.cleaning is not None and reference.to_dict() != meta.cleaning.to_dict()
+    cols = ["episode_index", "frame_index", ACTION] + ([OBS_SENSORS] if reclean else [OBS_STATE])
+    try:
+        table = pq.read_table(files, columns=cols) if len(files) > 1 else pq.read_table(files[0], columns=cols)
+    except Exception as e:  # pyarrow raises several types; the message names the column or file
+        raise DatasetError(f"dataset {meta.root}: cannot read columns {cols} from data/: {e}") from e
+    ep = table.column("episode_index").to_numpy()
+    fr = table.column("frame_index").to_numpy()
+    actions = _fixed_list(table.column(ACTION), np.int64)
+    if reclean:
+        x = _fixed_list(table.column(OBS_SENSORS), np.float64)
+    else:
+        x = _fixed_list(table.column(OBS_STATE), np.float32)
+    order = np.lexsort((fr, ep))
+    ep, fr, actions, x = ep[order], fr[order], actions[order], x[order]
+    bounds = np.flatnonzero(np.diff(ep)) + 1
+    episodes = []
+    for s, e in zip(np.r_[0, bounds], np.r_[bounds, len(ep)]):
+        if not np.array_equal(fr[s:e], np.arange(e - s)):
+            raise DatasetError(f"dataset {meta.root}: episode {ep[s]} has frame_index gaps or duplicates")
+        states = reference.transform(x[s:e]) if reclean else x[s:e]
+        episodes.append(Episode(np.ascontiguousarray(states, dtype=np.float32), np.ascontiguousarray(actions[s:e]),
+                                dataset_id, int(ep[s])))
+    nvec = meta.codec.nvec
+    for e in episodes:
+        if (e.actions < 0).any() or (e.actions >= nvec).any():
+            raise DatasetError(f"dataset {meta.root}: episode {e.index} has command bins outside "
+                               f"[0, {nvec.tolist()})")
+        if not np.isfinite(e.states).all():
+            raise DatasetError(f"dataset {meta.root}: episode {e.index} has non-finite {OBS_STATE} values")
+    return episodes
+
+
+def load_datasets(roots: list[str | Path]) -> tuple[DatasetMeta, list[list[Episode]]]:
+    """Load several datasets for one policy. The first is the reference: its cleaning statistics and command
+    codec go into the policy folder. The others must have the same state channels and codec; if their cleaning
+    statistics differ, their states are recomputed from the raw sensors with the reference transform, so that
+    every training state is what the policy's preprocessor will produce live."""
+    if not roots:
+        raise DatasetError("no dataset given: pass --dataset=PATH (several: --dataset=A --dataset=B)")
+    metas = [read_armdata_meta(Path(r)) for r in roots]
+    ref = metas[0]
+    for m in metas[1:]:
+        if m.codec.to_dict() != ref.codec.to_dict():
+            raise DatasetError(f"datasets {ref.root} and {m.root} use different command codecs "
+                               f"({ref.codec.to_dict()} vs {m.codec.to_dict()}): one policy has one command set")
+        if m.state_names != ref.state_names:
+            raise DatasetError(f"datasets {ref.root} and {m.root} have different {OBS_STATE} channels "
+                               f"({ref.state_names} vs {m.state_names})")
+        if ref.cleaning is not None and m.cleaning is not None and m.cleaning.names_in != ref.cleaning.names_in:
+            raise DatasetError(f"datasets {ref.root} and {m.root} have different raw sensor channels")
+    return ref, [load_episodes(m, i, ref.cleaning) for i, m in enumerate(metas)]
+
+
+def split_episodes(per_dataset: list[list[Episode]], val_fraction: float,
+                   seed: int) -> tuple[list[Episode], list[Episode]]:
+    """Train/validation split by episode (never inside one), per dataset, seeded. At least one validation episode
+    per dataset when val_fraction > 0 and the dataset has two or more episodes."""
+    train, val = [], []
+    for i, eps in enumerate(per_dataset):
+        rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(1, i)))
+        perm = rng.permutation(len(eps))
+        n_val = int(round(val_fraction * len(eps)))
+        if val_fraction > 0 and len(eps) >= 2:
+            n_val = min(max(n_val, 1), len(eps) - 1)
+        val_ids = set(perm[:n_val].tolist())
+        for j, e in enumerate(eps):
+            (val if j in val_ids else train).append(e)
+    return train, val
+
+
+@dataclass
+class SegmentBatch:
+    states: np.ndarray  # (B, S, D) float32, zero where padded
+    actions: np.ndarray  # (B, S, A) int64
+    valid: np.ndarray  # (B, S) bool: real steps (a lane's episode ends mid-segment: the rest is padding)
+    reset: np.ndarray  # (B,) bool: the lane starts a new episode (or has run dry): clear its memory first
+
+    @property
+    def n_valid(self) -> int:
+        return int(self.valid.sum())
+
+
+def plan_lanes(lengths: list[int], n_lanes: int, seg_len: int, order: np.ndarray) -> list[list[int]]:
+    """Episodes per lane: in `order`, each to the lane with the fewest segments so far (balanced lanes end at
+    about the same time, so little of the batch is padding)."""
+    lanes: list[list[int]] = [[] for _ in range(min(n_lanes, len(lengths)))]
+    load = np.zeros(len(lanes), dtype=np.int64)
+    for i in order:
+        b = int(np.argmin(load))
+        lanes[b].append(int(i))
+        load[b] += -(-lengths[i] // seg_len)
+    return lanes
+
+
+def iterate_segments(episodes: list[Episode], n_lanes: int, seg_len: int, order: np.ndarray | None = None):
+    """Yield `SegmentBatch`es: each lane plays its episodes' segments in time order; an episode always starts at a
+    segment boundary (with its lane's memory reset), so a segment never mixes two episodes."""
+    if not episodes:
+        return
+    order = np.arange(len(episodes)) if order is None else order
+    lanes = plan_lanes([len(e) for e in episodes], n_lanes, seg_len, order)
+    B, D, A = len(lanes), episodes[0].states.shape[1], episodes[0].actions.shape[1]
+    cursor = [0] * B  # position in the lane's current episode
+    current = [0] * B  # index into the lane's list
+    while True:
+        states = np.zeros((B, seg_len, D), dtype=np.float32)
+        actions = np.zeros((B, seg_len, A), dtype=np.int64)
+        valid = np.zeros((B, seg_len), dtype=bool)
+        reset = np.zeros(B, dtype=bool)
+        live = False
+        for b in range(B):
+            if current[b] < len(lanes[b]) and cursor[b] >= len(episodes[lanes[b][current[b]]]):
+                current[b] += 1
+                cursor[b] = 0
+            if current[b] >= len(lanes[b]):
+                reset[b] = True  # dry lane: all padding, empty memory
+                continue
+            e = episodes[lanes[b][current[b]]]
+            t = cursor[b]
+            reset[b] = t == 0
+            n = min(seg_len, len(e) - t)
+            states[b, :n] = e.states[t:t + n]
+            actions[b, :n] = e.actions[t:t + n]
+            valid[b, :n] = True
+            cursor[b] = t + n
+            live = True
+        if not live:
+            return
+        yield SegmentBatch(states, actions, valid, reset)

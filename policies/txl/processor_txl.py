@@ -1,0 +1,156 @@
+"""Pre- and post-processing of the Transformer-XL policy, as LeRobot processor pipelines.
+
+The policy folder alone turns raw sensor readings into commands, so both pipelines carry the dataset's
+transforms in their saved files (JSON; nothing pickled):
+
+  policy_preprocessor.json   rename -> txl_clean_sensors -> add batch dim -> device -> normalizer
+      `txl_clean_sensors` holds the dataset's `CleaningStats` (armdata.cleaning, paper 3.1) and applies them
+      causally with `OnlineCleaner` (one per lane): raw `observation.sensors` (NaN = dropped reading) ->
+      `observation.state` in [0, 1]. An observation that already has `observation.state` (a dataset batch)
+      passes through. The normalizer is IDENTITY for every feature type: the state is already normalised
+      (formula 5) and the actions are int64 bins.
+  policy_postprocessor.json  unnormalizer -> txl_command_bins -> device cpu
+      `txl_command_bins` holds the command codec (`CommandCodec.to_dict()`: K, bin deltas in rad per step) and
+      checks that every head's class is in range; `joint_deltas()` turns a command into rad.
+
+Call `preprocessor.reset()` together with `policy.reset()` at each episode start (the cleaner keeps the last
+valid reading of each channel).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+from lerobot.configs import PipelineFeatureType, PolicyFeature
+from lerobot.configs.types import FeatureType
+from lerobot.processor import (
+    ObservationProcessorStep,
+    PolicyAction,
+    PolicyActionProcessorStep,
+    PolicyProcessorPipeline,
+    ProcessorStepRegistry,
+    make_default_policy_processor_steps,
+    make_policy_processor_pipelines,
+)
+
+from armdata.actions import CommandCodec
+from armdata.cleaning import CleaningStats, OnlineCleaner
+from armdata.constants import OBS_SENSORS, OBS_STATE
+from policies.txl.configuration_txl import TXLConfig
+
+
+@ProcessorStepRegistry.register("txl_clean_sensors")
+@dataclass
+class CleanSensorsProcessorStep(ObservationProcessorStep):
+    """Raw sensor vector -> cleaned, normalised state, causally, with the dataset's cleaning statistics."""
+
+    cleaning: dict | None = None  # CleaningStats.to_dict() of the training dataset
+    raw_key: str = OBS_SENSORS
+    state_key: str = OBS_STATE
+    _cleaners: list[OnlineCleaner] = field(default_factory=list, init=False, repr=False)
+
+    def __post_init__(self):
+        self.stats = CleaningStats.from_dict(self.cleaning) if self.cleaning else None
+
+    def get_config(self) -> dict[str, Any]:
+        return {"cleaning": self.cleaning, "raw_key": self.raw_key, "state_key": self.state_key}
+
+    def observation(self, observation: dict) -> dict:
+        if self.state_key in observation:
+            return observation
+        if self.raw_key not in observation:
+            raise KeyError(f"observation has neither {self.state_key!r} nor raw {self.raw_key!r} "
+                           f"(keys: {sorted(observation)})")
+        if self.stats is None:
+            raise ValueError(f"this preprocessor has no cleaning statistics, so it cannot turn raw {self.raw_key!r}"
+                             f" into {self.state_key!r}; pass {self.state_key!r} directly")
+        raw = observation[self.raw_key]
+        raw = raw.detach().cpu().numpy() if isinstance(raw, torch.Tensor) else np.asarray(raw)
+        rows = raw[None] if raw.ndim == 1 else raw
+        while len(self._cleaners) < len(rows):
+            self._cleaners.append(OnlineCleaner(self.stats))
+        state = np.stack([c(r) for c, r in zip(self._cleaners, rows)])  # (B, D_out) float32
+        observation[self.state_key] = torch.from_numpy(state[0] if raw.ndim == 1 else state)
+        return observation
+
+    def reset(self) -> None:
+        for c in self._cleaners:
+            c.reset()
+
+    def transform_features(self, features):
+        if self.stats is not None:
+            obs = features.setdefault(PipelineFeatureType.OBSERVATION, {})
+            obs[self.state_key] = PolicyFeature(type=FeatureType.STATE, shape=(len(self.stats.names_out),))
+        return features
+
+
+@ProcessorStepRegistry.register("txl_command_bins")
+@dataclass
+class CommandBinsProcessorStep(PolicyActionProcessorStep):
+    """Checks the policy's command bins against the codec it was trained with, which it keeps."""
+
+    codec: dict | None = None  # CommandCodec.to_dict()
+
+    def __post_init__(self):
+        self.command_codec = CommandCodec.from_dict(self.codec) if self.codec else None
+
+    def get_config(self) -> dict[str, Any]:
+        return {"codec": self.codec}
+
+    def action(self, action: PolicyAction) -> PolicyAction:
+        if self.command_codec is None:
+            return action
+        nvec = torch.as_tensor(self.command_codec.nvec, device=action.device)
+        if action.dtype != torch.int64 or action.shape[-1] != len(nvec):
+            raise ValueError(f"expected int64 command bins (..., {len(nvec)}), got {action.dtype} "
+                             f"{tuple(action.shape)}")
+        if (action < 0).any() or (action >= nvec).any():
+            raise ValueError(f"command bins {action.tolist()} out of range [0, {nvec.tolist()})")
+        return action
+
+    def joint_deltas(self, action) -> tuple[np.ndarray, bool]:
+        """(joint target change in rad (n_joints,), gripper closed) of one command (A,)."""
+        return self.command_codec.decode(np.asarray(action))
+
+    def transform_features(self, features):
+        return features
+
+
+def make_txl_pre_post_processors(
+    config: TXLConfig,
+    dataset_stats: dict[str, dict[str, torch.Tensor]] | None = None,
+    *,
+    cleaning: CleaningStats | dict | None = None,
+    codec: CommandCodec | dict | None = None,
+    dataset_meta: Any | None = None,
+) -> tuple[PolicyProcessorPipeline, PolicyProcessorPipeline]:
+    """LeRobot's factory convention (`processor_<name>.make_<type>_pre_post_processors`).
+
+    `cleaning` and `codec` default to the ones in the dataset's meta/armdata.json when `dataset_meta` (LeRobot's
+    LeRobotDatasetMetadata, whose `root` is an armdata dataset) is given.
+    """
+    if (cleaning is None or codec is None) and dataset_meta is not None and getattr(dataset_meta, "root", None):
+        from policies.txl.data import read_armdata_meta
+
+        try:
+            m = read_armdata_meta(dataset_meta.root)
+            cleaning = m.cleaning if cleaning is None else cleaning
+            codec = m.codec if codec is None else codec
+        except FileNotFoundError:
+            pass
+    if isinstance(cleaning, CleaningStats):
+        cleaning = cleaning.to_dict()
+    if isinstance(codec, CommandCodec):
+        codec = codec.to_dict()
+    if codec is not None and config.action_nvec and list(CommandCodec.from_dict(codec).nvec) != config.action_nvec:
+        raise ValueError(f"command codec classes {CommandCodec.from_dict(codec).nvec.tolist()} do not match "
+                         f"policy.action_nvec {config.action_nvec}")
+    s = make_default_policy_processor_steps(config, dataset_stats)
+    return make_policy_processor_pipelines(
+        input_steps=[s.rename_observations, CleanSensorsProcessorStep(cleaning=cleaning), s.add_batch_dim,
+                     s.to_device, s.normalize],
+        output_steps=[s.unnormalize, CommandBinsProcessorStep(codec=codec), s.to_cpu],
+    )
