@@ -14,6 +14,8 @@ The paper's steps, in the order this module applies them to each kept channel:
    reading in an episode takes the dataset median. With `interpolate: false` the fill is causal instead (last
    valid reading, or the median at the episode start), which is exactly what `OnlineCleaner` does live.
 4. Clip to [mu - k sigma, mu + k sigma] (formulas 6-8, k = `sigma_k`; mu, sigma of the filled data).
+   Channels matching a prefix in `exempt` skip steps 2 and 4: exact task information (an object's position,
+   a target) is not noise, and the IQR rule would clip, e.g., the height of a lifted cube.
 5. Min-max normalise to [0, 1] (formula 5) with the min and max recomputed after clipping, as the paper says.
    A constant channel (max == min) maps to 0 instead of dividing by zero. Values outside the fitted range (live
    data) are clipped to [0, 1].
@@ -43,6 +45,9 @@ class CleaningConfig:
     outliers: str = "clip"  # formulas 3-4: "keep" | "clip" (to the IQR bounds) | "drop" (treat as missing)
     iqr_k: float = 1.5  # IQR multiplier of formulas 3-4
     sigma_k: float = 3.0  # formulas 6-8: clip to mu +- sigma_k * sigma; 0 turns this step off
+    # channel-name prefixes exempt from steps 2 and 4 (still filled and normalised): exact task information such
+    # as an object's or target's position, which the outlier rules would otherwise clip (a lifted cube's height)
+    exempt: list[str] = field(default_factory=list)
 
     def __post_init__(self):
         check(isinstance(self.interpolate, bool), "cleaning.interpolate", self.interpolate, "true or false")
@@ -52,6 +57,8 @@ class CleaningConfig:
         check(_is_number(self.iqr_k) and self.iqr_k > 0, "cleaning.iqr_k", self.iqr_k, "a number > 0")
         check(_is_number(self.sigma_k) and self.sigma_k >= 0, "cleaning.sigma_k", self.sigma_k,
               "a number >= 0 (0 turns the mu +- k sigma clip off)")
+        check(isinstance(self.exempt, list) and all(isinstance(x, str) and x for x in self.exempt),
+              "cleaning.exempt", self.exempt, "a list of channel-name prefixes, e.g. [object_pos, cue]")
 
 
 def _is_number(x) -> bool:
@@ -65,6 +72,7 @@ class ChannelReport:
     dropped: bool  # missing_ratio > max_missing_ratio (or never valid)
     iqr_outliers: int = 0  # readings outside the IQR bounds (formulas 3-4), before handling
     sigma_clipped: int = 0  # values changed by the mu +- k sigma clip (formulas 6-8)
+    exempt: bool = False  # listed in cleaning.exempt: no outlier handling, no sigma clip
 
 
 @dataclass
@@ -93,8 +101,8 @@ class CleaningReport:
                  f"{len(self.dropped)} dropped" + (f": {', '.join(self.dropped)}" if self.dropped else "")]
         lines.append(f"{'channel':<24} {'missing':>8} {'IQR outliers':>13} {'sigma-clipped':>14}  status")
         for c in self.channels:
-            lines.append(f"{c.name:<24} {c.missing_ratio:>8.2%} {c.iqr_outliers:>13d} {c.sigma_clipped:>14d}  "
-                         + ("dropped (missing ratio)" if c.dropped else "kept"))
+            status = "dropped (missing ratio)" if c.dropped else "kept, exempt from outlier rules" if c.exempt else "kept"
+            lines.append(f"{c.name:<24} {c.missing_ratio:>8.2%} {c.iqr_outliers:>13d} {c.sigma_clipped:>14d}  {status}")
         return "\n".join(lines)
 
 
@@ -235,8 +243,9 @@ def fit_cleaning(cfg: CleaningConfig, episodes: list[np.ndarray],
     iqr = q3 - q1
     # A zero IQR (a constant channel, or an indicator such as DelayedReach's cue, off > 75 % of the time) would
     # make every other reading an "outlier" and erase the signal: the rule is not applied there.
-    iqr_low = np.where(iqr > 0, q1 - cfg.iqr_k * iqr, -np.inf)
-    iqr_high = np.where(iqr > 0, q3 + cfg.iqr_k * iqr, np.inf)
+    exempt = np.array([any(names[j].startswith(p) for p in cfg.exempt) for j in keep], dtype=bool)
+    iqr_low = np.where((iqr > 0) & ~exempt, q1 - cfg.iqr_k * iqr, -np.inf)
+    iqr_high = np.where((iqr > 0) & ~exempt, q3 + cfg.iqr_k * iqr, np.inf)
     with np.errstate(invalid="ignore"):
         n_out = ((x < iqr_low) | (x > iqr_high)).sum(axis=0)
 
@@ -253,7 +262,8 @@ def fit_cleaning(cfg: CleaningConfig, episodes: list[np.ndarray],
     # formulas 6-8
     if cfg.sigma_k > 0:
         mu, sigma = filled.mean(axis=0), filled.std(axis=0)
-        clip_low, clip_high = mu - cfg.sigma_k * sigma, mu + cfg.sigma_k * sigma
+        clip_low = np.where(exempt, -np.inf, mu - cfg.sigma_k * sigma)
+        clip_high = np.where(exempt, np.inf, mu + cfg.sigma_k * sigma)
     else:
         clip_low, clip_high = np.full(len(keep), -np.inf), np.full(len(keep), np.inf)
     clipped = np.clip(filled, clip_low, clip_high)
@@ -267,6 +277,7 @@ def fit_cleaning(cfg: CleaningConfig, episodes: list[np.ndarray],
     for j, k in enumerate(keep):
         report.channels[k].iqr_outliers = int(n_out[j])
         report.channels[k].sigma_clipped = int(n_clip[j])
+        report.channels[k].exempt = bool(exempt[j])
     return stats, report
 
 

@@ -20,6 +20,7 @@ import contextlib
 import ctypes
 import dataclasses
 import fcntl
+import importlib
 import importlib.metadata
 import io
 import json
@@ -30,6 +31,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -282,14 +284,14 @@ def _lock(partial: Path):
 
 def build(recipe: RecipeConfig, *, progress: bool = True) -> Path:
     """Build one recipe's dataset; returns its root. Idempotent: an up-to-date dataset is left as it is."""
-    from armdata.dataset.validate import validate_dataset
-    from armdata.dataset.writer import write_dataset
-
     state = output_state(recipe)
     root = recipe.root_path
     if state == "up_to_date":
         print(f"{root}: up to date (recipe hash {recipe_hash(recipe)})", file=sys.stderr)
         return root
+    # the writer imports lerobot (and torch, ~4 s): do it while the workers simulate
+    preload = threading.Thread(target=importlib.import_module, args=("armdata.dataset.writer",), daemon=True)
+    preload.start()
     partial = staging_root(root)
     cameras = recipe.camera.active
     image_size = (recipe.camera.width, recipe.camera.height)
@@ -304,6 +306,10 @@ def build(recipe: RecipeConfig, *, progress: bool = True) -> Path:
             print(f"building {root} ({recipe.episodes} {recipe.task} episodes, {n_workers(recipe)} workers)",
                   file=sys.stderr)
         episodes = simulate(recipe, store, progress=progress)
+        preload.join()
+        from armdata.dataset.validate import validate_dataset
+        from armdata.dataset.writer import write_dataset
+
         done = store.finished()
         last = episodes[-1].attempt
         attempts = [done[a] for a in range(last + 1)]

@@ -174,10 +174,9 @@ def _load_yaml(path: Path):
 def parse_recipe(path: str | Path | None, args: list[str] = ()) -> RecipeConfig:
     """RecipeConfig from a YAML file (or None: defaults) plus command-line overrides; ConfigError on bad input."""
     if path is not None:
-        data = _load_yaml(Path(path))
-        if data is not None and not isinstance(data, dict):
-            raise ConfigError(f"recipe file {str(path)!r} must hold a mapping of fields, got {type(data).__name__}")
-    return _parse(RecipeConfig, path, list(args), source=str(path) if path else "the command line")
+        _check_keys(RecipeConfig, _load_yaml(Path(path)), str(path))
+    source = f"{path}" + (" with the command-line overrides" if args else "") if path else "the command line"
+    return _parse(RecipeConfig, path, list(args), source=source)
 
 
 def parse_suite(path: str | Path, args: list[str] = ()) -> list[RecipeConfig]:
@@ -185,6 +184,7 @@ def parse_suite(path: str | Path, args: list[str] = ()) -> list[RecipeConfig]:
     suite_fields = {f.name for f in dataclasses.fields(SuiteConfig)} - {"members"}
     own = [a for a in args if a.lstrip("-").split("=", 1)[0] in suite_fields]
     rest = [a for a in args if a not in own]
+    _check_keys(SuiteConfig, _load_yaml(Path(path)), str(path))
     suite = _parse(SuiteConfig, path, own, source=str(path))
     root = Path(suite.root) if suite.root else Path("datasets") / suite.suite
     recipes = []
@@ -207,6 +207,49 @@ def parse_suite(path: str | Path, args: list[str] = ()) -> list[RecipeConfig]:
 def load_build_plan(path: str | Path, args: list[str] = ()) -> list[RecipeConfig]:
     """Recipes to build for `armdata build PATH ARGS...` (one, or a suite's members)."""
     return parse_suite(path, args) if is_suite_file(path) else [parse_recipe(path, args)]
+
+
+def _check_keys(cls, data, source: str) -> None:
+    """Every unknown key of a recipe file at once (draccus stops at the first), with the valid ones."""
+    if data is None:
+        return
+    if not isinstance(data, dict):
+        raise ConfigError(f"recipe file {source!r} must hold a mapping of fields, got {type(data).__name__}")
+    problems: list[str] = []
+    _unknown_keys(cls, data, (), problems)
+    if problems:
+        raise ConfigError(f"{source}: " + "; ".join(problems))
+
+
+def _unknown_keys(cls, data: dict, path: tuple[str, ...], out: list[str]) -> None:
+    if issubclass(cls, draccus.ChoiceRegistry):
+        choices = cls.get_known_choices()
+        if data.get("type") not in choices:
+            return  # draccus reports a missing or unknown type, with the choices
+        cls = choices[data["type"]]
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    valid = sorted(names | ({"type"} if issubclass(cls, draccus.ChoiceRegistry) else set()))
+    for key, value in data.items():
+        where = ".".join((*path, str(key)))
+        if key not in valid:
+            near = difflib.get_close_matches(str(key), valid, n=1)
+            out.append(f"unknown key {where!r}" + (f" (did you mean {near[0]!r}?)" if near else "")
+                       + f"; valid keys{' under ' + repr('.'.join(path)) if path else ''} ({cls.__name__}): "
+                       + ", ".join(valid))
+            continue
+        if key == "type":
+            continue
+        t = hints[key]
+        sub = next((a for a in (t, *typing.get_args(t)) if dataclasses.is_dataclass(a)), None)
+        if sub is not None and isinstance(value, dict):
+            _unknown_keys(sub, value, (*path, key), out)
+        elif typing.get_origin(t) is list and isinstance(value, list):
+            (item,) = typing.get_args(t) or (None,)
+            if dataclasses.is_dataclass(item):
+                for i, v in enumerate(value):
+                    if isinstance(v, dict):
+                        _unknown_keys(item, v, (*path, f"{key}[{i}]"), out)
 
 
 def _parse(cls, path, args: list[str], source: str):

@@ -100,11 +100,11 @@ class EpisodeStore:
         try:
             np.savez(tmp / "arrays.npz", **{k: np.asarray(getattr(episode, k)) for k in ARRAY_FIELDS})
             image_stats = {}
+            if episode.images:
+                from armdata.dataset import video  # PyAV + lerobot: only for episodes with cameras
             for cam, frames in episode.images.items():
-                from armdata.dataset.video import encode_video, image_stats as _image_stats
-
-                encode_video(frames, tmp / f"{cam}.mp4", fps)
-                image_stats[cam] = {k: np.asarray(v).tolist() for k, v in _image_stats(frames).items()}
+                video.encode_video(frames, tmp / f"{cam}.mp4", fps)
+                image_stats[cam] = {k: np.asarray(v).tolist() for k, v in video.image_stats(frames).items()}
             meta = {"attempt": attempt, "seed": int(episode.seed), "task": episode.task,
                     "success": bool(episode.success), "length": int(len(episode.action)),
                     "sensor_names": list(episode.sensor_names), "cameras": list(episode.images),

@@ -4,7 +4,8 @@ LeRobot's `add_frame -> save_episode` path costs ~1 ms per frame, mostly per-epi
 `datasets.Dataset` per episode, info.json and stats.json rewritten every episode), which would dominate a build.
 This writer produces the same files in one pass, using LeRobot's own pieces wherever they fit: path templates
 and chunking (`DEFAULT_DATA_PATH`, `update_chunk_file_indices`), the arrow schema (`get_hf_features_from_features`),
-per-episode stats and their aggregation (`compute_episode_stats`, `aggregate_stats`), `DatasetInfo`,
+the aggregation of per-episode stats (`aggregate_stats`; per-episode stats are computed vectorised, see
+`frame_stats`), `DatasetInfo`,
 `write_info`/`write_stats`/`write_tasks`, the video info block (`get_video_info`), the concatenation of episode
 videos (`concatenate_video_files`) and the dataset card (`create_lerobot_dataset_card`).
 
@@ -52,7 +53,6 @@ logging.getLogger("lerobot.utils.import_utils").setLevel(logging.ERROR)  # torch
 from lerobot.datasets.compute_stats import (  # noqa: E402
     DEFAULT_QUANTILES,
     aggregate_stats,
-    compute_episode_stats,
 )
 from lerobot.datasets.dataset_metadata import CODEBASE_VERSION  # noqa: E402
 from lerobot.datasets.feature_utils import get_hf_features_from_features  # noqa: E402
@@ -145,15 +145,33 @@ def _arrow(col: np.ndarray, typ: pa.DataType) -> pa.Array:
     return pa.FixedSizeListArray.from_arrays(flat, type=typ)
 
 
-def nan_stats(x: np.ndarray) -> dict[str, np.ndarray]:
-    """LeRobot's stat keys for (N, D) data with NaN readings ignored; a channel with no reading at all gets 0."""
-    x = np.asarray(x, dtype=np.float64)
-    x = np.where(np.isnan(x).all(axis=0)[None, :], 0.0, x)
-    stats = {"min": np.nanmin(x, axis=0), "max": np.nanmax(x, axis=0), "mean": np.nanmean(x, axis=0),
-             "std": np.nanstd(x, axis=0), "count": np.array([len(x)])}
+def frame_stats(x: np.ndarray) -> dict[str, np.ndarray]:
+    """LeRobot's per-feature stats (min, max, mean, std, count, q01..q99) of (N,) or (N, D) data, vectorised.
+
+    Same keys and shapes as `lerobot.datasets.compute_stats.get_feature_stats`, with exact quantiles (numpy's
+    linear method) instead of its 5000-bin histograms: LeRobot's version costs ~2 ms per channel and episode,
+    which would make stats the slowest part of a build. NaN readings (dropped sensor values) are ignored; a
+    channel with no reading at all gets 0.
+    """
+    x = np.asarray(x, dtype=np.float64).reshape(len(x), -1)
+    valid = ~np.isnan(x)
+    n = valid.sum(axis=0)
+    if valid.all():
+        mean, std = x.mean(axis=0), x.std(axis=0)
+    else:
+        x0 = np.where(valid, x, 0.0)
+        safe = np.maximum(n, 1)
+        mean = x0.sum(axis=0) / safe
+        std = np.sqrt(np.where(valid, (x0 - mean) ** 2, 0.0).sum(axis=0) / safe)
+    srt = np.sort(x, axis=0)  # NaN last
+    stats = {"min": srt[0], "max": srt[np.maximum(n - 1, 0), np.arange(x.shape[1])], "mean": mean, "std": std,
+             "count": np.array([len(x)])}
+    cols = np.arange(x.shape[1])
     for key, q in _QUANTILES.items():
-        stats[key] = np.nanquantile(x, q, axis=0)
-    return stats
+        pos = q * np.maximum(n - 1, 0)
+        lo, hi = np.floor(pos).astype(np.int64), np.ceil(pos).astype(np.int64)
+        stats[key] = srt[lo, cols] + (pos - lo) * (srt[hi, cols] - srt[lo, cols])
+    return {k: v if k == "count" else np.where(n > 0, v, 0.0) for k, v in stats.items()}
 
 
 def write_dataset(out: Path, episodes: Sequence[StagedEpisode], cleaning: CleaningStats, *, fps: int, repo_id: str,
@@ -200,9 +218,7 @@ def write_dataset(out: Path, episodes: Sequence[StagedEpisode], cleaning: Cleani
             writer.write_table(table)  # one row group per episode, as LeRobot writes it
             file_bytes += table.nbytes
 
-            ep_stats = compute_episode_stats({k: v for k, v in cols.items() if k != OBS_SENSORS},
-                                             {k: v for k, v in numeric.items() if k != OBS_SENSORS})
-            ep_stats[OBS_SENSORS] = nan_stats(cols[OBS_SENSORS])
+            ep_stats = {k: frame_stats(cols[k]) for k in numeric}
             for cam in cameras:
                 ep_stats[video_key(cam)] = {k: np.asarray(v) for k, v in ep.image_stats[cam].items()}
             ep_stats_list.append(ep_stats)
@@ -272,8 +288,8 @@ def write_dataset(out: Path, episodes: Sequence[StagedEpisode], cleaning: Cleani
     write_info(info, out)
 
     stats = aggregate_stats(ep_stats_list)
-    stats[OBS_SENSORS] = nan_stats(np.concatenate(all_sensors))  # NaN-aware over all frames, not per episode
-    write_stats(stats, out)
+    stats[OBS_SENSORS] = frame_stats(np.concatenate(all_sensors))  # NaN-aware over all frames, not per episode
+    write_stats({k: stats[k] for k in features if k in stats}, out)  # aggregate_stats' order is a set's
 
     (out / ARMDATA_META).write_text(json.dumps(armdata_meta, indent=1, allow_nan=False))
     create_lerobot_dataset_card(tags=["armdata", "simulation", str(armdata_meta.get("task", ""))],

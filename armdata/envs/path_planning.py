@@ -87,6 +87,7 @@ class PathPlanningTask(ObstacleTask):
                 centres.append(ctr)
                 radii.append(rng.uniform(*c.obstacle_radius))
             self._place(physics, centres, radii)
+            scratch.mocap_pos[:] = d.mocap_pos  # the collision checks below must see the obstacles just placed
             if not (physics.config_collides(start, scratch) or physics.config_collides(goal_q, scratch)
                     or self._tcp_clear(p_goal, centres, radii) is False):
                 break

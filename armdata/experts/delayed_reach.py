@@ -17,7 +17,8 @@ class DelayedReachExpert(Expert):
         self.home = env.command.copy()
         target = task.targets[task.cued]
         tcp0, _ = ik.fk(self.home)
-        quat = topdown_quat(0.0)
+        # the paper's 5-DOF arm cannot point straight down: reach by position only there
+        quat = topdown_quat(0.0) if env.config.sim.arm == "spherical_wrist" else None
         n = 25
         q = self.home.copy()
         plan = []

@@ -1,9 +1,14 @@
-"""PathPlanning expert: OMPL RRTConnect in joint space around the (static) obstacles, then constant-speed tracking.
+"""PathPlanning expert: OMPL RRTConnect in joint space around the (static) obstacles, then tracking at a speed
+that drops where the plan passes close to an obstacle.
 
-The obstacles are inflated by a margin (the servos lag the command, and the quantised command wanders around the
-plan). The goal is a TCP position, so joint 6 (which spins the tool about its own axis and never moves the TCP)
-keeps its start angle when that is collision-free: shorter plans. When the start or goal configuration sits closer
-to an obstacle than the margin, the next smaller margin is used.
+* Margin: the obstacles are avoided by `MARGINS[0]` (the servos lag the command, and the quantised command wanders
+  around the plan); a start configuration closer than that keeps its own clearance nearby (`relax_near`), and if no
+  plan exists the next smaller margin is tried.
+* Goal: only the TCP position counts (within the task's tolerance), so the goal configuration is chosen among
+  several: the task's `goal_q` (with joint 6 at its start angle: it spins the tool about its own axis and never
+  moves the TCP), and position-only IK solutions for the goal and for points up to `GOAL_SHIFT` from it. Those that
+  keep the margin are tried, closest to the start first.
+* The direct joint-space line is used when it is valid; otherwise RRTConnect (simplified) to the nearest goals.
 """
 
 from __future__ import annotations
@@ -14,10 +19,16 @@ import numpy as np
 
 from armdata.envs.path_planning import PathPlanningEnv
 from armdata.experts.base import Expert
-from armdata.experts.planning import ArmCapsules, ValidityChecker, densify, plan_rrt_connect
+from armdata.experts.ik import IKSolver
+from armdata.experts.planning import ValidityChecker, clearance_retime, plan_rrt_connect
 
-MARGINS = (0.03, 0.02, 0.012, 0.005)  # m of obstacle clearance tried, largest first
-PLAN_TRIES = 3  # RRTConnect runs (different seeds) per margin
+MARGINS = (0.03, 0.015, 0.006)  # m of obstacle clearance, tried in order
+SLOW_CLEARANCE = 0.03  # m: closer than this to an obstacle the plan slows down (to 30% at contact)
+RRT_GOALS = 2  # goal configurations RRTConnect is tried towards, per margin
+RRT_CHECKS = 20000  # validity checks per RRTConnect run (a deterministic budget)
+IK_SEEDS = 12  # position-only IK solutions tried for the goal
+GOAL_SHIFT = 0.4  # fraction of the goal tolerance a goal configuration's TCP may sit from the goal
+LONG_PLAN = 0.7  # a plan using more than this fraction of the episode is replanned, keeping the shortest
 
 
 def episode_seed(*arrays: np.ndarray) -> int:
@@ -25,56 +36,79 @@ def episode_seed(*arrays: np.ndarray) -> int:
     return zlib.crc32(b"".join(np.ascontiguousarray(a, dtype=np.float64).tobytes() for a in arrays))
 
 
-def goal_candidates(start: np.ndarray, goal_q: np.ndarray) -> list[np.ndarray]:
-    """Goal configurations with the same TCP position: joint 6 kept at its start angle first, then goal_q's."""
+def goal_configs(ik: IKSolver, start: np.ndarray, goal_q: np.ndarray, goal: np.ndarray, shift: float,
+                 rng: np.random.Generator, n_ik: int) -> list[np.ndarray]:
+    """Configurations with the TCP within `shift` of `goal`: goal_q with joint 6 at its start angle, goal_q, then
+    IK solutions from seeds between start and goal_q (perturbed), for targets shifted randomly up to `shift`."""
     keep6 = goal_q.copy()
     keep6[5] = start[5]
-    return [keep6, goal_q.copy()]
+    out = [keep6, goal_q.copy()]
+    for n in range(n_ik):
+        seed = start + rng.uniform(0.2, 1.0) * (goal_q - start) + rng.normal(0.0, 0.4, 6)
+        u = rng.normal(0.0, 1.0, 3)
+        target = goal + (0.0 if n == 0 else shift * rng.uniform(0.5, 1.0)) * u / np.linalg.norm(u)
+        q, _ok = ik.solve(target, None, seed, iters=60)
+        if np.linalg.norm(ik.fk(q)[0] - goal) <= shift + 1e-3:
+            q[5] = start[5]
+            out.append(q)
+    return out
 
 
 class PathPlanningExpert(Expert):
     def __init__(self, env: PathPlanningEnv):
         super().__init__(env)
-        self.capsules = ArmCapsules(env.physics)
-        self.plan: np.ndarray | None = None  # (T, 6) command target per control step
-        self.margin = np.nan
-        self.planned = False
+        self.checker = ValidityChecker(env.physics, len(env.physics.obstacle_geoms), MARGINS[0])
+        self.ik = IKSolver(env.physics)
+        self.plan: np.ndarray = np.zeros((1, 6))  # (T, 6) command target per control step
+        self.margin = np.nan  # the margin the plan keeps (nan: no plan)
+
+    @property
+    def planned(self) -> bool:
+        return bool(np.isfinite(self.margin))
 
     def reset(self) -> None:
-        task, p = self.env.task, self.env.physics
-        centres, radii = task.obstacles
+        task, p, checker = self.env.task, self.env.physics, self.checker
+        centres, _ = task.obstacles
         # the radius MuJoCo collides with (the task's radius plus any SimConfig.obstacle_margin)
-        radii = p.model.geom_size[p.obstacle_geoms[: len(radii)], 0].copy()
+        radii = p.model.geom_size[p.obstacle_geoms[: len(centres)], 0].copy()
         start = self.env.command.copy()
         seed = episode_seed(start, task.goal, centres, radii)
-        self.plan, self.margin, self.planned = None, np.nan, False
-        path = None
-        for margin in MARGINS:
-            checker = ValidityChecker(p, self.capsules, margin)
+        goals = goal_configs(self.ik, start, task.goal_q, task.goal, GOAL_SHIFT * task.cfg.goal_tolerance,
+                             np.random.default_rng(seed), IK_SEEDS)
+        budget = LONG_PLAN * self.env.max_steps
+        self.margin, self.plan = np.nan, np.array([start])
+        for margin in (*MARGINS, 0.0):
             checker.set_spheres(centres, radii)
-            if not checker.valid(start):
-                continue
-            goals = [g for g in goal_candidates(start, task.goal_q) if checker.valid(g)]
-            for goal in goals:  # the direct joint-space line first
-                if checker.path_valid(np.array([start, goal])):
-                    path = np.array([start, goal])
+            checker.margin = margin
+            checker.relax_near(start)
+            if margin == 0.0:  # last resort: the task's goal_q is collision-free, keep what clearance it has
+                checker.relax_near(task.goal_q)
+                valid = [task.goal_q] if checker.valid(task.goal_q) else []
+            else:
+                valid = sorted((g for g in goals if checker.valid(g)), key=lambda g: float(np.abs(g - start).max()))
+            best = None
+            for g in valid:
+                if checker.path_valid(np.array([start, g])):
+                    best = self._timed(np.array([start, g]))
                     break
-            for attempt in range(PLAN_TRIES if path is None else 0):
-                for goal in goals:
-                    cand = plan_rrt_connect(checker, start, goal, seed + 7919 * attempt)
-                    if cand is not None and checker.path_valid(cand):
-                        path = cand
-                        break
-                if path is not None:
-                    break
-            if path is not None:
-                self.margin = margin
-                break
-        if path is None:  # no plan at any margin: hold still (the episode times out and is reported failed)
-            path = np.array([start])
-        else:
-            self.planned = True
-        self.plan = densify(path, self.max_step)
+            attempts = 0
+            while (best is None or len(best) > budget) and attempts < 2 * RRT_GOALS:
+                g = valid[attempts % RRT_GOALS] if len(valid) > attempts % RRT_GOALS else None
+                attempts += 1
+                if g is None:
+                    continue
+                path = plan_rrt_connect(checker, start, g, seed + 7919 * attempts, max_checks=RRT_CHECKS)
+                if path is not None and checker.path_valid(path):
+                    timed = self._timed(path)
+                    if best is None or len(timed) < len(best):
+                        best = timed
+            if best is not None:
+                self.margin, self.plan = margin, best
+                return
+        # no plan at any margin: hold still (the episode times out and is reported failed)
+
+    def _timed(self, path: np.ndarray) -> np.ndarray:
+        return clearance_retime(self.checker, path, self.max_step, SLOW_CLEARANCE)
 
     def desired(self) -> tuple[np.ndarray, bool]:
         k = min(self.env.step_count + 1, len(self.plan) - 1)

@@ -1,10 +1,10 @@
 """Planning helpers shared by the obstacle experts: a conservative arm geometry, a joint-space validity checker,
 OMPL RRTConnect, and a space-time (path-velocity) planner for obstacles moving along known segments.
 
-* `ArmCapsules` bounds every arm geom by a capsule (a cylinder's or a box's circumscribing capsule), so distances
-  to obstacle spheres are cheap numpy expressions that never under-estimate contact.
-* `ValidityChecker`: MuJoCo decides arm-world and arm-arm contact (exact geometry, obstacles ignored); the capsules
-  decide obstacle clearance with a margin, because the servos lag the command and the quantised command wanders
+* `ArmGeometry` poses the arm's collision geoms (capsules, cylinders, boxes) per configuration and gives exact
+  point-to-geom distances, so clearance from obstacle spheres is a vectorised numpy expression.
+* `ValidityChecker`: MuJoCo decides arm-world and arm-arm contact (exact geometry, obstacles ignored); `ArmGeometry`
+  decides obstacle clearance with a margin, because the servos lag the command and the quantised command wanders
   around the plan by ~0.01 rad (shared/notes/mujoco-arm.md section 5).
 * `plan_rrt_connect`: OMPL RRTConnect in joint space. Deterministic: OMPL's seed generator is re-seeded before any
   planner object exists, and planning stops after a fixed number of validity checks instead of a wall-clock time.
@@ -19,63 +19,87 @@ import mujoco
 import numpy as np
 
 from armdata.sim.physics import ArmPhysics
+from armdata.sim.scene import PARK, SceneSpec
 
 _CAPSULE, _CYLINDER, _BOX = int(mujoco.mjtGeom.mjGEOM_CAPSULE), int(mujoco.mjtGeom.mjGEOM_CYLINDER), int(
     mujoco.mjtGeom.mjGEOM_BOX)
 
 
 # --- geometry --------------------------------------------------------------------------------------------------
-class ArmCapsules:
-    """Capsules that contain the arm's collision geoms: segment end points (world) and radii, per configuration."""
+class ArmGeometry:
+    """The arm's collision geoms (capsules, cylinders, boxes) posed per configuration, and exact distances from
+    points to them, so clearance from obstacle spheres is a numpy expression instead of a MuJoCo collision pass."""
 
     def __init__(self, physics: ArmPhysics):
         m = physics.model
         self.p = physics
         self.data = mujoco.MjData(m)  # scratch
         self.geoms = np.flatnonzero(physics.is_arm_geom)
-        axis, half, radius = [], [], []
-        for g in self.geoms:
-            size, typ = m.geom_size[g], int(m.geom_type[g])
-            if typ in (_CAPSULE, _CYLINDER):  # a cylinder lies inside the capsule on the same segment
-                axis.append((0.0, 0.0, 1.0))
-                half.append(size[1])
-                radius.append(size[0])
-            elif typ == _BOX:  # segment along the longest side, radius the half-diagonal of the other two
-                k = int(np.argmax(size))
-                e = np.zeros(3)
-                e[k] = 1.0
-                axis.append(e)
-                half.append(size[k])
-                radius.append(float(np.linalg.norm(np.delete(size, k))))
-            else:
-                raise ValueError(f"arm geom {m.geom(g).name!r} has type {typ}: only capsule, cylinder and box "
-                                 "are bounded by ArmCapsules")
-        self.local_axis = np.array(axis)  # (G, 3)
-        self.half = np.array(half)  # (G,)
-        self.radius = np.array(radius)  # (G,)
-        # geoms below the shoulder never leave the base column; the table margin applies to the others
+        self.type = m.geom_type[self.geoms].astype(int)
+        bad = [m.geom(g).name for g, t in zip(self.geoms, self.type) if t not in (_CAPSULE, _CYLINDER, _BOX)]
+        if bad:
+            raise ValueError(f"arm geoms {bad} are not capsules, cylinders or boxes: ArmGeometry cannot bound them")
+        self.size = m.geom_size[self.geoms].copy()  # (G, 3)
+        self.rbound = m.geom_rbound[self.geoms].copy()  # (G,) radius of a ball about the centre holding the geom
+        # geoms of the first link never leave the base column; the table margin applies to the others
         link1 = m.body("link1").id
         self.table_checked = np.array([m.geom_bodyid[g] != link1 for g in self.geoms])
 
     def from_data(self, data: mujoco.MjData) -> tuple[np.ndarray, np.ndarray]:
-        """Segment end points (G, 3), (G, 3) of the configuration whose kinematics `data` holds."""
-        c = data.geom_xpos[self.geoms]
-        R = data.geom_xmat[self.geoms].reshape(-1, 3, 3)
-        ax = np.einsum("gij,gj->gi", R, self.local_axis) * self.half[:, None]
-        return c - ax, c + ax
+        """Geom centres (G, 3) and rotation matrices (G, 3, 3) of the configuration whose kinematics `data` holds."""
+        return data.geom_xpos[self.geoms].copy(), data.geom_xmat[self.geoms].reshape(-1, 3, 3).copy()
 
-    def segments(self, qs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Segment end points (N, G, 3), (N, G, 3) for joint configurations qs (N, 6)."""
+    def poses(self, qs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Geom centres (N, G, 3) and rotations (N, G, 3, 3) for joint configurations qs (N, 6)."""
         p, d = self.p, self.data
         qs = np.atleast_2d(qs)
-        A = np.empty((len(qs), len(self.geoms), 3))
-        B = np.empty_like(A)
+        C = np.empty((len(qs), len(self.geoms), 3))
+        R = np.empty((len(qs), len(self.geoms), 3, 3))
         d.qpos[p.finger_qpos: p.finger_qpos + 2] = p.finger_open
         for n, q in enumerate(qs):
             d.qpos[p.qpos_idx] = q
             mujoco.mj_kinematics(p.model, d)
-            A[n], B[n] = self.from_data(d)
-        return A, B
+            C[n], R[n] = self.from_data(d)
+        return C, R
+
+    def distance(self, P: np.ndarray, C: np.ndarray, R: np.ndarray) -> np.ndarray:
+        """Exact distance (0 inside) from points to geoms: P (..., G, S, 3), C (..., G, 1, 3), R (..., G, 1, 3, 3)
+        broadcast together, the geom axis second from the end of the result (..., G, S)."""
+        L = np.einsum("...ji,...j->...i", R, P - C)  # points in the geom frames
+        return self.local_distance(L, np.arange(len(self.geoms))[:, None])
+
+    def local_distance(self, L: np.ndarray, g: np.ndarray) -> np.ndarray:
+        """Exact distance (0 inside) from points L (..., 3), in the frames of geoms g (...) (indices into
+        `geoms`, broadcast against L's leading axes), to those geoms."""
+        size = self.size[g]  # (..., 3)
+        typ = self.type[g]
+        a = np.abs(L)
+        # box
+        d_box = np.linalg.norm(np.maximum(a - size, 0.0), axis=-1)
+        # cylinder (radius size0, half height size1) and capsule (radius size0, half length size1)
+        rho = np.hypot(L[..., 0], L[..., 1])
+        dz = np.maximum(a[..., 2] - size[..., 1], 0.0)
+        d_cyl = np.hypot(np.maximum(rho - size[..., 0], 0.0), dz)
+        d_cap = np.maximum(np.hypot(rho, dz) - size[..., 0], 0.0)
+        return np.where(typ == _BOX, d_box, np.where(typ == _CYLINDER, d_cyl, d_cap))
+
+    def clearance(self, centres: np.ndarray, radii: np.ndarray, C: np.ndarray, R: np.ndarray) -> float:
+        """Smallest gap (m) between the spheres (n, 3), (n,) and one configuration's geoms C (G, 3), R (G, 3, 3)."""
+        if len(radii) == 0:
+            return np.inf
+        d = self.distance(centres[None, :, :], C[:, None, :], R[:, None, :, :])  # (G, n)
+        return float((d - radii[None, :]).min())
+
+    def lowest_z(self, C: np.ndarray, R: np.ndarray) -> np.ndarray:
+        """(G,) lowest world z of each geom (exact for capsules and boxes, for cylinders too)."""
+        s = self.size
+        # per type: support point in direction -z; R[:, 2, :] is the world z row in geom coordinates
+        rz = R[:, 2, :]  # (G, 3): world z of each local axis
+        box = np.sum(np.abs(rz) * s, axis=1)
+        cap = np.abs(rz[:, 2]) * s[:, 1] + s[:, 0]
+        cyl = np.abs(rz[:, 2]) * s[:, 1] + s[:, 0] * np.hypot(rz[:, 0], rz[:, 1])
+        down = np.where(self.type == _BOX, box, np.where(self.type == _CYLINDER, cyl, cap))
+        return C[:, 2] - down
 
 
 def point_segment_distance(P: np.ndarray, A: np.ndarray, B: np.ndarray) -> np.ndarray:
@@ -98,48 +122,114 @@ def densify(path: np.ndarray, step: float) -> np.ndarray:
 
 # --- static validity ---------------------------------------------------------------------------------------------
 class ValidityChecker:
-    """Joint configurations free of the world and the arm itself (exact, MuJoCo) and of obstacle spheres by at
-    least `margin` (capsule bound). `spheres` is a list of (centres (n, 3), radii (n,)) to avoid: fixed obstacles,
-    or points sampled along a moving obstacle's sweep."""
+    """Joint configurations free of the table (by `table_margin`), the base, the arm itself, and obstacle spheres
+    (by `margin`, or less near a `relax_near` anchor), all decided by MuJoCo's collision pass on a private copy of
+    the scene whose spheres carry a collision margin, so that their exact distances come back as contacts.
 
-    def __init__(self, physics: ArmPhysics, capsules: ArmCapsules, margin: float, table_margin: float = 0.005):
-        self.p = physics
-        self.caps = capsules
-        self.data = mujoco.MjData(physics.model)  # scratch: obstacles parked, so MuJoCo sees only world and arm
+    The spheres (`set_spheres`) are fixed obstacles, points sampled along a moving obstacle's sweep, or a snapshot
+    of moving ones; up to `capacity` of them.
+    """
+
+    def __init__(self, physics: ArmPhysics, capacity: int, margin: float, table_margin: float = 0.005,
+                 max_radius: float = 0.5):
+        """`margin` may be lowered later (attribute), not raised: sphere distances are reported up to it + 2 cm.
+        Spheres may not exceed `max_radius`: MuJoCo's bounding volumes come from the compiled size."""
+        self.max_radius = max_radius
+        spec = SceneSpec(n_obstacles=capacity, obstacle_radius=max_radius)
+        self.p = ArmPhysics(physics.arm, float(physics.model.opt.timestep), spec)
+        m = self.p.model
         self.margin = margin
         self.table_margin = table_margin
-        self.centres = np.zeros((0, 3))
-        self.radii = np.zeros(0)
+        self.capacity = capacity
+        m.geom_conaffinity[self.p.obstacle_geoms] = 0  # spheres touch the arm only, not each other
+        self.sphere_margin = max(margin, 0.0) + 0.02
+        m.geom_margin[self.p.obstacle_geoms] = self.sphere_margin
+        m.geom_margin[m.geom("table").id] = table_margin
+        self.data = mujoco.MjData(m)
+        self.anchors: list[tuple[np.ndarray, float, float]] = []  # (q, clearance kept, slope)
         self.checks = 0
+        self.set_spheres(np.zeros((0, 3)), np.zeros(0))
 
     def set_spheres(self, centres: np.ndarray, radii: np.ndarray) -> None:
-        self.centres = np.asarray(centres, dtype=float).reshape(-1, 3)
-        self.radii = np.broadcast_to(np.asarray(radii, dtype=float), (len(self.centres),)).copy()
+        centres = np.asarray(centres, dtype=float).reshape(-1, 3)
+        radii = np.broadcast_to(np.asarray(radii, dtype=float), (len(centres),))
+        if len(centres) > self.capacity:
+            raise ValueError(f"{len(centres)} spheres given, the checker was built for at most {self.capacity}")
+        if len(radii) and radii.max() > self.max_radius:
+            raise ValueError(f"sphere radius {radii.max():.3f} m exceeds the checker's max_radius "
+                             f"{self.max_radius:.3f} m")
+        p, m, d = self.p, self.p.model, self.data
+        n = len(centres)
+        d.mocap_pos[p.obstacle_mocap] = PARK
+        d.mocap_pos[p.obstacle_mocap[:n]] = centres
+        m.geom_size[p.obstacle_geoms[:n], 0] = radii
+        m.geom_rbound[p.obstacle_geoms[:n]] = radii
+        m.geom_contype[p.obstacle_geoms] = 0
+        m.geom_contype[p.obstacle_geoms[:n]] = 2
+        self.anchors = []
+
+    def relax_near(self, q: np.ndarray, slope: float = 0.1) -> None:
+        """Let configurations near q keep only the clearance q itself has (a start or goal closer to an obstacle
+        than `margin`): within ||dq||_inf the required clearance grows back to `margin` at `slope` m per rad."""
+        c = self.clearance(q)
+        if c < self.margin:
+            self.anchors.append((np.array(q, dtype=float), max(c - 0.001, 0.0), slope))
+
+    def required(self, q: np.ndarray) -> float:
+        """The clearance (m) configuration q must keep: `margin`, or less near a `relax_near` anchor."""
+        req = self.margin
+        for qa, ca, slope in self.anchors:
+            req = min(req, ca + slope * float(np.abs(q - qa).max()))
+        return req
+
+    def _collide(self, q: np.ndarray) -> tuple[bool, float]:
+        """(touches the world or itself, smallest obstacle clearance up to the sphere margin) at q."""
+        p, d = self.p, self.data
+        d.qpos[p.qpos_idx] = q
+        d.qpos[p.finger_qpos: p.finger_qpos + 2] = p.finger_open
+        mujoco.mj_kinematics(p.model, d)
+        mujoco.mj_collision(p.model, d)
+        clear = self.sphere_margin
+        if d.ncon == 0:
+            return False, clear
+        arm, obs = p.is_arm_geom, p.is_obstacle_geom
+        for (g1, g2), dist in zip(d.contact.geom[: d.ncon].tolist(), d.contact.dist[: d.ncon].tolist()):
+            if obs[g1] or obs[g2]:
+                clear = min(clear, dist)
+            elif arm[g1] or arm[g2]:  # arm-arm, or arm-table within the table margin, or arm-base
+                return True, clear
+        return False, clear
 
     def clearance(self, q: np.ndarray) -> float:
-        """Smallest obstacle clearance (m, capsule bound) of configuration q; inf without obstacles."""
-        a, b = self.caps.segments(q)
-        return self._clearance(a[0], b[0])
-
-    def _clearance(self, a: np.ndarray, b: np.ndarray) -> float:
-        if len(self.radii) == 0:
-            return np.inf
-        d = point_segment_distance(self.centres[None, :, :], a[:, None, :], b[:, None, :])  # (G, n)
-        return float((d - self.caps.radius[:, None] - self.radii[None, :]).min())
+        """Smallest obstacle clearance (m) of configuration q, capped at the sphere margin."""
+        return self._collide(q)[1]
 
     def valid(self, q: np.ndarray) -> bool:
         self.checks += 1
-        if self.p.config_collides(q, self.data, obstacles=False):
-            return False
-        a, b = self.caps.from_data(self.data)
-        low = np.minimum(a[:, 2], b[:, 2]) - self.caps.radius
-        if np.any(low[self.caps.table_checked] < self.table_margin):
-            return False
-        return self._clearance(a, b) >= self.margin
+        hit, clear = self._collide(q)
+        return not hit and clear >= self.required(q)
 
     def path_valid(self, path: np.ndarray, step: float = 0.01) -> bool:
         """Whether every configuration of the joint path, densified to `step` rad per joint, is valid."""
         return all(self.valid(q) for q in densify(path, step))
+
+
+def clearance_retime(checker: ValidityChecker, path: np.ndarray, max_step: float, slow_clearance: float,
+                     min_speed: float = 0.3) -> np.ndarray:
+    """Per-control-step targets (T, 6) along a joint path: at most `max_step` rad per joint and step, slowing
+    linearly to `min_speed` of that where the path's obstacle clearance falls from `slow_clearance` to 0 (servo
+    lag and command quantisation both shrink with speed)."""
+    dense = densify(path, 0.2 * max_step)
+    clear = np.array([checker.clearance(q) for q in dense])
+    speed = max_step * np.clip(clear / slow_clearance, min_speed, 1.0)
+    seg = np.abs(np.diff(dense, axis=0)).max(axis=1)
+    # time (control steps) of each dense point; a segment runs at the slower of its two ends' speeds
+    t = np.concatenate([[0.0], np.cumsum(seg / np.minimum(speed[:-1], speed[1:]))])
+    n = int(np.ceil(t[-1]))
+    ts = np.minimum(np.arange(n + 1, dtype=float), t[-1])
+    out = np.stack([np.interp(ts, t, dense[:, j]) for j in range(dense.shape[1])], axis=1)
+    out[-1] = path[-1]
+    return out
 
 
 # --- OMPL ----------------------------------------------------------------------------------------------------
@@ -212,36 +302,38 @@ class SegmentObstacles:
         P = np.array([self.positions(float(t)) for t in times])  # (T, n, 3)
         return np.clip(np.einsum("tnk,nk->tn", P - self.a, ab) / np.sum(ab * ab, axis=1), 0.0, 1.0)
 
-    def sweep_points(self, spacing: float) -> tuple[np.ndarray, np.ndarray]:
-        """Points along each sweep, no further apart than `spacing`, with radii grown to cover the gaps."""
-        centres, radii = [], []
-        for a, b, r in zip(self.a, self.b, self.radius):
+    def sweep_points(self, spacing: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Spheres covering each obstacle's whole sweep: centres (N, 3) no further apart than `spacing`, radii
+        (N,) grown to cover the gaps, and the obstacle each belongs to (N,)."""
+        centres, radii, owner = [], [], []
+        for o, (a, b, r) in enumerate(zip(self.a, self.b, self.radius)):
             n = max(2, int(np.ceil(np.linalg.norm(b - a) / spacing)) + 1)
             s = np.linspace(0, 1, n)[:, None]
             centres.append(a + s * (b - a))
             radii.append(np.full(n, r + 0.5 * np.linalg.norm(b - a) / (n - 1)))
-        return np.concatenate(centres), np.concatenate(radii)
+            owner.append(np.full(n, o))
+        return np.concatenate(centres), np.concatenate(radii), np.concatenate(owner)
 
 
 class SpaceTimePlanner:
-    """Earliest collision-free timing of a fixed joint path among `SegmentObstacles`.
+    """Earliest collision-free timing of a fixed joint path among `SegmentObstacles` (path-velocity decomposition).
 
-    The path is densified so that one index is at most `max_step / sub` rad per joint; a control step moves at
-    most `sub` indices (forward or back) or waits. State (k, i) means the command equals path[i] after k control
-    steps. It is accepted when path[i] clears every obstacle by `margin` at all times in
-    [t_k - window[0], t_k + window[1]], covering the step during which the command jumps there (the servos start
-    moving at t_{k-1}) and the servo lag after it. Every index passed over during a step is checked the same way.
+    The path is densified (`densify`) so that one index is at most `max_step / sub` rad per joint; a control step
+    moves at most `sub` indices forward or back, or waits. State (k, i) means the command equals path[i] after k
+    control steps. It is accepted when path[i] clears every obstacle by its margin at all times in
+    [t_k - window[0], t_k + window[1]]: the step during which the command jumps there (the servos start moving at
+    t_{k-1}) and the servo lag after it. Every index passed over during a step is checked the same way. Arrival
+    needs the last index to stay accepted for `hold_steps` more steps (the servos catch up meanwhile).
     """
 
-    def __init__(self, capsules: ArmCapsules, obstacles: SegmentObstacles, dt: float, horizon: int,
-                 max_step: float, margin: float, sub: int = 3, window: tuple[float, float] = (0.1, 0.15),
+    def __init__(self, geometry: ArmGeometry, obstacles: SegmentObstacles, dt: float, horizon: int,
+                 max_step: float, sub: int = 3, window: tuple[float, float] = (0.1, 0.15),
                  s_spacing: float = 0.005, time_res: float = 0.01, hold_steps: int = 3):
-        self.caps = capsules
+        self.geom = geometry
         self.obs = obstacles
         self.dt = dt
         self.horizon = horizon
         self.max_step = max_step
-        self.margin = margin
         self.sub = sub
         self.window = window
         self.hold_steps = hold_steps
@@ -251,44 +343,50 @@ class SpaceTimePlanner:
         self.s_grid = np.linspace(0.0, 1.0, self.n_s)
         # the obstacles' segment parameter on a fine time grid, and the range of grid indices each control
         # step's window covers (widened by one grid cell each side: s moves continuously between samples)
-        T = (horizon + hold_steps + 2) * dt + window[1]
-        times = np.arange(-window[0], T + time_res, time_res)
+        K = horizon + hold_steps + 2
+        times = np.arange(-window[0], K * dt + window[1] + time_res, time_res)
         s_idx = self.obs.s(np.maximum(times, 0.0)) * (self.n_s - 1)  # (T, n)
-        self.lo = np.zeros((horizon + hold_steps + 2, n_obs), dtype=int)
+        self.lo = np.zeros((K, n_obs), dtype=int)
         self.hi = np.zeros_like(self.lo)
-        for k in range(horizon + hold_steps + 2):
-            t = k * dt
-            sel = (times >= t - window[0] - 1e-9) & (times <= t + window[1] + 1e-9)
+        for k in range(K):
+            sel = (times >= k * dt - window[0] - 1e-9) & (times <= k * dt + window[1] + 1e-9)
             self.lo[k] = np.maximum(np.floor(s_idx[sel].min(axis=0)).astype(int) - 1, 0)
             self.hi[k] = np.minimum(np.ceil(s_idx[sel].max(axis=0)).astype(int) + 1, self.n_s - 1)
-
-    def clear_table(self, path: np.ndarray) -> np.ndarray:
-        """(horizon + hold_steps + 2, M) bool: state (k, i) keeps the margin over its time window."""
-        A, B = self.caps.segments(path)  # (M, G, 3)
-        M = len(path)
-        K = len(self.lo)
-        ok = np.ones((K, M), dtype=bool)
-        rg = self.caps.radius[None, :, None]  # (1, G, 1)
-        for o in range(len(self.obs.a)):
-            P = self.obs.a[o] + self.s_grid[:, None] * (self.obs.b[o] - self.obs.a[o])  # (S, 3)
-            d = point_segment_distance(P[None, None], A[:, :, None], B[:, :, None])  # (M, G, S)
-            blocked = ((d - rg - self.obs.radius[o]) < self.margin).any(axis=1)  # (M, S)
-            cs = np.concatenate([np.zeros((M, 1), dtype=int), np.cumsum(blocked, axis=1)], axis=1)  # (M, S+1)
-            hits = cs[:, self.hi[:, o] + 1] - cs[:, self.lo[:, o]]  # (M, K)
-            ok &= (hits == 0).T
-        return ok
 
     def densify(self, path: np.ndarray) -> np.ndarray:
         return densify(path, self.max_step / self.sub)
 
-    def plan(self, path: np.ndarray) -> np.ndarray | None:
+    def clear_table(self, path: np.ndarray, margin: np.ndarray) -> np.ndarray:
+        """(horizon + hold_steps + 2, M) bool: whether state (k, i) keeps margin[i] (M,) over its time window."""
+        C, R = self.geom.poses(path)  # (M, G, 3), (M, G, 3, 3)
+        M, G = C.shape[:2]
+        ok = np.ones((len(self.lo), M), dtype=bool)
+        for o in range(len(self.obs.a)):
+            a, b, r = self.obs.a[o], self.obs.b[o], self.obs.radius[o]
+            # only (index, geom) pairs whose bounding sphere comes near the sweep can be blocked
+            near = point_segment_distance(C, a, b) - self.geom.rbound[None, :] - r < margin[:, None]  # (M, G)
+            ii, gg = np.nonzero(near)
+            if len(ii) == 0:
+                continue
+            P = a + self.s_grid[:, None] * (b - a)  # (S, 3)
+            Rg = R[ii, gg][:, None]  # (n, 1, 3, 3)
+            L = np.einsum("nsji,nsj->nsi", Rg, P[None] - C[ii, gg][:, None])  # (n, S, 3) in the geom frames
+            d = self.geom.local_distance(L, gg[:, None])  # (n, S)
+            hit = (d - r < margin[ii][:, None]).astype(int)
+            blocked = np.zeros((M, self.n_s), dtype=int)
+            np.add.at(blocked, ii, hit)
+            cs = np.concatenate([np.zeros((M, 1), dtype=int), np.cumsum(blocked > 0, axis=1)], axis=1)  # (M, S+1)
+            hits = cs[:, self.hi[:, o] + 1] - cs[:, self.lo[:, o]]  # (M, K)
+            ok &= (hits == 0).T
+        return ok
+
+    def plan(self, path: np.ndarray, margin: np.ndarray) -> np.ndarray | None:
         """Per-control-step command targets (k_arrive + 1, 6), starting with path[0], or None within the horizon.
 
-        `path` is the geometric path (already densified with `densify`); it must start at the current
-        configuration, which is assumed clear now.
+        `path` (M, 6) is the densified geometric path from the current configuration, which is taken as clear
+        now; `margin` (M,) the clearance each of its configurations must keep.
         """
-        ok = self.clear_table(path)
-        idx = self.search(ok)
+        idx = self.search(self.clear_table(path, margin))
         return None if idx is None else path[idx]
 
     def search(self, ok: np.ndarray) -> np.ndarray | None:

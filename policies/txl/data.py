@@ -72,7 +72,10 @@ def read_armdata_meta(root: Path) -> DatasetMeta:
         raise DatasetError(f"dataset {root}: {ACTION} has {n_actions} entries but the command codec has "
                            f"{len(codec.nvec)} heads ({codec.nvec.tolist()})")
     state_names = feats[OBS_STATE].get("names") or [f"s{i}" for i in range(feats[OBS_STATE]["shape"][0])]
-    cleaning = CleaningStats.from_dict(meta["cleaning"]) if meta.get("cleaning") else None
+    cleaning = meta.get("cleaning") or None
+    if cleaning is not None and "stats" in cleaning:  # {"config", "stats", "report"} as `armdata build` writes it
+        cleaning = cleaning["stats"]
+    cleaning = CleaningStats.from_dict(cleaning) if cleaning else None
     return DatasetMeta(root=root, fps=int(info["fps"]), state_names=list(state_names), n_actions=n_actions,
                        codec=codec, cleaning=cleaning, armdata=meta)
 

@@ -63,8 +63,17 @@ def load_config(path: Path) -> TXLConfig:
         raise PolicyFolderError(f"{file} has unknown keys {unknown}; valid keys are {sorted(known)}")
     try:
         return draccus.decode(TXLConfig, raw)
-    except Exception as e:  # draccus decoding errors and our ConfigError from __post_init__
-        raise PolicyFolderError(f"{file} has an invalid value: {e}") from e
+    except Exception as e:  # draccus decoding errors, wrapping our ConfigError from __post_init__
+        raise PolicyFolderError(f"{file} has an invalid value: {root_cause(e)}") from e
+
+
+def root_cause(e: BaseException) -> str:
+    """draccus wraps the dataclass's own error ("Couldn't instantiate class ..."): report the innermost one."""
+    msgs = [str(e)]
+    while e.__cause__ is not None or e.__context__ is not None:
+        e = e.__cause__ or e.__context__
+        msgs.append(str(e))
+    return msgs[-1] if len(msgs) > 1 else msgs[0]
 
 
 def check_weights(path: Path, policy) -> None:

@@ -378,12 +378,15 @@ class TXLStepper:
       W_kR R and the scale are projected once per layer.
     * Fused: one matmul gives (q + u), (q + v), k and v (u, v and 1/sqrt(dh) folded into the weights and bias);
       the content scores are added onto the positional ones by baddbmm; residual adds fold into addmm.
+      (`sdpa=True` uses scaled_dot_product_attention with the positional scores as its mask instead; measured
+      slower at this size on one CPU thread: benchmarks/decision_latency.py.)
     Weights are copied at construction: build a new stepper (TXLPolicy.reset does) after changing them.
     """
 
-    def __init__(self, model: TransformerXL, batch_size: int = 1, mem_len: int | None = None):
+    def __init__(self, model: TransformerXL, batch_size: int = 1, mem_len: int | None = None,
+                 sdpa: bool = False):
         cfg = model.config
-        self.batch_size, self.gru = batch_size, cfg.gating == "gru"
+        self.batch_size, self.gru, self.sdpa = batch_size, cfg.gating == "gru", sdpa
         self.H, self.dh = cfg.n_heads, cfg.d_head
         self.W = W = (cfg.mem_len if mem_len is None else mem_len) + 1
         H, dh, HD = self.H, self.dh, cfg.n_heads * cfg.d_head
@@ -439,9 +442,13 @@ class TXLStepper:
         for L in self.layers:
             hin = F.layer_norm(h, (d,), *L["n1"]) if self.gru else h
             proj = torch.addmm(L["b_in"], hin, L["w_in"])  # (B, 4HD) = [(q+u)s | (q+v)s | per head (k | v)]
-            qu = proj[:, :HD].view(B, H, dh).transpose(0, 1).reshape(H * B, 1, dh)
-            qv = proj[:, HD:2 * HD].view(B, H, dh).transpose(0, 1)  # (H, B, dh)
-            kv = proj[:, 2 * HD:].view(B, H, 2 * dh).transpose(0, 1).reshape(H * B, 2 * dh)
+            if B == 1:  # the latency path: head-major views without transposes
+                qu, qv = proj[0, :HD].view(H, 1, dh), proj[0, HD:2 * HD].view(H, 1, dh)
+                kv = proj[0, 2 * HD:].view(H, 2 * dh)
+            else:
+                qu = proj[:, :HD].view(B, H, dh).transpose(0, 1).reshape(H * B, 1, dh)
+                qv = proj[:, HD:2 * HD].view(B, H, dh).transpose(0, 1)  # (H, B, dh)
+                kv = proj[:, 2 * HD:].view(B, H, 2 * dh).transpose(0, 1).reshape(H * B, 2 * dh)
             buf = L["kv"]  # (H*B, 2W, 2dh)
             buf[:, s] = kv
             buf[:, s + W] = kv
@@ -449,9 +456,12 @@ class TXLStepper:
             bd = torch.bmm(qv, L["rk"]).view(H * B, 1, W)  # positional terms (b) + (d), already scaled
             if mask is not None:
                 bd = bd + mask
-            score = torch.baddbmm(bd, qu, win[:, :, :dh].transpose(1, 2))  # + content terms (a) + (c)
-            a = torch.bmm(torch.softmax(score, dim=-1), win[:, :, dh:])  # (H*B, 1, dh)
-            a = a.view(H, B, dh).transpose(0, 1).reshape(B, HD)
+            if self.sdpa:  # softmax(qu k^T + bd) v in one fused kernel; the scale is already in qu and bd
+                a = F.scaled_dot_product_attention(qu, win[:, :, :dh], win[:, :, dh:], attn_mask=bd, scale=1.0)
+            else:
+                score = torch.baddbmm(bd, qu, win[:, :, :dh].transpose(1, 2))  # + content terms (a) + (c)
+                a = torch.bmm(torch.softmax(score, dim=-1), win[:, :, dh:])  # (H*B, 1, dh)
+            a = a.view(1, HD) if B == 1 else a.view(H, B, dh).transpose(0, 1).reshape(B, HD)
             if not self.gru:
                 h = F.layer_norm(torch.addmm(h, a, L["w_o"]), (d,), *L["n1"])
                 f = torch.addmm(L["b1"], h, L["w1"]).relu_()

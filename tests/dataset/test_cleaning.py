@@ -166,3 +166,14 @@ def test_wrong_widths_are_rejected_with_the_expected_channels():
 def test_config_rejects_bad_values_naming_the_field(field, value):
     with pytest.raises(ConfigError, match=f"cleaning.{field}"):
         CleaningConfig(**{field: value})
+
+
+def test_exempt_channels_skip_the_outlier_rules_but_are_still_filled_and_normalised():
+    x = np.array([[1.0, 1.0], [2.0, 2.0], [3.0, nan], [4.0, 4.0], [5.0, 5.0], [100.0, 100.0]])
+    stats, report = fit([x], names=["joint_pos.j1", "object_pos.z"], exempt=["object_pos"], sigma_k=1.0,
+                        max_missing_ratio=0.5)
+    assert [c.exempt for c in report.channels] == [False, True]
+    assert report.channels[1].iqr_outliers == 0 and report.channels[1].sigma_clipped == 0
+    out = raw_of(stats, stats.transform(x))
+    assert out[5, 0] < 100.0  # clipped
+    np.testing.assert_allclose(out[:, 1], [1, 2, 3, 4, 5, 100], atol=1e-4)  # filled (formula 1), not clipped

@@ -1,0 +1,273 @@
+"""What one Transformer-XL decision costs: `select_action` with cached memory vs recomputing the whole context.
+
+    python benchmarks/decision_latency.py [--steps 990] [--threads 1] [--mem-len 256]
+
+Default policy size (TXLConfig defaults), random weights (the cost does not depend on their values), one CPU thread,
+state width of the DelayedReach environment. Prints two tables:
+
+1. Per context length (steps seen in the episode, up to DelayedReach's longest episode, 990): median and p99 ms
+   of one `select_action` (one step, cached keys/values) next to recomputing the full context each step with the
+   same weights (one causal forward over all steps so far, the last step's logits), and the ratio of medians.
+   Targets (issue 5): median <= 1 ms, p99 <= 3 ms, >= 20x faster than full recompute at 900 steps.
+2. The levers, each added to the previous one, at the end of a 990-step episode:
+   a. full recompute of the context;
+   b. Transformer-XL memory of hidden states: keys/values of the whole memory re-projected every step (the
+      reference implementation's evaluation loop, here `TransformerXL.forward` on 1-step segments);
+   c. keys/values cached per layer, the new step appended with torch.cat (and the oldest dropped), relative
+      position keys precomputed;
+   d. a preallocated, double-written ring buffer instead of torch.cat (no copy of the cache per step);
+   e. fused projections: one matmul gives q+u, q+v, k, v (u, v and 1/sqrt(dh) folded in), scores by baddbmm,
+      residual adds folded into addmm (`TXLStepper`, what `select_action` uses);
+   f. e with the attention as one scaled_dot_product_attention call, the positional scores as its additive mask
+      (`TXLStepper(sdpa=True)`; kept as an option, it measured slower here).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import time
+
+import numpy as np
+import torch
+
+from armdata.constants import ACTION, OBS_STATE
+from policies.txl import TXLConfig, TXLPolicy
+from policies.txl.modeling_txl import TransformerXL, TXLMemory, TXLStepper
+
+
+def _state_dim() -> int:
+    try:
+        from armdata.config import EnvConfig, task_config
+        from armdata.envs import make_env
+
+        return len(make_env(EnvConfig(task=task_config("delayed_reach"))).sensor_names)
+    except Exception:  # the simulator is not needed for the timing itself
+        return 40
+
+
+def make_policy(state_dim: int, mem_len: int) -> TXLPolicy:
+    from lerobot.configs.types import FeatureType, PolicyFeature
+
+    torch.manual_seed(0)
+    cfg = TXLConfig(mem_len=mem_len, action_nvec=[11] * 6 + [2],
+                    input_features={OBS_STATE: PolicyFeature(type=FeatureType.STATE, shape=(state_dim,))},
+                    output_features={ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(7,))})
+    return TXLPolicy(cfg).eval()
+
+
+def _stats(ts) -> tuple[float, float]:
+    a = np.asarray(ts) * 1e3
+    return float(np.median(a)), float(np.percentile(a, 99))
+
+
+# --- levers b-d (benchmark-only implementations; e-f are TXLStepper) ---------------------------------------------
+
+
+class HiddenStateMemoryStep:
+    """b: TransformerXL.forward on a 1-step segment with a memory of hidden states (K/V re-projected each step)."""
+
+    def __init__(self, model: TransformerXL):
+        self.model, self.mem = model, TXLMemory.empty(model.config, 1)
+
+    def step(self, x):
+        out, self.mem = self.model(x[:, None], self.mem)
+        return out[:, 0]
+
+
+class CatCacheStep:
+    """c: cached keys/values per layer grown with torch.cat (trimmed to mem_len + 1), positional keys precomputed."""
+
+    def __init__(self, model: TransformerXL):
+        self.m = model
+        cfg = model.config
+        self.W = cfg.mem_len + 1
+        self.H, self.dh = cfg.n_heads, cfg.d_head
+        self.k = [torch.zeros(self.H, 0, self.dh) for _ in model.layers]
+        self.v = [torch.zeros(self.H, 0, self.dh) for _ in model.layers]
+        dist = torch.arange(self.W - 1, -1, -1, dtype=torch.float32)
+        r = model.pos_emb(dist)
+        self.rk = [layer.attn.r_net(r).view(self.W, self.H, self.dh).transpose(0, 1) for layer in model.layers]
+
+    def step(self, x):
+        m, H, dh = self.m, self.H, self.dh
+        h = m.inp(x)  # (1, d)
+        for i, layer in enumerate(m.layers):
+            at = layer.attn
+            q = at.q_net(h).view(H, 1, dh)
+            k, v = at.kv_net(h).view(2, H, 1, dh).unbind(0)
+            self.k[i] = torch.cat([self.k[i], k], 1)[:, -self.W:]
+            self.v[i] = torch.cat([self.v[i], v], 1)[:, -self.W:]
+            n = self.k[i].size(1)
+            ac = (q + m.u[:, None]) @ self.k[i].transpose(1, 2)
+            bd = (q + m.v[:, None]) @ self.rk[i][:, -n:].transpose(1, 2)
+            p = torch.softmax((ac + bd) * at.scale, -1)
+            a = at.o_net((p @ self.v[i]).reshape(1, H * dh))
+            h = layer.norm1(h + a)
+            h = layer.norm2(h + layer.ff(h))
+        return m.head(h)
+
+
+class RingBufferStep(CatCacheStep):
+    """d: as c, but the keys/values go into a preallocated double-written ring buffer (no copy of the cache)."""
+
+    def __init__(self, model: TransformerXL):
+        super().__init__(model)
+        W, H, dh = self.W, self.H, self.dh
+        self.kb = [torch.zeros(H, 2 * W, dh) for _ in model.layers]
+        self.vb = [torch.zeros(H, 2 * W, dh) for _ in model.layers]
+        self.ramp = torch.cat([torch.full((W,), float("-inf")), torch.zeros(W)])
+        self.t = 0
+
+    def step(self, x):
+        m, H, dh, W = self.m, self.H, self.dh, self.W
+        s, n = self.t % W, self.t + 1
+        h = m.inp(x)
+        for i, layer in enumerate(m.layers):
+            at = layer.attn
+            q = at.q_net(h).view(H, 1, dh)
+            k, v = at.kv_net(h).view(2, H, 1, dh).unbind(0)
+            for buf, new in ((self.kb[i], k), (self.vb[i], v)):
+                buf[:, s] = new[:, 0]
+                buf[:, s + W] = new[:, 0]
+            kw, vw = self.kb[i][:, s + 1:s + 1 + W], self.vb[i][:, s + 1:s + 1 + W]
+            score = ((q + m.u[:, None]) @ kw.transpose(1, 2) + (q + m.v[:, None]) @ self.rk[i].transpose(1, 2))
+            if n < W:
+                score = score + self.ramp[n:n + W]
+            p = torch.softmax(score * at.scale, -1)
+            a = at.o_net((p @ vw).reshape(1, H * dh))
+            h = layer.norm1(h + a)
+            h = layer.norm2(h + layer.ff(h))
+        self.t += 1
+        return m.head(h)
+
+
+class FullRecompute:
+    """a: one causal forward over every step so far, each step."""
+
+    def __init__(self, model: TransformerXL, xs: torch.Tensor):
+        self.model, self.xs, self.t = model, xs, 0
+
+    def step(self, x):
+        self.t += 1
+        return self.model(self.xs[:, :self.t])[0][:, -1]
+
+
+def time_episode(stepper, xs: torch.Tensor, timed_from: int = 0) -> list[float]:
+    """Per-step wall time of `stepper.step` over an episode xs (1, T, D)."""
+    ts = []
+    for t in range(xs.size(1)):
+        t0 = time.perf_counter()
+        stepper.step(xs[:, t])
+        dt = time.perf_counter() - t0
+        if t >= timed_from:
+            ts.append(dt)
+    return ts
+
+
+def recompute_cost(model: TransformerXL, xs: torch.Tensor, L: int, reps: int) -> list[float]:
+    ts = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        model(xs[:, :L])
+        ts.append(time.perf_counter() - t0)
+    return ts
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--steps", type=int, default=990, help="episode length (DelayedReach, 90 s delay: 990)")
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--mem-len", type=int, default=TXLConfig.mem_len)
+    ap.add_argument("--episodes", type=int, default=3, help="timed episodes of select_action (after one warm-up)")
+    ap.add_argument("--reps", type=int, default=20, help="repetitions of each full recompute")
+    args = ap.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    D = _state_dim()
+    policy = make_policy(D, args.mem_len)
+    cfg = policy.config
+    T = args.steps
+    gen = torch.Generator().manual_seed(1)
+    xs = torch.rand(1, T, D, generator=gen)
+    n_params = sum(p.numel() for p in policy.parameters())
+    print(f"policy: {cfg.n_layers} layers x d_model {cfg.d_model}, {cfg.n_heads} heads x {cfg.d_head}, FFN "
+          f"{cfg.d_inner}, mem_len {cfg.mem_len} (receptive field {cfg.receptive_field} steps), {n_params / 1e3:.0f}k "
+          f"parameters, state width {D}; torch {torch.__version__}, {torch.get_num_threads()} thread(s)")
+
+    with torch.inference_mode():
+        # --- table 1: select_action vs full recompute per context length ---------------------------------------
+        per_step = []  # (episodes, T) seconds
+        for ep in range(args.episodes + 1):
+            policy.reset()
+            ts = []
+            for t in range(T):
+                batch = {OBS_STATE: xs[:, t]}
+                t0 = time.perf_counter()
+                policy.select_action(batch)
+                ts.append(time.perf_counter() - t0)
+            if ep > 0:  # the first episode warms up allocator and caches
+                per_step.append(ts)
+        per_step = np.asarray(per_step)
+        lengths = [L for L in (10, 50, 100, 250, 500, 750, 900, 990) if L <= T]
+        print("\nTable 1 - one decision at context length L (steps seen), ms")
+        print(f"{'L':>5} | {'select_action median':>20} {'p99':>7} | {'full recompute median':>21} {'p99':>8} | "
+              f"{'ratio':>6}")
+        print("-" * 82)
+        rows = {}
+        for L in lengths:
+            lo = max(0, L - 50)  # decisions at context lengths in (L-50, L]
+            med, p99 = _stats(per_step[:, lo:L].ravel())
+            rmed, rp99 = _stats(recompute_cost(policy.model, xs, L, args.reps))
+            rows[L] = (med, p99, rmed, rp99)
+            print(f"{L:>5} | {med:>20.3f} {p99:>7.3f} | {rmed:>21.2f} {rp99:>8.2f} | {rmed / med:>5.0f}x")
+        allmed, allp99 = _stats(per_step.ravel())
+        print(f"all {T}-step episodes: select_action median {allmed:.3f} ms, p99 {allp99:.3f} ms over "
+              f"{per_step.size} decisions")
+        if 900 in rows:
+            med, p99, rmed, _ = rows[900]
+            print(f"targets: median <= 1 ms: {'met' if allmed <= 1 else 'MISSED'} ({allmed:.3f}); p99 <= 3 ms: "
+                  f"{'met' if allp99 <= 3 else 'MISSED'} ({allp99:.3f}); >= 20x at 900 steps: "
+                  f"{'met' if rmed / med >= 20 else 'MISSED'} ({rmed / med:.0f}x)")
+
+        # --- table 2: the levers, at the end of the episode -------------------------------------------------------
+        tail = min(200, T)
+        levers = [
+            ("a. full recompute of the context", lambda: FullRecompute(policy.model, xs)),
+            ("b. hidden-state memory, K/V re-projected", lambda: HiddenStateMemoryStep(policy.model)),
+            ("c. + K/V cache (torch.cat), R keys precomputed", lambda: CatCacheStep(policy.model)),
+            ("d. + preallocated ring buffer", lambda: RingBufferStep(policy.model)),
+            ("e. + fused projections, baddbmm, addmm (default)", lambda: TXLStepper(policy.model, 1, sdpa=False)),
+            ("f. e with fused attention (SDPA)", lambda: TXLStepper(policy.model, 1, sdpa=True)),
+        ]
+        print(f"\nTable 2 - levers, each added to the one above; ms per decision over the last {tail} steps of a "
+              f"{T}-step episode")
+        print(f"{'variant':<48} | {'median':>7} {'p99':>7} | {'vs a':>6} | {'vs previous':>11}")
+        print("-" * 90)
+        prev = base = None
+        full_ref = policy.model(xs[:, :min(T, cfg.mem_len + 1)])[0][:, -1]
+        for name, make in levers:
+            if name.startswith("a."):  # O(T^2) per episode: time only the tail, at the full context
+                ts = recompute_cost(policy.model, xs, T, max(args.reps, 10))
+            else:
+                runs = []
+                for _ in range(2):
+                    stepper = make()
+                    runs.append(time_episode(stepper, xs, T - tail))
+                ts = runs[-1]
+                # every variant computes the same function: check it at the step where the window just fills
+                stepper = make()
+                for t in range(min(T, cfg.mem_len + 1)):
+                    out = stepper.step(xs[:, t])
+                err = (out - full_ref).abs().max().item()
+                if not math.isfinite(err) or err > 1e-4:
+                    raise RuntimeError(f"{name}: logits differ from the full forward by {err}")
+            med, p99 = _stats(ts)
+            base = base or med
+            print(f"{name:<48} | {med:>7.3f} {p99:>7.3f} | {base / med:>5.0f}x | "
+                  + (f"{prev / med:>10.2f}x" if prev else f"{'':>11}"))
+            prev = med
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

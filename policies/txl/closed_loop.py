@@ -1,0 +1,196 @@
+"""Closed-loop evaluation: a policy folder alone drives the simulator from raw sensor readings.
+
+    python -m policies.txl.closed_loop --policy=out/policy_grasp --episodes=50
+    python -m policies.txl.closed_loop --policy=out/policy_dr --episodes=20 --env.task.delay_s=90
+
+The environment defaults to the one the policy's training dataset was recorded in (its recipe's `env` block, kept
+in <policy>/training/dataset_meta.json); `--env.<field>=value` overrides any field. Seeds are held out: they start
+at `--seed` (default 1_000_000) and skip every seed recorded in the training dataset's episodes.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from armdata.constants import OBS_SENSORS
+
+HELD_OUT_SEED = 1_000_000
+
+
+class TXLController:
+    """raw sensor vector (D_raw,) -> command (A,) int64, through the folder's preprocessor, policy, postprocessor."""
+
+    def __init__(self, policy_dir: str | Path, device: str = "cpu"):
+        from policies.txl.folder import load_policy_folder
+        from policies.txl.processor_txl import CleanSensorsProcessorStep
+
+        self.policy, self.pre, self.post = load_policy_folder(Path(policy_dir), device=device)
+        clean = [s for s in self.pre.steps if isinstance(s, CleanSensorsProcessorStep)]
+        stats = clean[0].stats if clean else None
+        self.sensor_names = list(stats.names_in) if stats is not None else None
+
+    def reset(self) -> None:
+        self.policy.reset()
+        self.pre.reset()
+
+    def __call__(self, raw: np.ndarray) -> np.ndarray:
+        import torch
+
+        batch = self.pre({OBS_SENSORS: torch.as_tensor(np.asarray(raw, dtype=np.float32))})
+        action = self.post(self.policy.select_action(batch))
+        return action[0].numpy()
+
+
+@dataclass
+class EpisodeResult:
+    seed: int
+    success: bool
+    steps: int
+    reason: str
+
+
+@dataclass
+class ClosedLoopResult:
+    task: str
+    episodes: list[EpisodeResult] = field(default_factory=list)
+    seconds: float = 0.0
+    decision_ms: float = 0.0  # median wall time of one controller call (preprocess + policy + postprocess)
+
+    @property
+    def success_rate(self) -> float:
+        return float(np.mean([e.success for e in self.episodes])) if self.episodes else float("nan")
+
+    def summary(self) -> str:
+        n, k = len(self.episodes), sum(e.success for e in self.episodes)
+        reasons: dict[str, int] = {}
+        for e in self.episodes:
+            if not e.success:
+                reasons[e.reason or "timeout"] = reasons.get(e.reason or "timeout", 0) + 1
+        fails = ", ".join(f"{r}: {c}" for r, c in sorted(reasons.items(), key=lambda x: -x[1]))
+        return (f"{self.task}: {k}/{n} successful ({100 * k / max(n, 1):.1f} %), mean length "
+                f"{np.mean([e.steps for e in self.episodes]):.0f} steps, decision {self.decision_ms:.2f} ms median, "
+                f"{self.seconds:.0f} s" + (f"; failures: {fails}" if fails else ""))
+
+
+def policy_env_config(policy_dir: str | Path, overrides: list[str] | None = None):
+    """The EnvConfig of the policy's training dataset (from its recipe), with `--field=value` overrides."""
+    import tempfile
+
+    import draccus
+
+    from armdata.config import EnvConfig
+
+    meta_file = Path(policy_dir) / "training" / "dataset_meta.json"
+    env = {}
+    if meta_file.is_file():
+        env = json.loads(meta_file.read_text()).get("armdata", {}).get("recipe", {}).get("env", {}) or {}
+    with tempfile.NamedTemporaryFile("w", suffix=".json", delete=False) as f:
+        json.dump(env, f)
+    with draccus.config_type("json"):
+        return draccus.parse(EnvConfig, config_path=f.name, args=list(overrides or []))
+
+
+def training_seeds(policy_dir: str | Path) -> set[int]:
+    """Episode seeds of the training dataset (meta/episodes column "seed"), when the dataset is still there."""
+    import pyarrow.parquet as pq
+
+    meta_file = Path(policy_dir) / "training" / "dataset_meta.json"
+    if not meta_file.is_file():
+        return set()
+    meta = json.loads(meta_file.read_text())
+    seeds: set[int] = {int(e["seed"]) for e in meta.get("armdata", {}).get("episodes", []) if "seed" in e}
+    for root in meta.get("datasets", []):
+        for f in sorted((Path(root) / "meta" / "episodes").glob("**/*.parquet")):
+            t = pq.read_table(f)
+            if "seed" in t.column_names:
+                seeds.update(int(s) for s in t.column("seed").to_pylist())
+    return seeds
+
+
+def held_out_seeds(n: int, start: int = HELD_OUT_SEED, exclude: set[int] | None = None) -> list[int]:
+    exclude = exclude or set()
+    out, s = [], start
+    while len(out) < n:
+        if s not in exclude:
+            out.append(s)
+        s += 1
+    return out
+
+
+def evaluate_closed_loop(policy_dir: str | Path, env_config=None, seeds: list[int] | None = None,
+                         episodes: int = 20, progress: bool = False) -> ClosedLoopResult:
+    """Run the policy folder in its task's environment on held-out seeds; success = the env's `is_success`."""
+    from armdata.envs import make_env
+
+    env_config = env_config or policy_env_config(policy_dir)
+    seeds = seeds if seeds is not None else held_out_seeds(episodes, exclude=training_seeds(policy_dir))
+    ctrl = TXLController(policy_dir)
+    env = make_env(env_config)
+    if ctrl.sensor_names is not None and list(env.unwrapped.sensor_names) != ctrl.sensor_names:
+        raise ValueError(f"the policy was trained on sensor channels {ctrl.sensor_names}, the environment has "
+                         f"{list(env.unwrapped.sensor_names)}")
+    res = ClosedLoopResult(task=env_config.task.name)
+    times: list[float] = []
+    t_start = time.perf_counter()
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(seeds), desc=f"closed loop {res.task}", unit="ep", file=sys.stderr)
+    try:
+        for seed in seeds:
+            obs, info = env.reset(seed=seed)
+            ctrl.reset()
+            steps, terminated, truncated = 0, False, False
+            while not (terminated or truncated):
+                t0 = time.perf_counter()
+                action = ctrl(obs)
+                times.append(time.perf_counter() - t0)
+                obs, _, terminated, truncated, info = env.step(action)
+                steps += 1
+            res.episodes.append(EpisodeResult(seed, bool(info.get("is_success")), steps,
+                                              "" if info.get("is_success") else str(info.get("reason", ""))))
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix(success=f"{res.success_rate:.0%}")
+    finally:
+        env.close()
+        if bar is not None:
+            bar.close()
+    res.seconds = time.perf_counter() - t_start
+    res.decision_ms = float(np.median(times) * 1e3) if times else 0.0
+    return res
+
+
+def main(argv: list[str] | None = None) -> int:
+    import argparse
+
+    ap = argparse.ArgumentParser(prog="python -m policies.txl.closed_loop", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--policy", required=True, help="policy folder (armdata pretrain --output)")
+    ap.add_argument("--episodes", type=int, default=20)
+    ap.add_argument("--seed", type=int, default=HELD_OUT_SEED, help="first held-out seed")
+    ap.add_argument("--json", default=None, help="also write the per-episode results here")
+    args, env_overrides = ap.parse_known_args(argv)
+    bad = [a for a in env_overrides if not a.startswith("--env.")]
+    if bad:
+        ap.error(f"unknown arguments {bad} (environment overrides are spelled --env.<field>=value)")
+    env_cfg = policy_env_config(args.policy, [a.replace("--env.", "--", 1) for a in env_overrides])
+    seeds = held_out_seeds(args.episodes, args.seed, training_seeds(args.policy))
+    res = evaluate_closed_loop(args.policy, env_cfg, seeds, progress=True)
+    print(res.summary())
+    if args.json:
+        Path(args.json).write_text(json.dumps({"task": res.task, "success_rate": res.success_rate,
+                                               "decision_ms": res.decision_ms, "seconds": res.seconds,
+                                               "episodes": [e.__dict__ for e in res.episodes]}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

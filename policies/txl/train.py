@@ -1,0 +1,483 @@
+"""`armdata pretrain RECIPE [--field=value ...]`: cross-entropy pretraining of the Transformer-XL policy (paper 3.2.3).
+
+    armdata pretrain recipes/pretrain_grasp.yaml --dataset=out/grasp --epochs=1 --output=out/policy
+    armdata pretrain recipes/pretrain_delayed_reach.yaml --dataset=datasets/dr30 --dataset=datasets/dr60
+    armdata pretrain recipes/pretrain_grasp.yaml --resume=true          # continue from the last checkpoint
+
+The recipe is a YAML file parsed by draccus into `PretrainConfig` (the command line spells the same fields;
+`--policy.<field>` reaches the model config, `TXLConfig`). What one epoch does:
+
+* Every training episode is played in order, segment after segment (`segment_len` steps), by one of `lanes`
+  parallel lanes (the batch). The Transformer-XL memory (mem_len stop-gradient states per layer) is carried from
+  one segment to the next and cleared when a lane starts a new episode; episodes never share a segment. One Adam
+  step per segment batch, on the cross-entropy of formula 17 over the valid steps.
+* Validation episodes (a seeded split by episode, `val_fraction`) are played the same way without gradients.
+* The learning rate follows Table 1's rule (default): halved after `lr_patience` epochs without validation
+  improvement. `lr_schedule: step` halves it every `lr_patience` epochs regardless, which is what Table 1's
+  numbers literally show.
+
+Output (`output`): the policy folder of the best validation epoch (config.json, model.safetensors, processor
+files with the cleaning statistics and command bins), plus
+  training/history.json, loss_curve.png (paper Figure 3), lr_table.md (Table 1), pretrain_config.json
+  checkpoints/epoch_NNN/{pretrained_model/ (a policy folder), training_state/ (optimizer, scheduler, RNG)}
+Resuming from a checkpoint reproduces the uninterrupted run's curve exactly (same seed, same machine).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from armdata.errors import ConfigError, check, check_choice
+from policies.txl.configuration_txl import TXLConfig
+
+SCHEDULES = ("plateau", "step", "constant")
+CHECKPOINTS_DIR = "checkpoints"
+PRETRAINED_MODEL_DIR = "pretrained_model"
+TRAINING_STATE_DIR = "training_state"
+TRAINING_REPORT_DIR = "training"
+TRAINING_STATE_FILE = "training_state.json"
+
+
+@dataclass
+class PretrainConfig:
+    dataset: list[str] = field(default_factory=list)  # dataset roots built by `armdata build`; the first is the reference
+    output: str = "out/policy"  # policy folder to write (with training/ and checkpoints/ inside)
+    epochs: int = 15  # Figure 3 / Table 1 span 15 epochs
+    lanes: int = 16  # episodes processed in parallel: the batch
+    segment_len: int = 32  # steps per segment; the memory carries mem_len steps across segments
+    val_fraction: float = 0.1  # share of each dataset's episodes held out for validation (split by episode)
+    seed: int = 0
+    lr: float = 1e-3  # Adam (paper 3.2.3)
+    lr_schedule: str = "plateau"  # "plateau" | "step" | "constant" (see the module docstring)
+    lr_patience: int = 5  # epochs without validation improvement before halving (Table 1: 5)
+    lr_factor: float = 0.5
+    lr_threshold: float = 1e-4  # relative improvement that counts as "better"
+    grad_clip: float = 1.0  # max gradient norm (0 = off)
+    threads: int = 0  # torch CPU threads (0 = torch's default)
+    keep_checkpoints: int = 2  # newest checkpoints kept (the best epoch is also kept as the output folder)
+    resume: bool = False  # continue from output/checkpoints/ (the recipe must match, except epochs)
+    progress: bool = True  # tqdm bar with loss and samples/s
+    policy: TXLConfig = field(default_factory=TXLConfig)
+
+    def __post_init__(self):
+        if isinstance(self.dataset, str):
+            self.dataset = [self.dataset]
+        check(isinstance(self.dataset, list) and all(isinstance(d, str) and d for d in self.dataset),
+              "dataset", self.dataset, "one or more dataset paths (--dataset=PATH, repeatable)")
+        for name in ("epochs", "lanes", "segment_len", "lr_patience"):
+            v = getattr(self, name)
+            check(isinstance(v, int) and not isinstance(v, bool) and v >= 1, name, v, "an integer >= 1")
+        check(0 <= self.val_fraction < 1, "val_fraction", self.val_fraction, "a number in [0, 1)")
+        check(self.lr > 0, "lr", self.lr, "> 0")
+        check_choice("lr_schedule", self.lr_schedule, SCHEDULES)
+        check(0 < self.lr_factor < 1, "lr_factor", self.lr_factor, "a number in (0, 1)")
+        check(self.lr_threshold >= 0, "lr_threshold", self.lr_threshold, ">= 0")
+        check(self.grad_clip >= 0, "grad_clip", self.grad_clip, ">= 0 (0 = off)")
+        check(isinstance(self.threads, int) and self.threads >= 0, "threads", self.threads, "an integer >= 0")
+        check(isinstance(self.keep_checkpoints, int) and self.keep_checkpoints >= 1, "keep_checkpoints",
+              self.keep_checkpoints, "an integer >= 1")
+
+
+class TrainingDivergedError(RuntimeError):
+    """The loss became NaN or infinite."""
+
+
+# ================================================================================================================
+# Learning-rate schedule (Table 1)
+# ================================================================================================================
+
+
+@dataclass
+class LRSchedule:
+    """Per-epoch learning rate: "plateau" halves it after `patience` epochs without a validation improvement
+    (ReduceLROnPlateau with its counter reset after each cut), "step" every `patience` epochs, "constant" never."""
+
+    mode: str
+    lr: float
+    factor: float = 0.5
+    patience: int = 5
+    threshold: float = 1e-4
+    best: float = math.inf
+    bad_epochs: int = 0
+    epochs: int = 0
+
+    def step(self, val_loss: float) -> float:
+        """End of an epoch with validation loss `val_loss`: the learning rate for the next epoch."""
+        self.epochs += 1
+        improved = val_loss < self.best * (1 - self.threshold) if math.isfinite(self.best) else True
+        if improved:
+            self.best, self.bad_epochs = val_loss, 0
+        else:
+            self.bad_epochs += 1
+        if self.mode == "plateau" and self.bad_epochs >= self.patience:
+            self.lr *= self.factor
+            self.bad_epochs = 0
+        elif self.mode == "step" and self.epochs % self.patience == 0:
+            self.lr *= self.factor
+        return self.lr
+
+    def state_dict(self) -> dict:
+        return {"mode": self.mode, "lr": self.lr, "factor": self.factor, "patience": self.patience,
+                "threshold": self.threshold, "best": None if not math.isfinite(self.best) else self.best,
+                "bad_epochs": self.bad_epochs, "epochs": self.epochs}
+
+    @classmethod
+    def from_state_dict(cls, d: dict) -> LRSchedule:
+        return cls(**{**d, "best": math.inf if d["best"] is None else d["best"]})
+
+
+# ================================================================================================================
+# Epochs
+# ================================================================================================================
+
+
+def run_epoch(policy, episodes, *, lanes: int, seg_len: int, optimizer=None, grad_clip: float = 0.0,
+              order: np.ndarray | None = None, epoch: int = 0, progress: bool = False, desc: str = "") -> dict:
+    """One pass over `episodes` in lanes of consecutive segments; trains when `optimizer` is given.
+
+    Returns {"loss": mean CE over valid steps, "per_head": [...], "samples": valid steps, "seconds": wall time}.
+    """
+    import torch
+
+    from policies.txl.data import iterate_segments, plan_lanes
+    from policies.txl.modeling_txl import TXLMemory
+
+    if not episodes:
+        return {"loss": float("nan"), "per_head": [], "samples": 0, "seconds": 0.0}
+    train = optimizer is not None
+    policy.train(train)
+    n_lanes = min(lanes, len(episodes))
+    plan = plan_lanes([len(e) for e in episodes], lanes, seg_len, np.arange(len(episodes)) if order is None
+                      else order)
+    n_segments = max(sum(-(-len(episodes[i]) // seg_len) for i in lane) for lane in plan)
+    memory = TXLMemory.empty(policy.config, n_lanes)
+    total, total_heads, n_total = 0.0, None, 0
+    t0 = time.perf_counter()
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=n_segments, desc=desc, unit="seg", leave=False, dynamic_ncols=True, file=sys.stderr)
+    with torch.set_grad_enabled(train):
+        for i, batch in enumerate(iterate_segments(episodes, lanes, seg_len, order)):
+            memory.reset_lanes(torch.from_numpy(batch.reset))
+            n = batch.n_valid
+            if n:
+                states = torch.from_numpy(batch.states)
+                actions = torch.from_numpy(batch.actions)
+                valid = torch.from_numpy(batch.valid)
+                loss, per_head, memory = policy.forward_segment(states, actions, valid, memory)
+                if not torch.isfinite(loss):
+                    lr = optimizer.param_groups[0]["lr"] if train else None
+                    raise TrainingDivergedError(
+                        f"{'training' if train else 'validation'} loss is {loss.item()} at epoch {epoch + 1}, "
+                        f"segment {i + 1} (lr {lr}): training stopped. Try a lower --lr, --grad_clip=1, or check "
+                        "the dataset's observation.state for extreme values")
+                if train:
+                    optimizer.zero_grad(set_to_none=True)
+                    loss.backward()
+                    if grad_clip > 0:
+                        torch.nn.utils.clip_grad_norm_(policy.parameters(), grad_clip)
+                    optimizer.step()
+                total += loss.item() * n
+                total_heads = per_head * n if total_heads is None else total_heads + per_head * n
+                n_total += n
+            if bar is not None:
+                dt = time.perf_counter() - t0
+                bar.set_postfix(loss=f"{total / max(n_total, 1):.4f}", samples_s=f"{n_total / max(dt, 1e-9):.0f}")
+                bar.update(1)
+    if bar is not None:
+        bar.close()
+    return {"loss": total / max(n_total, 1), "per_head": (total_heads / max(n_total, 1)).tolist()
+            if total_heads is not None else [], "samples": n_total, "seconds": time.perf_counter() - t0}
+
+
+# ================================================================================================================
+# Checkpoints
+# ================================================================================================================
+
+
+def _write_policy(path: Path, policy, pre, post) -> None:
+    """Write a policy folder atomically: into a sibling temp dir, then swap the files in."""
+    from policies.txl.folder import save_policy_folder
+
+    path = Path(path)
+    tmp = path.parent / f".{path.name}.tmp"
+    shutil.rmtree(tmp, ignore_errors=True)
+    save_policy_folder(tmp, policy, pre, post)
+    path.mkdir(parents=True, exist_ok=True)
+    for f in tmp.iterdir():
+        os.replace(f, path / f.name)
+    tmp.rmdir()
+
+
+def save_checkpoint(out: Path, epoch: int, policy, pre, post, optimizer, state: dict, keep: int) -> Path:
+    from lerobot.optim.optimizers import save_optimizer_state
+    from lerobot.utils.random_utils import save_rng_state
+
+    ckpt = out / CHECKPOINTS_DIR / f"epoch_{epoch:03d}"
+    tmp = ckpt.parent / f".{ckpt.name}.tmp"
+    shutil.rmtree(tmp, ignore_errors=True)
+    (tmp / TRAINING_STATE_DIR).mkdir(parents=True)
+    from policies.txl.folder import save_policy_folder
+
+    save_policy_folder(tmp / PRETRAINED_MODEL_DIR, policy, pre, post)
+    save_optimizer_state(optimizer, tmp / TRAINING_STATE_DIR)
+    save_rng_state(tmp / TRAINING_STATE_DIR)
+    (tmp / TRAINING_STATE_DIR / TRAINING_STATE_FILE).write_text(json.dumps(state, indent=1))
+    shutil.rmtree(ckpt, ignore_errors=True)
+    os.replace(tmp, ckpt)
+    for old in sorted(ckpt.parent.glob("epoch_*"))[:-keep]:
+        shutil.rmtree(old, ignore_errors=True)
+    return ckpt
+
+
+def latest_checkpoint(out: Path) -> Path | None:
+    ckpts = sorted((Path(out) / CHECKPOINTS_DIR).glob("epoch_[0-9][0-9][0-9]"))
+    return ckpts[-1] if ckpts else None
+
+
+def _comparable(cfg: PretrainConfig) -> dict:
+    import draccus
+
+    d = draccus.encode(cfg)
+    for k in ("epochs", "resume", "progress", "threads", "keep_checkpoints"):
+        d.pop(k, None)
+    return json.loads(json.dumps(d))  # tuples -> lists, as read back from JSON
+
+
+# ================================================================================================================
+# Report: Figure 3 and Table 1
+# ================================================================================================================
+
+
+def lr_table(history: list[dict]) -> str:
+    lines = ["| Epoch | Learning Rate | Training Loss | Validation Loss |", "|---:|---:|---:|---:|"]
+    for h in history:
+        lines.append(f"| {h['epoch']} | {h['lr']:.6g} | {h['train_loss']:.4f} | {h['val_loss']:.4f} |")
+    return "\n".join(lines)
+
+
+def plot_losses(history: list[dict], path: Path, title: str = "") -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    ep = [h["epoch"] for h in history]
+    fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=120)
+    ax.plot(ep, [h["train_loss"] for h in history], "o-", label="training loss")
+    if any(math.isfinite(h["val_loss"]) for h in history):
+        ax.plot(ep, [h["val_loss"] for h in history], "s-", label="validation loss")
+    ax.set_xlabel("epoch")
+    ax.set_ylabel("cross-entropy (sum over command heads)")
+    ax.set_xticks(ep if len(ep) <= 20 else ep[:: max(1, len(ep) // 15)])
+    ax.grid(alpha=0.3)
+    ax2 = ax.twinx()
+    ax2.step(ep, [h["lr"] for h in history], where="mid", color="gray", ls="--", lw=1, label="learning rate")
+    ax2.set_ylabel("learning rate", color="gray")
+    ax2.set_yscale("log")
+    ax2.tick_params(axis="y", colors="gray")
+    lines = ax.get_legend_handles_labels()
+    lines2 = ax2.get_legend_handles_labels()
+    ax.legend(lines[0] + lines2[0], lines[1] + lines2[1], loc="upper right")
+    ax.set_title(title or "Training and validation loss (cf. paper Figure 3)")
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def write_report(out: Path, history: list[dict], title: str = "") -> None:
+    rep = Path(out) / TRAINING_REPORT_DIR
+    rep.mkdir(parents=True, exist_ok=True)
+    (rep / "history.json").write_text(json.dumps(history, indent=1))
+    (rep / "lr_table.md").write_text(lr_table(history) + "\n")
+    plot_losses(history, rep / "loss_curve.png", title)
+
+
+# ================================================================================================================
+# Training
+# ================================================================================================================
+
+
+def pretrain(cfg: PretrainConfig) -> list[dict]:
+    """Run (or resume) pretraining as configured; returns the per-epoch history."""
+    import draccus
+    import torch
+    from lerobot.configs.types import FeatureType, PolicyFeature
+    from lerobot.optim.optimizers import load_optimizer_state
+    from lerobot.utils.random_utils import load_rng_state
+
+    from armdata.constants import ACTION, OBS_STATE
+    from policies.txl.data import load_datasets, split_episodes
+    from policies.txl.modeling_txl import TXLPolicy
+    from policies.txl.processor_txl import make_txl_pre_post_processors
+
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    out = Path(cfg.output)
+    ref, per_ds = load_datasets(cfg.dataset)
+    train_eps, val_eps = split_episodes(per_ds, cfg.val_fraction, cfg.seed)
+    if not train_eps:
+        raise ConfigError(f"dataset={cfg.dataset!r} is invalid: allowed datasets with at least one training "
+                          "episode after the validation split")
+
+    pcfg = cfg.policy
+    pcfg.input_features = {OBS_STATE: PolicyFeature(type=FeatureType.STATE, shape=(len(ref.state_names),))}
+    pcfg.output_features = {ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(ref.n_actions,))}
+    if pcfg.action_nvec and pcfg.action_nvec != ref.nvec:
+        raise ConfigError(f"policy.action_nvec={pcfg.action_nvec!r} is invalid: allowed the dataset's command "
+                          f"classes {ref.nvec} (or leave it empty)")
+    pcfg.action_nvec = ref.nvec
+    pcfg.validate_features()
+
+    torch.manual_seed(cfg.seed)
+    policy = TXLPolicy(pcfg)
+    pre, post = make_txl_pre_post_processors(pcfg, cleaning=ref.cleaning, codec=ref.codec)
+    optimizer = torch.optim.Adam(policy.parameters(), lr=cfg.lr)
+    sched = LRSchedule(cfg.lr_schedule, cfg.lr, cfg.lr_factor, cfg.lr_patience, cfg.lr_threshold)
+    history: list[dict] = []
+    start = 0
+    best_val = math.inf
+
+    if cfg.resume:
+        ckpt = latest_checkpoint(out)
+        if ckpt is None:
+            raise ConfigError(f"resume=True is invalid: allowed only with a checkpoint under {out / CHECKPOINTS_DIR}")
+        state = json.loads((ckpt / TRAINING_STATE_DIR / TRAINING_STATE_FILE).read_text())
+        if state["config"] != _comparable(cfg):
+            diff = sorted(k for k in set(state["config"]) | set(_comparable(cfg))
+                          if state["config"].get(k) != _comparable(cfg).get(k))
+            raise ConfigError(f"resume=True is invalid: allowed only with the recipe of {ckpt} "
+                              f"(these fields differ: {diff}; only epochs may change)")
+        loaded = TXLPolicy.from_pretrained(ckpt / PRETRAINED_MODEL_DIR)
+        policy.load_state_dict(loaded.state_dict())
+        optimizer = load_optimizer_state(optimizer, ckpt / TRAINING_STATE_DIR)
+        load_rng_state(ckpt / TRAINING_STATE_DIR)
+        sched = LRSchedule.from_state_dict(state["schedule"])
+        history, start, best_val = state["history"], state["epoch"], state["best_val"]
+        best_val = math.inf if best_val is None else best_val
+        print(f"[pretrain] resuming from {ckpt} (epoch {start} done)", file=sys.stderr)
+
+    out.mkdir(parents=True, exist_ok=True)
+    (out / TRAINING_REPORT_DIR).mkdir(exist_ok=True)
+    (out / TRAINING_REPORT_DIR / "pretrain_config.json").write_text(json.dumps(draccus.encode(cfg), indent=1))
+    (out / TRAINING_REPORT_DIR / "dataset_meta.json").write_text(json.dumps(
+        {"root": str(ref.root), "fps": ref.fps, "task": ref.task, "state_names": ref.state_names,
+         "datasets": [str(d) for d in cfg.dataset], "armdata": ref.armdata}, indent=1))
+    n_params = sum(p.numel() for p in policy.parameters())
+    print(f"[pretrain] {len(train_eps)} train / {len(val_eps)} val episodes "
+          f"({sum(map(len, train_eps))} / {sum(map(len, val_eps))} steps) from {len(cfg.dataset)} dataset(s); "
+          f"TXL {pcfg.n_layers}x{pcfg.d_model}, mem_len {pcfg.mem_len} (receptive field {pcfg.receptive_field} "
+          f"steps), {n_params / 1e3:.0f}k parameters; lanes {cfg.lanes} x segment {cfg.segment_len}",
+          file=sys.stderr)
+
+    for epoch in range(start, cfg.epochs):
+        for g in optimizer.param_groups:
+            g["lr"] = sched.lr
+        order = np.random.default_rng(np.random.SeedSequence(cfg.seed, spawn_key=(2, epoch))).permutation(
+            len(train_eps))
+        tr = run_epoch(policy, train_eps, lanes=cfg.lanes, seg_len=cfg.segment_len, optimizer=optimizer,
+                       grad_clip=cfg.grad_clip, order=order, epoch=epoch, progress=cfg.progress,
+                       desc=f"epoch {epoch + 1}/{cfg.epochs}")
+        va = run_epoch(policy, val_eps, lanes=cfg.lanes, seg_len=cfg.segment_len, epoch=epoch)
+        val_loss = va["loss"] if val_eps else tr["loss"]  # no validation split: the schedule follows training
+        rec = {"epoch": epoch + 1, "lr": sched.lr, "train_loss": tr["loss"], "val_loss": va["loss"],
+               "train_per_head": tr["per_head"], "val_per_head": va["per_head"], "train_samples": tr["samples"],
+               "samples_per_s": tr["samples"] / max(tr["seconds"], 1e-9), "seconds": tr["seconds"] + va["seconds"]}
+        history.append(rec)
+        sched.step(val_loss)
+        print(f"[pretrain] epoch {epoch + 1:3d}  lr {rec['lr']:.6g}  train {tr['loss']:.4f}  val {va['loss']:.4f}"
+              f"  {rec['samples_per_s']:.0f} samples/s  {rec['seconds']:.1f} s", file=sys.stderr)
+        if val_loss < best_val:
+            best_val = val_loss
+            _write_policy(out, policy, pre, post)  # the output folder holds the best epoch
+        state = {"epoch": epoch + 1, "history": history, "schedule": sched.state_dict(),
+                 "best_val": None if not math.isfinite(best_val) else best_val, "config": _comparable(cfg)}
+        save_checkpoint(out, epoch + 1, policy, pre, post, optimizer, state, cfg.keep_checkpoints)
+        write_report(out, history, title=f"TXL pretraining on {ref.task or ref.root.name} (cf. paper Figure 3)")
+    if not (out / "model.safetensors").is_file():  # e.g. every validation loss was NaN-free but not better
+        _write_policy(out, policy, pre, post)
+    return history
+
+
+def main(argv: list[str] | None = None) -> int:
+    """`armdata pretrain RECIPE [--field=value ...]` (`--dataset` may repeat)."""
+    import draccus
+
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] in ("-h", "--help"):
+        print(__doc__)
+        print("Fields (recipe keys / --field=value):")
+        try:
+            draccus.parse(PretrainConfig, args=["--help"])
+        except SystemExit:
+            pass
+        return 0
+    recipe, rest = argv[0], argv[1:]
+    if recipe.startswith("--"):
+        print("armdata pretrain: the first argument must be a recipe file (e.g. recipes/pretrain_grasp.yaml)",
+              file=sys.stderr)
+        return 2
+    if not Path(recipe).is_file():
+        print(f"armdata pretrain: recipe {recipe!r} not found", file=sys.stderr)
+        return 2
+    try:
+        args = _merge_dataset_args(rest)
+        cfg = draccus.parse(PretrainConfig, config_path=recipe, args=args)
+    except SystemExit as e:  # argparse: unknown option (already printed)
+        return int(e.code or 2)
+    except Exception as e:  # draccus decoding errors, wrapping our ConfigError from __post_init__
+        from policies.txl.folder import root_cause
+
+        print(f"armdata pretrain: {recipe}: {root_cause(e)}", file=sys.stderr)
+        return 2
+    try:
+        history = pretrain(cfg)
+    except (TrainingDivergedError, ConfigError, ValueError, FileNotFoundError) as e:
+        print(f"armdata pretrain: {e}", file=sys.stderr)
+        return 1
+    print(lr_table(history))
+    rep = Path(cfg.output) / TRAINING_REPORT_DIR
+    print(f"\npolicy folder: {cfg.output}\nloss curve:    {rep / 'loss_curve.png'}\ntable:         "
+          f"{rep / 'lr_table.md'}")
+    return 0
+
+
+def _merge_dataset_args(args: list[str]) -> list[str]:
+    """`--dataset=A --dataset B` (or `--dataset=[A,B]`) -> one `--dataset=[A,B]` for draccus."""
+    values, rest, i = [], [], 0
+    while i < len(args):
+        a = args[i]
+        if a == "--dataset" and i + 1 < len(args):
+            values.append(args[i + 1])
+            i += 2
+            continue
+        if a.startswith("--dataset="):
+            values.append(a.split("=", 1)[1])
+        else:
+            rest.append(a)
+        i += 1
+    if not values:
+        return rest
+    items = []
+    for v in values:
+        v = v.strip()
+        if v.startswith("[") and v.endswith("]"):
+            items += [x.strip().strip("'\"") for x in v[1:-1].split(",") if x.strip()]
+        else:
+            items.append(v)
+    return [*rest, "--dataset=" + json.dumps(items)]
+
+
+if __name__ == "__main__":
+    sys.exit(main())

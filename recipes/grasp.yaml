@@ -1,0 +1,30 @@
+# Grasp: pick up a cube and lift it (paper 4.1). `armdata build recipes/grasp.yaml` -> datasets/grasp/
+# Every field can be overridden on the command line, e.g. --episodes=4 --root=out/grasp --camera.enabled=true.
+name: grasp
+episodes: 100
+seed: 0
+env:
+  task:
+    type: grasp
+  sim:
+    control_hz: 10  # = the dataset's fps
+  actions:
+    bins: 11
+  sensors:  # simulated sensor imperfections, for the cleaning stage to remove (paper 3.1.1)
+    noise_std: 0.01
+    dropout_prob: 0.02
+    dropout_burst: 3
+    spike_prob: 0.002
+cleaning:
+  interpolate: true
+  max_missing_ratio: 0.3
+  outliers: clip
+  iqr_k: 1.5
+  sigma_k: 3.0
+  exempt: [object_pos, object_yaw]  # exact task information: not outliers
+camera:
+  enabled: false
+  names: [front]
+  width: 96
+  height: 96
+workers: 0  # all cores

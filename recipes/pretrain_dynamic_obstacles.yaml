@@ -1,0 +1,25 @@
+# Cross-entropy pretraining of the Transformer-XL policy (paper 3.2.3) on scripted DynamicObstacles: reach the goal while 2-3 obstacles move.
+#   armdata pretrain recipes/pretrain_dynamic_obstacles.yaml [--dataset=PATH ...] [--epochs=N] [--output=DIR] [--policy.d_model=..]
+# Fields: policies/txl/train.py (PretrainConfig) and policies/txl/configuration_txl.py (TXLConfig).
+dataset: [datasets/dynamic_obstacles]        # built by: armdata build recipes/dynamic_obstacles.yaml
+output: out/policy_dynamic_obstacles
+epochs: 15                    # the span of the paper's Figure 3 / Table 1
+lanes: 16                     # episodes in parallel (the batch)
+segment_len: 32               # steps per segment; the memory carries mem_len steps across segments
+val_fraction: 0.1             # validation episodes (split by episode)
+seed: 0
+lr: 0.001                     # Adam
+lr_schedule: plateau          # halve after lr_patience epochs without validation improvement (Table 1)
+lr_patience: 5
+lr_factor: 0.5
+grad_clip: 1.0
+policy:
+  d_model: 128
+  n_layers: 4
+  n_heads: 4
+  d_head: 32
+  d_inner: 512
+  mem_len: 256
+  dropout: 0.1
+  dropatt: 0.0
+  gating: residual            # or gru (GTrXL, gate_bias 2)

@@ -1,0 +1,203 @@
+"""`armdata build` end to end on the real simulator: deterministic, parallel, resumable, honest about failures."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+from dataset_helpers import DIRTY, build_ok, write_recipe
+
+from armdata.constants import ARMDATA_META, OBS_STATE, SUCCESS
+from armdata.dataset.build import main, staging_root
+from armdata.dataset.validate import validate_dataset
+
+SHORT_DR = {"type": "delayed_reach", "delay_s": 2.0}  # ~110 frames per episode
+
+
+def dataset_files(root: Path) -> dict[str, bytes]:
+    """Every file of a dataset, with the fields that say where, how fast and from which commit it was built
+    blanked (root, workers, git commit)."""
+    out = {}
+    for p in sorted(root.rglob("*")):
+        if p.is_file():
+            rel = str(p.relative_to(root))
+            data = p.read_bytes()
+            if rel == ARMDATA_META:
+                meta = json.loads(data)
+                meta["recipe"]["root"] = meta["recipe"]["workers"] = None
+                meta["git_commit"] = meta["git_dirty"] = None  # the code may be committed between two builds
+                data = json.dumps(meta, sort_keys=True).encode()
+            elif rel == "meta/recipe.yaml":
+                data = b"\n".join(ln for ln in data.splitlines() if not ln.startswith((b"root:", b"workers:")))
+            out[rel] = data
+    return out
+
+
+def assert_same_dataset(a: Path, b: Path) -> None:
+    fa, fb = dataset_files(a), dataset_files(b)
+    assert sorted(fa) == sorted(fb)
+    differ = [k for k in fa if fa[k] != fb[k]]
+    assert differ == [], f"files differ: {differ}"
+
+
+def test_small_build_is_valid_loads_in_lerobot_and_records_provenance(grasp_dataset):
+    from lerobot.datasets import LeRobotDataset
+
+    assert validate_dataset(grasp_dataset) == []
+    ds = LeRobotDataset("local/grasp_small", root=grasp_dataset)
+    assert ds.num_episodes == 3
+    meta = json.loads((grasp_dataset / ARMDATA_META).read_text())
+    assert [e["success"] for e in meta["episodes"]] == [True] * 3  # failed episodes are excluded by default
+    assert all(isinstance(e["seed"], int) for e in meta["episodes"])
+    assert meta["recipe"]["episodes"] == 3 and meta["recipe"]["env"]["task"]["type"] == "grasp"
+    assert {"lerobot", "mujoco", "armdata", "numpy"} <= set(meta["versions"])
+    assert "git_commit" in meta and meta["actions"]["bins"] == 11
+    # the dead tcp_acc channels (~90 % NaN) are dropped by formula 2
+    dropped = [c["name"] for c in meta["cleaning"]["report"]["channels"] if c["dropped"]]
+    assert dropped == ["tcp_acc.x", "tcp_acc.y", "tcp_acc.z"]
+    assert ds.meta.features[OBS_STATE]["names"] == meta["cleaning"]["stats"]["names_out"]
+    state = np.stack([ds[i][OBS_STATE].numpy() for i in range(0, len(ds), 7)])
+    assert np.isfinite(state).all() and state.min() >= 0 and state.max() <= 1
+    assert (grasp_dataset / "README.md").is_file() and (grasp_dataset / "meta/recipe.yaml").is_file()
+    assert not staging_root(grasp_dataset).exists()  # staging is removed once the dataset is in place
+
+
+def test_rebuilding_the_same_recipe_is_a_no_op_and_the_stored_recipe_rebuilds_it(grasp_dataset, tmp_path,
+                                                                                  capsys):
+    before = dataset_files(grasp_dataset)
+    recipe = grasp_dataset / "meta/recipe.yaml"
+    assert main([str(recipe)]) == 0
+    assert "up to date" in capsys.readouterr().err
+    assert dataset_files(grasp_dataset) == before
+    build_ok(recipe, f"--root={tmp_path / 'again'}", "--workers=2")  # same dataset, elsewhere, 2 workers
+    assert_same_dataset(grasp_dataset, tmp_path / "again")
+
+
+def test_dataset_does_not_depend_on_the_number_of_workers(tmp_path):
+    recipe = write_recipe(tmp_path, "dr", SHORT_DR, episodes=4, env={"sensors": DIRTY})
+    build_ok(recipe, f"--root={tmp_path / 'w1'}", "--workers=1")
+    build_ok(recipe, f"--root={tmp_path / 'w2'}", "--workers=2")
+    assert_same_dataset(tmp_path / "w1", tmp_path / "w2")
+
+
+def test_failed_expert_episodes_are_excluded_or_kept_and_marked(tmp_path, capsys):
+    # 0.5 s is too short for the grasp expert: every attempt fails
+    recipe = write_recipe(tmp_path, "fail", {"type": "grasp", "max_seconds": 0.5, "time_threshold_s": 0.4},
+                          episodes=2, max_attempts=3)
+    assert main([str(recipe), f"--root={tmp_path / 'a'}"]) == 1
+    err = capsys.readouterr().err
+    assert "only 0 of the 2 episodes" in err and "0 of 3 attempts" in err and "--keep_failed=true" in err
+    assert not (tmp_path / "a").exists()
+    build_ok(recipe, f"--root={tmp_path / 'b'}", "--keep_failed=true")  # reuses the 3 staged attempts
+    meta = json.loads((tmp_path / "b" / ARMDATA_META).read_text())
+    assert [e["success"] for e in meta["episodes"]] == [False, False]
+    t = pq.read_table(tmp_path / "b/meta/episodes/chunk-000/file-000.parquet")
+    assert t.column("expert_success").to_pylist() == [False, False]
+    data = pq.read_table(tmp_path / "b/data/chunk-000/file-000.parquet", columns=[SUCCESS])
+    assert not any(data.column(SUCCESS).to_pylist())
+    assert "0 of 3 attempts" not in (tmp_path / "b/README.md").read_text()
+
+
+def test_camera_frames_in_the_dataset_are_the_rendered_ones(video_dataset):
+    from lerobot.datasets import LeRobotDataset
+
+    from armdata.dataset.recipe import parse_recipe
+    from armdata.rollout import episode_seed, run_expert_episode
+
+    assert validate_dataset(video_dataset) == []
+    ds = LeRobotDataset("local/grasp_video", root=video_dataset)
+    meta = json.loads((video_dataset / ARMDATA_META).read_text())
+    recipe = parse_recipe(video_dataset / "meta/recipe.yaml")
+    ep = run_expert_episode(recipe.env, episode_seed(recipe.seed, meta["episodes"][1]["attempt"]),
+                            cameras=("front", "wrist"), image_size=(32, 32))
+    start = meta["episodes"][0]["length"]
+    for t in (0, ep.length // 2, ep.length - 1):
+        for cam in ("front", "wrist"):
+            got = ds[start + t][f"observation.images.{cam}"].numpy().transpose(1, 2, 0) * 255
+            assert np.abs(got - ep.images[cam][t]).mean() < 8, (cam, t)
+
+
+def test_overwrite_replaces_a_different_dataset_only_once_the_new_one_is_complete(grasp_dataset, tmp_path):
+    import shutil
+
+    root = tmp_path / "ds"
+    shutil.copytree(grasp_dataset, root)
+    recipe = write_recipe(tmp_path, "other", SHORT_DR, episodes=1)
+    assert main([str(recipe), f"--root={root}"]) == 2  # refused
+    assert dataset_files(root) == dataset_files(grasp_dataset)
+    build_ok(recipe, f"--root={root}", "--overwrite=true")
+    assert json.loads((root / ARMDATA_META).read_text())["task"] == "delayed_reach"
+    assert validate_dataset(root) == []
+
+
+def _staged(root: Path) -> int:
+    return sum(1 for _ in staging_root(root).glob("*/ep-*/meta.json"))
+
+
+def test_kill_9_then_rerun_resumes_and_gives_the_same_dataset(tmp_path):
+    n = 24
+    recipe = write_recipe(tmp_path, "k", {"type": "delayed_reach", "delay_s": 5.0}, episodes=n,
+                          env={"sensors": DIRTY}, workers=2)
+    root = tmp_path / "k"
+    cmd = [sys.executable, "-m", "armdata.cli", "build", str(recipe), f"--root={root}"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
+    deadline = time.monotonic() + 120
+    while _staged(root) < 4 and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert proc.poll() is None, "the build finished before it could be killed"
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    # its workers die with it (no orphan keeps simulating and writing)
+    for _ in range(500):
+        try:
+            os.killpg(proc.pid, 0)
+        except ProcessLookupError:
+            break
+        time.sleep(0.01)
+    else:
+        os.killpg(proc.pid, signal.SIGKILL)
+        pytest.fail("worker processes outlived the killed build")
+    staged = _staged(root)
+    assert 4 <= staged < n
+    assert not root.exists()  # nothing half-written at the output path
+
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    assert f"simulated {n - staged} episodes" in done.stderr, done.stderr[-500:]  # the staged ones were reused
+    assert validate_dataset(root) == []
+
+    build_ok(recipe, f"--root={tmp_path / 'clean'}", "--workers=1")  # uninterrupted
+    assert_same_dataset(root, tmp_path / "clean")
+
+
+def test_ctrl_c_stops_the_build_and_a_rerun_resumes(tmp_path):
+    recipe = write_recipe(tmp_path, "c", {"type": "delayed_reach", "delay_s": 5.0}, episodes=24, workers=2)
+    root = tmp_path / "c"
+    cmd = [sys.executable, "-m", "armdata.cli", "build", str(recipe), f"--root={root}"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
+    while _staged(root) < 2 and proc.poll() is None:
+        time.sleep(0.01)
+    os.killpg(proc.pid, signal.SIGINT)  # what the terminal does: the whole foreground group
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130 and "rerun the same command to resume" in err
+    assert not root.exists() and _staged(root) >= 2
+    build_ok(recipe, f"--root={root}")
+    assert validate_dataset(root) == []
+
+
+def test_a_suite_builds_every_member(tmp_path):
+    write_recipe(tmp_path, "dr", SHORT_DR, episodes=1)
+    suite = tmp_path / "suite.yaml"
+    suite.write_text("suite: s\nmembers:\n  - {recipe: dr.yaml, name: dr_2}\n"
+                     "  - {recipe: dr.yaml, name: dr_3, args: ['--env.task.delay_s=3']}\n")
+    build_ok(suite, f"--root={tmp_path / 'out'}")
+    for name, delay in (("dr_2", 2.0), ("dr_3", 3.0)):
+        meta = json.loads((tmp_path / "out" / name / ARMDATA_META).read_text())
+        assert meta["recipe"]["env"]["task"]["delay_s"] == delay and meta["recipe"]["name"] == name

@@ -1,0 +1,231 @@
+"""`armdata validate` names every way a real dataset can be broken (each corruption LeRobot would load silently
+or fail on confusingly), and reports all problems at once."""
+
+import json
+import shutil
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+
+from armdata.constants import ARMDATA_META, OBS_STATE
+from armdata.dataset.validate import main, validate_dataset
+
+DATA = "data/chunk-000/file-000.parquet"
+EPISODES = "meta/episodes/chunk-000/file-000.parquet"
+FRONT = "videos/observation.images.front/chunk-000/file-000.mp4"
+
+
+def edit_parquet(path, fn):
+    t = pq.read_table(path)
+    t = fn(t)
+    pq.write_table(t, path)
+
+
+def set_column(t: pa.Table, name: str, values) -> pa.Table:
+    i = t.column_names.index(name)
+    return t.set_column(i, t.schema.field(i), pa.array(values, type=t.schema.field(i).type))
+
+
+def edit_json(path, fn):
+    d = json.loads(path.read_text())
+    fn(d)
+    path.write_text(json.dumps(d))
+
+
+def _index_restarts(root):
+    edit_parquet(root / DATA, lambda t: set_column(t, "index", t.column("frame_index").to_numpy()))
+
+
+def _timestamps_doubled(root):
+    edit_parquet(root / DATA, lambda t: set_column(t, "timestamp", t.column("timestamp").to_numpy() * 2))
+
+
+def _total_frames_too_small(root):
+    edit_json(root / "meta/info.json", lambda d: d.update(total_frames=d["total_frames"] - 10))
+
+
+def _total_episodes_wrong(root):
+    edit_json(root / "meta/info.json", lambda d: d.update(total_episodes=5))
+
+
+def _tasks_without_pandas_index(root):
+    t = pq.read_table(root / "meta/tasks.parquet")
+    pq.write_table(t.replace_schema_metadata(None), root / "meta/tasks.parquet")
+
+
+def _episode_length_wrong(root):
+    edit_parquet(root / EPISODES, lambda t: set_column(t, "length", t.column("length").to_numpy() + [1, 0]))
+
+
+def _episode_boundary_shifted(root):
+    def shift(t):
+        t = set_column(t, "dataset_from_index", t.column("dataset_from_index").to_numpy() + [0, 3])
+        return set_column(t, "dataset_to_index", t.column("dataset_to_index").to_numpy() + [3, 0])
+
+    edit_parquet(root / EPISODES, shift)
+
+
+def _episode_index_gap(root):
+    edit_parquet(root / DATA, lambda t: set_column(t, "episode_index", t.column("episode_index").to_numpy() * 2))
+
+
+def _frame_index_wrong(root):
+    edit_parquet(root / DATA, lambda t: set_column(t, "frame_index", np.arange(t.num_rows)))
+
+
+def _stats_missing(root):
+    edit_json(root / "meta/stats.json", lambda d: d.pop("next.reward"))
+
+
+def _stats_inconsistent(root):
+    edit_json(root / "meta/stats.json", lambda d: d["action"].update(max=[x + 5 for x in d["action"]["max"]]))
+
+
+def _video_too_short(root):
+    """Re-encode the camera's file with only the first episode's frames: the second has none left."""
+    from armdata.dataset.video import encode_video
+
+    n = json.loads((root / ARMDATA_META).read_text())["episodes"][0]["length"]
+    encode_video(np.zeros((n, 32, 32, 3), np.uint8), root / FRONT, fps=10)
+
+
+def _video_missing(root):
+    (root / FRONT).unlink()
+
+
+def _nan_in_state(root):
+    def poke(t):
+        s = np.stack(t.column(OBS_STATE).to_numpy(zero_copy_only=False)).copy()
+        s[3, 0] = np.nan
+        return set_column(t, OBS_STATE, list(s))
+
+    edit_parquet(root / DATA, poke)
+
+
+def _state_out_of_range(root):
+    def poke(t):
+        s = np.stack(t.column(OBS_STATE).to_numpy(zero_copy_only=False)).copy()
+        s[5, 1] = 1.5
+        return set_column(t, OBS_STATE, list(s))
+
+    edit_parquet(root / DATA, poke)
+
+
+def _state_not_the_cleaning_transform(root):
+    edit_json(root / ARMDATA_META, lambda d: d["cleaning"]["stats"].update(
+        max=[x + 1 for x in d["cleaning"]["stats"]["max"]]))
+
+
+def _provenance_missing(root):
+    (root / ARMDATA_META).unlink()
+
+
+def _provenance_incomplete(root):
+    edit_json(root / ARMDATA_META, lambda d: [d.pop(k) for k in ("git_commit", "versions")])
+
+
+def _recipe_tampered(root):
+    edit_json(root / ARMDATA_META, lambda d: d["recipe"].update(episodes=99))
+
+
+def _card_missing(root):
+    (root / "README.md").unlink()
+
+
+def _data_footer_missing(root):
+    p = root / DATA
+    p.write_bytes(p.read_bytes()[:-100])
+
+
+def _action_out_of_range(root):
+    def poke(t):
+        a = np.stack(t.column("action").to_numpy(zero_copy_only=False)).copy()
+        a[0, 0] = 99
+        return set_column(t, "action", list(a))
+
+    edit_parquet(root / DATA, poke)
+
+
+def _done_missing_on_last_frame(root):
+    edit_parquet(root / DATA, lambda t: set_column(t, "next.done", np.zeros(t.num_rows, bool)))
+
+
+def _schema_dtype_changed(root):
+    edit_parquet(root / DATA, lambda t: t.set_column(t.column_names.index("next.reward"), "next.reward",
+                                                      t.column("next.reward").cast(pa.float64())))
+
+
+def _info_version(root):
+    edit_json(root / "meta/info.json", lambda d: d.update(codebase_version="v2.1"))
+
+
+CORRUPTIONS = {
+    # name: (corrupt, tag, words that must appear in one reported problem)
+    "index restarting per episode": (_index_restarts, "index", "global index"),
+    "timestamps != frame_index / fps": (_timestamps_doubled, "timestamps", "frame_index / fps"),
+    "total_frames too small": (_total_frames_too_small, "info", "total_frames"),
+    "total_episodes wrong": (_total_episodes_wrong, "info", "total_episodes"),
+    "tasks table without its pandas index": (_tasks_without_pandas_index, "tasks", "pandas index"),
+    "episode length against meta": (_episode_length_wrong, "episodes", "length"),
+    "episode boundaries against meta": (_episode_boundary_shifted, "episodes", "dataset_from_index"),
+    "episode_index not contiguous": (_episode_index_gap, "episodes", "episode_index"),
+    "frame_index not restarting": (_frame_index_wrong, "episodes", "frame_index"),
+    "stats missing a feature": (_stats_missing, "stats", "next.reward"),
+    "stats inconsistent with the data": (_stats_inconsistent, "stats", "differs from the data"),
+    "video frames != episode length": (_video_too_short, "videos", "expected its length"),
+    "video file missing": (_video_missing, "videos", "missing"),
+    "NaN in the cleaned state": (_nan_in_state, "state", "NaN"),
+    "cleaned state out of [0, 1]": (_state_out_of_range, "state", "leaves [0, 1]"),
+    "state != stored cleaning transform": (_state_not_the_cleaning_transform, "state", "cleaning transform"),
+    "provenance file missing": (_provenance_missing, "provenance", "armdata.json"),
+    "provenance incomplete": (_provenance_incomplete, "provenance", "git_commit"),
+    "recipe does not match its hash": (_recipe_tampered, "provenance", "recipe_hash"),
+    "dataset card missing": (_card_missing, "provenance", "README.md"),
+    "parquet without footer": (_data_footer_missing, "files", "cannot be read"),
+    "action outside the codec's bins": (_action_out_of_range, "actions", "bins"),
+    "done not on the last frame": (_done_missing_on_last_frame, "episodes", "next.done"),
+    "column dtype != feature": (_schema_dtype_changed, "schema", "next.reward"),
+    "codebase version": (_info_version, "info", "codebase_version"),
+}
+
+
+def test_the_intact_dataset_is_valid(video_dataset, capsys):
+    assert validate_dataset(video_dataset) == []
+    assert main([str(video_dataset)]) == 0
+    assert "valid" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("name", list(CORRUPTIONS))
+def test_each_corruption_is_detected_and_named(name, video_copy, capsys):
+    corrupt, tag, words = CORRUPTIONS[name]
+    corrupt(video_copy)
+    problems = validate_dataset(video_copy)
+    assert any(p.startswith(f"[{tag}]") and words in p for p in problems), problems
+    assert main([str(video_copy)]) == 1
+    assert any(words in line for line in capsys.readouterr().out.splitlines())
+
+
+def test_every_problem_is_reported_not_just_the_first(video_copy):
+    for name in ("index restarting per episode", "tasks table without its pandas index",
+                 "NaN in the cleaned state", "dataset card missing", "stats missing a feature"):
+        CORRUPTIONS[name][0](video_copy)
+    tags = {p.split("]")[0] + "]" for p in validate_dataset(video_copy)}
+    assert {"[index]", "[tasks]", "[state]", "[provenance]", "[stats]"} <= tags
+
+
+def test_a_missing_directory_is_reported(tmp_path, capsys):
+    assert main([str(tmp_path / "nope")]) == 1
+    assert "not a directory" in capsys.readouterr().out
+
+
+def test_the_corruptions_lerobot_loads_silently_are_real(video_copy, tmp_path):
+    """The reason for the validator: LeRobot 0.6.1 loads these without complaint."""
+    from lerobot.datasets import LeRobotDataset
+
+    bad = tmp_path / "bad"
+    shutil.copytree(video_copy, bad)
+    _total_frames_too_small(bad)
+    ds = LeRobotDataset("local/x", root=bad)
+    assert len(ds) == json.loads((bad / "meta/info.json").read_text())["total_frames"]  # truncated, silently
