@@ -1,7 +1,9 @@
 #!/usr/bin/env bash
 # Creates .venv on first use with a Python >= 3.12 and installs the project into it (editable, with dev extras).
-# Sourced by ./run.sh; safe to re-run: it only reinstalls when pyproject.toml changed.
-set -euo pipefail
+# Source it (`source scripts/env.sh`) to use `armdata` in a shell; ./run.sh does. Safe to re-run: it only
+# reinstalls when pyproject.toml changed. It leaves the caller's shell options alone.
+_armdata_env() {
+    local ROOT VENV PY STAMP
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 VENV="$ROOT/.venv"
 
@@ -33,9 +35,9 @@ find_python() {
 }
 
 if [ ! -x "$VENV/bin/python" ]; then
-    PY=$(find_python) || { echo "error: need Python >= 3.12 (set \$PYTHON, or install python3.12)" >&2; exit 1; }
+    PY=$(find_python) || { echo "error: need Python >= 3.12 (set \$PYTHON, or install python3.12)" >&2; return 1; }
     echo "[env] creating $VENV with $PY ($("$PY" --version))" >&2
-    "$PY" -m venv "$VENV"
+    "$PY" -m venv "$VENV" || return 1
     "$VENV/bin/python" -m pip install -q --upgrade pip >/dev/null 2>&1 || true
 fi
 STAMP="$VENV/.installed-$(sha1sum "$ROOT/pyproject.toml" | cut -c1-12)"
@@ -44,9 +46,11 @@ if [ ! -f "$STAMP" ]; then
     if ! "$VENV/bin/python" -m pip install -q -e "$ROOT[dev]" >"$VENV/pip-install.log" 2>&1; then
         tail -40 "$VENV/pip-install.log" >&2
         echo "error: installing the project failed (full log: $VENV/pip-install.log)" >&2
-        exit 1
+        return 1
     fi
     rm -f "$VENV"/.installed-*; touch "$STAMP"
 fi
-export PATH="$VENV/bin:$PATH"
+case ":$PATH:" in *":$VENV/bin:"*) ;; *) export PATH="$VENV/bin:$PATH" ;; esac
 export HF_HUB_OFFLINE=1 HF_DATASETS_OFFLINE=1 MUJOCO_GL="${MUJOCO_GL:-egl}" PYOPENGL_PLATFORM="${PYOPENGL_PLATFORM:-egl}"
+}
+_armdata_env || { [ "${BASH_SOURCE[0]}" != "$0" ] && return 1 || exit 1; }

@@ -33,6 +33,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections import Counter
 from pathlib import Path
 
 import draccus
@@ -100,12 +101,12 @@ def _worker_init() -> None:
 
 
 def simulate_attempt(store_dir: str, env_cfg, seed_base: int, attempt: int, cameras: tuple[str, ...],
-                     image_size: tuple[int, int], fps: int) -> tuple[int, bool, int]:
+                     image_size: tuple[int, int], fps: int, video: dict | None) -> tuple[int, bool, int]:
     """Simulate and stage one expert attempt; returns (attempt, success, length)."""
     from armdata.rollout import episode_seed, run_expert_episode
 
     ep = run_expert_episode(env_cfg, episode_seed(seed_base, attempt), cameras=cameras, image_size=image_size)
-    staged = EpisodeStore(Path(store_dir)).save(attempt, ep, fps)
+    staged = EpisodeStore(Path(store_dir)).save(attempt, ep, fps, video)
     return attempt, staged.success, staged.length
 
 
@@ -123,6 +124,22 @@ class _InlineExecutor(cf.Executor):
 
 def n_workers(recipe: RecipeConfig) -> int:
     return recipe.workers or len(os.sched_getaffinity(0))
+
+
+def make_executor(workers: int) -> cf.Executor:
+    """The build's workers: this process for 1, else fresh 'spawn' processes (MuJoCo + EGL are not fork-safe)."""
+    if workers == 1:
+        return _InlineExecutor()
+    return cf.ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
+                                  initializer=_worker_init)
+
+
+def stop_executor(executor: cf.Executor) -> None:
+    """Kill the episodes in flight (Ctrl-C, an error): their attempts are simply simulated again next time."""
+    if isinstance(executor, cf.ProcessPoolExecutor):
+        for p in list((executor._processes or {}).values()):
+            with contextlib.suppress(Exception):
+                p.kill()
 
 
 def _progress(total: int, initial: int, enabled: bool):
@@ -155,6 +172,11 @@ def simulate(recipe: RecipeConfig, store: EpisodeStore, *, progress: bool = True
     cameras = recipe.camera.active
     image_size = (recipe.camera.width, recipe.camera.height)
     args = (str(store.directory), recipe.env, recipe.seed)
+    video = None
+    if cameras:
+        from armdata.dataset.video import encoder_settings
+
+        video = encoder_settings()
     pending: dict[cf.Future, int] = {}
     bar = _progress(target, min(target, sum(kept(a) for a in done)), progress)
     t0, n_new = time.monotonic(), 0
@@ -163,21 +185,21 @@ def simulate(recipe: RecipeConfig, store: EpisodeStore, *, progress: bool = True
         ahead = sum(1 for b in done if b < a and kept(b)) + sum(1 for b in pending.values() if b < a)
         return ahead < target
 
-    executor = (_InlineExecutor() if workers == 1 else
-                cf.ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
-                                       initializer=_worker_init))
+    executor = make_executor(workers)
     try:
         while (sel := selection()) is None or len(sel) < target:
             candidates = (a for a in range(limit) if a not in done and a not in pending.values())
             for a in candidates:
                 if len(pending) >= 2 * workers or not needed(a):
                     break
-                pending[executor.submit(simulate_attempt, *args, a, cameras, image_size, recipe.fps)] = a
+                pending[executor.submit(simulate_attempt, *args, a, cameras, image_size, recipe.fps, video)] = a
             if not pending:
                 n_ok = sum(done[a].success for a in done)
+                why = Counter(done[a].reason for a in done if not done[a].success).most_common()
                 raise BuildError(
                     f"only {len(sel or [])} of the {target} episodes asked for: the expert succeeded in {n_ok} of "
-                    f"{len(done)} attempts (max_attempts={limit}). Raise --max_attempts, or pass "
+                    f"{len(done)} attempts (max_attempts={limit}; failures: "
+                    f"{', '.join(f'{r} x{n}' for r, n in why)}). Raise --max_attempts, or pass "
                     "--keep_failed=true to keep failed episodes (marked as failed)")
             finished, _ = cf.wait(list(pending), return_when=cf.FIRST_COMPLETED)
             for f in finished:
@@ -192,10 +214,7 @@ def simulate(recipe: RecipeConfig, store: EpisodeStore, *, progress: bool = True
     except BaseException:
         for f in pending:
             f.cancel()
-        if isinstance(executor, cf.ProcessPoolExecutor):
-            for p in list((executor._processes or {}).values()):  # stop episodes in flight now
-                with contextlib.suppress(Exception):
-                    p.kill()
+        stop_executor(executor)
         raise
     finally:
         executor.shutdown(wait=True, cancel_futures=True)
@@ -325,8 +344,10 @@ def build(recipe: RecipeConfig, *, progress: bool = True) -> Path:
             "simulation_key": key,
             **provenance(),
             "episodes": [{"episode_index": i, "attempt": e.attempt, "seed": e.seed, "success": e.success,
-                          "length": e.length} for i, e in enumerate(episodes)],
-            "attempts": {"total": len(attempts), "succeeded": sum(e.success for e in attempts)},
+                          "length": e.length, **({"reason": e.reason} if not e.success else {})}
+                         for i, e in enumerate(episodes)],
+            "attempts": {"total": len(attempts), "succeeded": sum(e.success for e in attempts),
+                         "failure_reasons": dict(Counter(e.reason for e in attempts if not e.success))},
             "features": {OBS_STATE: stats.names_out, OBS_SENSORS: episodes[0].sensor_names},
             "cleaning": {"config": dataclasses.asdict(recipe.cleaning), "stats": stats.to_dict(),
                          "report": report.to_dict()},

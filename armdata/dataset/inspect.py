@@ -78,7 +78,7 @@ def plot_boxplots(raw: np.ndarray, state: np.ndarray, names_in: list[str], names
                                 rotation=90)
             ax.grid(axis="y", alpha=0.3)
     fig.suptitle(title, fontsize=11)
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0, 1, 1 - 0.35 / fig.get_figheight()))  # leave room for the title
     fig.savefig(path, dpi=110)
     plt.close(fig)
 

@@ -1,7 +1,8 @@
 """Finished episodes of a build, saved one by one so that an interrupted build resumes where it stopped.
 
-Layout: `<root>.partial/<simulation key>/ep-<attempt:06d>/` holding `arrays.npz` (every per-frame array of the
-Episode), one `<camera>.mp4` per camera (encoded by the worker that simulated the episode, with LeRobot's default
+Layout: `<root>.partial/<simulation key>/ep-<attempt:06d>/` holding `arrays.pkl` (every per-frame array of the
+Episode and its LeRobot-style stats, computed here in parallel rather than in the writer; a pickle, because
+parsing ten .npy headers costs more than writing the whole episode to the dataset), one `<camera>.mp4` per camera (encoded by the worker that simulated the episode, with LeRobot's default
 encoder settings) and `meta.json` (seed, task, success, length, per-camera image stats).
 
 An episode directory is written under a temporary name and renamed into place, so it is either complete or
@@ -15,6 +16,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import pickle
 import shutil
 import tempfile
 from dataclasses import dataclass
@@ -23,7 +25,24 @@ from pathlib import Path
 import numpy as np
 
 import armdata
+from armdata.constants import (
+    ACTION,
+    DONE,
+    JOINT_TARGET,
+    OBS_SENSORS,
+    REWARD,
+    REWARD_TERMS,
+    SIM_MOCAP_POS,
+    SIM_QPOS,
+    SIM_QVEL,
+    SUCCESS,
+)
+from armdata.dataset.stats import frame_stats
 
+# the staged array behind each frame feature of the dataset
+SOURCES = {OBS_SENSORS: "sensors", SIM_QPOS: "qpos", SIM_QVEL: "qvel", SIM_MOCAP_POS: "mocap_pos", ACTION: "action",
+           JOINT_TARGET: "joint_target", REWARD: "reward", REWARD_TERMS: "reward_terms", DONE: "done",
+           SUCCESS: "success_flags"}
 ARRAY_FIELDS = ("sensors", "qpos", "qvel", "mocap_pos", "action", "joint_target", "reward", "reward_terms", "done",
                 "success_flags")
 # Files whose content determines the episodes; a change invalidates staged episodes.
@@ -55,15 +74,21 @@ class StagedEpisode:
     seed: int
     task: str
     success: bool
+    reason: str  # why the expert failed ("" if it succeeded)
     length: int
     sensor_names: list[str]
     videos: dict[str, Path]  # camera -> mp4 of this episode alone
+    image_shapes: dict[str, tuple[int, int]]  # camera -> (height, width)
     image_stats: dict[str, dict]  # camera -> LeRobot image stats (lists, in [0, 1], shape (3, 1, 1))
     directory: Path
 
+    def load(self) -> tuple[dict[str, np.ndarray], dict[str, dict[str, np.ndarray]]]:
+        """(arrays, stats): every array, and `frame_stats` of each and of timestamp and frame_index."""
+        d = pickle.loads((self.directory / "arrays.pkl").read_bytes())  # our own file, from `save`
+        return d["arrays"], d["stats"]
+
     def arrays(self) -> dict[str, np.ndarray]:
-        with np.load(self.directory / "arrays.npz") as z:
-            return {k: z[k] for k in ARRAY_FIELDS}
+        return self.load()[0]
 
 
 class EpisodeStore:
@@ -89,25 +114,37 @@ class EpisodeStore:
     def _load(self, d: Path) -> StagedEpisode:
         m = json.loads((d / "meta.json").read_text())
         return StagedEpisode(attempt=m["attempt"], seed=m["seed"], task=m["task"], success=m["success"],
-                             length=m["length"], sensor_names=m["sensor_names"],
+                             reason=m["reason"], length=m["length"], sensor_names=m["sensor_names"],
                              videos={c: d / f"{c}.mp4" for c in m["cameras"]}, image_stats=m["image_stats"],
+                             image_shapes={c: tuple(hw) for c, hw in m["image_shapes"].items()},
                              directory=d)
 
-    def save(self, attempt: int, episode, fps: int) -> StagedEpisode:
-        """Write `episode` (an armdata.rollout.Episode) atomically; returns what was staged."""
+    def save(self, attempt: int, episode, fps: int, video: dict | None = None) -> StagedEpisode:
+        """Write `episode` (an armdata.rollout.Episode) atomically; `video`: encoder settings for its cameras."""
         self.directory.mkdir(parents=True, exist_ok=True)
         tmp = Path(tempfile.mkdtemp(prefix=f".tmp-ep-{attempt:06d}-", dir=self.directory))
         try:
-            np.savez(tmp / "arrays.npz", **{k: np.asarray(getattr(episode, k)) for k in ARRAY_FIELDS})
+            arrays = {k: np.asarray(getattr(episode, k)) for k in ARRAY_FIELDS}
+            T = len(arrays["action"])
+            stats = {k: frame_stats(v) for k, v in arrays.items()}  # here, in parallel, not in the writer
+            stats["timestamp"] = frame_stats((np.arange(T) / fps).astype(np.float32))
+            stats["frame_index"] = frame_stats(np.arange(T))
+            with open(tmp / "arrays.pkl", "wb") as f:
+                pickle.dump({"arrays": arrays, "stats": stats}, f, protocol=5)
             image_stats = {}
             if episode.images:
-                from armdata.dataset import video  # PyAV + lerobot: only for episodes with cameras
+                from armdata.dataset.video import encode_video, image_stats as stats_of  # noqa: I001 - PyAV
+
+                if video is None:
+                    raise ValueError("an episode with camera images needs the video encoder settings")
             for cam, frames in episode.images.items():
-                video.encode_video(frames, tmp / f"{cam}.mp4", fps)
-                image_stats[cam] = {k: np.asarray(v).tolist() for k, v in video.image_stats(frames).items()}
+                encode_video(frames, tmp / f"{cam}.mp4", fps, video)
+                image_stats[cam] = {k: np.asarray(v).tolist() for k, v in stats_of(frames).items()}
             meta = {"attempt": attempt, "seed": int(episode.seed), "task": episode.task,
-                    "success": bool(episode.success), "length": int(len(episode.action)),
+                    "success": bool(episode.success), "reason": "" if episode.success else str(episode.reason or "time limit"),
+                    "length": int(len(episode.action)),
                     "sensor_names": list(episode.sensor_names), "cameras": list(episode.images),
+                    "image_shapes": {c: list(v.shape[1:3]) for c, v in episode.images.items()},
                     "image_stats": image_stats}
             (tmp / "meta.json").write_text(json.dumps(meta))
             final = self._dir(attempt)

@@ -45,15 +45,13 @@ from armdata.constants import (
     SIM_QVEL,
     SUCCESS,
 )
-from armdata.dataset.staging import StagedEpisode
-from armdata.dataset.video import encoder_config
+from armdata.dataset.staging import SOURCES, StagedEpisode
+from armdata.dataset.stats import frame_stats
 
 logging.getLogger("lerobot.utils.import_utils").setLevel(logging.ERROR)  # torchcodec fallback notice
 
-from lerobot.datasets.compute_stats import (  # noqa: E402
-    DEFAULT_QUANTILES,
-    aggregate_stats,
-)
+from lerobot.configs.video import rgb_encoder_defaults  # noqa: E402
+from lerobot.datasets.compute_stats import aggregate_stats  # noqa: E402
 from lerobot.datasets.dataset_metadata import CODEBASE_VERSION  # noqa: E402
 from lerobot.datasets.feature_utils import get_hf_features_from_features  # noqa: E402
 from lerobot.datasets.io_utils import write_info, write_stats, write_tasks  # noqa: E402
@@ -76,7 +74,6 @@ from lerobot.datasets.video_utils import (  # noqa: E402
 from lerobot.utils.constants import DEFAULT_FEATURES  # noqa: E402
 
 _MB = 1024**2
-_QUANTILES = {f"q{int(q * 100):02d}": q for q in DEFAULT_QUANTILES}
 
 
 def joint_names(n_action: int) -> list[str]:
@@ -115,18 +112,12 @@ def dataset_features(sensor_names: list[str], state_names: list[str], arrays: di
     return {**f, **{k: dict(v) for k, v in DEFAULT_FEATURES.items()}}
 
 
-# the staged array behind each frame feature, and its dtype on disk
-_SOURCES = {OBS_SENSORS: "sensors", SIM_QPOS: "qpos", SIM_QVEL: "qvel", SIM_MOCAP_POS: "mocap_pos",
-            ACTION: "action", JOINT_TARGET: "joint_target", REWARD: "reward", REWARD_TERMS: "reward_terms",
-            DONE: "done", SUCCESS: "success_flags"}
-
-
 def episode_columns(arrays: dict[str, np.ndarray], state: np.ndarray, features: dict, *, episode_index: int,
                     start: int, task_index: int, fps: int) -> dict[str, np.ndarray]:
     """Every non-video column of one episode, as numpy arrays in the on-disk dtypes."""
     T = len(state)
     cols = {OBS_STATE: state.astype(np.float32, copy=False)}
-    for key, src in _SOURCES.items():
+    for key, src in SOURCES.items():
         if key in features:
             a = np.asarray(arrays[src]).astype(features[key]["dtype"], copy=False)
             cols[key] = a.reshape(T) if features[key]["shape"] == (1,) else a.reshape(T, -1)
@@ -145,35 +136,6 @@ def _arrow(col: np.ndarray, typ: pa.DataType) -> pa.Array:
     return pa.FixedSizeListArray.from_arrays(flat, type=typ)
 
 
-def frame_stats(x: np.ndarray) -> dict[str, np.ndarray]:
-    """LeRobot's per-feature stats (min, max, mean, std, count, q01..q99) of (N,) or (N, D) data, vectorised.
-
-    Same keys and shapes as `lerobot.datasets.compute_stats.get_feature_stats`, with exact quantiles (numpy's
-    linear method) instead of its 5000-bin histograms: LeRobot's version costs ~2 ms per channel and episode,
-    which would make stats the slowest part of a build. NaN readings (dropped sensor values) are ignored; a
-    channel with no reading at all gets 0.
-    """
-    x = np.asarray(x, dtype=np.float64).reshape(len(x), -1)
-    valid = ~np.isnan(x)
-    n = valid.sum(axis=0)
-    if valid.all():
-        mean, std = x.mean(axis=0), x.std(axis=0)
-    else:
-        x0 = np.where(valid, x, 0.0)
-        safe = np.maximum(n, 1)
-        mean = x0.sum(axis=0) / safe
-        std = np.sqrt(np.where(valid, (x0 - mean) ** 2, 0.0).sum(axis=0) / safe)
-    srt = np.sort(x, axis=0)  # NaN last
-    stats = {"min": srt[0], "max": srt[np.maximum(n - 1, 0), np.arange(x.shape[1])], "mean": mean, "std": std,
-             "count": np.array([len(x)])}
-    cols = np.arange(x.shape[1])
-    for key, q in _QUANTILES.items():
-        pos = q * np.maximum(n - 1, 0)
-        lo, hi = np.floor(pos).astype(np.int64), np.ceil(pos).astype(np.int64)
-        stats[key] = srt[lo, cols] + (pos - lo) * (srt[hi, cols] - srt[lo, cols])
-    return {k: v if k == "count" else np.where(n > 0, v, 0.0) for k, v in stats.items()}
-
-
 def write_dataset(out: Path, episodes: Sequence[StagedEpisode], cleaning: CleaningStats, *, fps: int, repo_id: str,
                   robot_type: str, armdata_meta: dict, card: str,
                   data_files_size_in_mb: float = DEFAULT_DATA_FILE_SIZE_IN_MB,
@@ -184,10 +146,9 @@ def write_dataset(out: Path, episodes: Sequence[StagedEpisode], cleaning: Cleani
     out = Path(out)
     out.mkdir(parents=True)
     sensor_names = episodes[0].sensor_names
-    cameras = {c: tuple(armdata_meta["recipe"]["camera"][k] for k in ("height", "width"))
-               for c in episodes[0].videos}
-    first = episodes[0].arrays()
-    features = dataset_features(sensor_names, cleaning.names_out, first, cameras)
+    cameras = episodes[0].image_shapes  # camera -> (height, width)
+    first = episodes[0].load()
+    features = dataset_features(sensor_names, cleaning.names_out, first[0], cameras)
     hf = get_hf_features_from_features(features)
     schema = hf.arrow_schema
     numeric = {k: v for k, v in features.items() if v["dtype"] not in ("video", "image", "string")}
@@ -198,7 +159,7 @@ def write_dataset(out: Path, episodes: Sequence[StagedEpisode], cleaning: Cleani
     start = 0
     try:
         for i, ep in enumerate(episodes):
-            arrays = first if i == 0 else ep.arrays()
+            arrays, raw_stats = first if i == 0 else ep.load()
             if ep.sensor_names != sensor_names:
                 raise ValueError(f"episode {i} has sensor channels {ep.sensor_names}, episode 0 has {sensor_names}")
             task_index = tasks.setdefault(ep.task, len(tasks))
@@ -214,11 +175,17 @@ def write_dataset(out: Path, episodes: Sequence[StagedEpisode], cleaning: Cleani
             if writer is None:
                 path = out / DEFAULT_DATA_PATH.format(chunk_index=chunk, file_index=file)
                 path.parent.mkdir(parents=True, exist_ok=True)
-                writer = pq.ParquetWriter(path, schema=schema, compression="snappy", use_dictionary=True)
+                # dictionary-encode only the per-episode constants (as LeRobot's snappy, without its cost on floats)
+                writer = pq.ParquetWriter(path, schema=schema, compression="snappy",
+                                          use_dictionary=["episode_index", "task_index"])
             writer.write_table(table)  # one row group per episode, as LeRobot writes it
             file_bytes += table.nbytes
 
-            ep_stats = {k: frame_stats(cols[k]) for k in numeric}
+            # raw features' stats come from the worker that staged the episode; these depend on the dataset
+            ep_stats = {k: frame_stats(cols[k]) for k in (OBS_STATE, "episode_index", "index", "task_index")}
+            ep_stats.update({k: raw_stats[src] for k, src in SOURCES.items() if k in features})
+            ep_stats.update({k: raw_stats[k] for k in ("timestamp", "frame_index")})
+            ep_stats = {k: ep_stats[k] for k in numeric}  # feature order
             for cam in cameras:
                 ep_stats[video_key(cam)] = {k: np.asarray(v) for k, v in ep.image_stats[cam].items()}
             ep_stats_list.append(ep_stats)
@@ -261,7 +228,7 @@ def write_dataset(out: Path, episodes: Sequence[StagedEpisode], cleaning: Cleani
             for i in members:
                 d = get_video_duration_in_s(episodes[i].videos[cam])
                 video_cols[i].update({f"videos/{key}/chunk_index": chunk, f"videos/{key}/file_index": file,
-                                f"videos/{key}/from_timestamp": t, f"videos/{key}/to_timestamp": t + d})
+                                      f"videos/{key}/from_timestamp": t, f"videos/{key}/to_timestamp": t + d})
                 t += d
 
     # meta/episodes, tasks, info, stats
@@ -284,7 +251,7 @@ def write_dataset(out: Path, episodes: Sequence[StagedEpisode], cleaning: Cleani
     for cam in cameras:
         key = video_key(cam)
         first_video = out / DEFAULT_VIDEO_PATH.format(video_key=key, chunk_index=0, file_index=0)
-        info.features[key]["info"] = get_video_info(first_video, video_encoder=encoder_config())
+        info.features[key]["info"] = get_video_info(first_video, video_encoder=rgb_encoder_defaults())
     write_info(info, out)
 
     stats = aggregate_stats(ep_stats_list)

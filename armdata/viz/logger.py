@@ -54,7 +54,8 @@ _TRAIL_RGBA = (230, 120, 120, 160)
 _CUE_RGBA = (255, 230, 25, 255)
 _LIT_RGBA = (255, 230, 25, 255)  # the cued target while the cue is on (as DelayedReach renders it)
 _SOLID = rr.components.FillMode.Solid
-_DEFAULT_EYE = dict(position=(1.45, -1.15, 0.95), look_target=(0.35, 0.0, 0.15), eye_up=(0.0, 0.0, 1.0))
+# the dataset's `front` camera side, a little closer: arm, table top and workspace fill the view
+_DEFAULT_EYE = dict(position=(1.3, -0.95, 0.8), look_target=(0.35, 0.0, 0.12), eye_up=(0.0, 0.0, 1.0))
 
 
 def _name_ok(name: str) -> str:
@@ -88,11 +89,15 @@ class EpisodeLogger:
         self.scene = scene
         self.rec = recording
         self._views: list[rrb.Container] = []
+        self._names: set[str] = set()
 
     # --- public -----------------------------------------------------------------------------------------------
     def log_episode(self, ep: EpisodeData, name: str) -> str:
         """Log a whole episode under `/<name>/`; returns that prefix. Adds the episode's tab to the blueprint."""
+        if name in self._names:
+            raise ValueError(f"episode name {name!r} is already in this recording: names must be distinct")
         p = "/" + _name_ok(name)
+        self._names.add(name)
         T = ep.length
         idx = self._index(np.arange(T), ep.fps)
         poses = self.scene.poses(ep.qpos, ep.mocap_pos, ep.sensor_names, ep.sensors)
@@ -100,7 +105,7 @@ class EpisodeLogger:
         self._log_cameras(p, ep, idx)
         self._log_sensors(p, ep, idx)
         self._log_commands(p, ep, poses, idx)
-        self._log_rewards(p, ep)
+        self._log_rewards(p, ep, idx)
         self._log_events(p, ep)
         self._log_policy(p, ep, idx)
         self._views.append(episode_layout(p, ep, name=name.replace("_", " ")))
@@ -144,44 +149,45 @@ class EpisodeLogger:
         rec.send_columns(f"{p}/world/tcp", indexes=idx, columns=rr.Points3D.columns(positions=poses.tcp))
 
         if scene.n_obstacles:
-            style = rr.Ellipsoids3D.from_fields(
-                fill_mode=_SOLID, colors=[_rgba(scene.model.geom_rgba[scene.physics.obstacle_geoms[0]])],
-                labels=[f"obstacle {k}" for k in range(scene.n_obstacles)], show_labels=False)
-            self._spheres(f"{p}/world/obstacles", poses.obstacles,
-                          np.broadcast_to(poses.obstacle_radii, poses.obstacles.shape[:2]), idx, style)
+            self._spheres(f"{p}/world/obstacles", poses.obstacles, idx, radii=poses.obstacle_radii,
+                          colors=[_rgba(scene.model.geom_rgba[scene.physics.obstacle_geoms[0]])],
+                          labels=[f"obstacle {k}" for k in range(scene.n_obstacles)], show_labels=False)
         if scene.n_targets:
             n, T = scene.n_targets, ep.length
-            colors = np.tile(np.array(_rgba(scene.model.geom_rgba[scene.physics.target_geoms[0]]), np.uint8),
-                             (T, n, 1))
+            base = np.array(_rgba(scene.model.geom_rgba[scene.physics.target_geoms[0]]), np.uint8)
             cued = cued_target(ep.sensor_names, ep.sensors, n)
             shown = cued >= 0
-            colors[shown, cued[shown]] = _LIT_RGBA
             labels = ["goal"] if scene.task in ("path_planning", "dynamic_obstacles") else [
                 f"target {k}" for k in range(n)]
-            style = rr.Ellipsoids3D.from_fields(fill_mode=_SOLID, labels=labels, show_labels=True)
-            self._spheres(f"{p}/world/targets", poses.targets, np.full((T, n), poses.target_radius), idx, style,
-                          colors=colors)
+            frame_colors = None
+            if shown.any():  # DelayedReach lights the cued target while the cue is on, as its renders do
+                frame_colors = np.tile(base, (T, n, 1))
+                frame_colors[shown, cued[shown]] = _LIT_RGBA
+            self._spheres(f"{p}/world/targets", poses.targets, idx, radii=np.full(n, poses.target_radius),
+                          colors=[base], frame_colors=frame_colors, labels=labels, show_labels=True)
             if shown.any():
                 centres = np.full((T, 1, 3), np.nan)
                 centres[shown, 0] = poses.targets[shown, cued[shown]]
-                style = rr.Ellipsoids3D.from_fields(
-                    colors=[_CUE_RGBA], fill_mode=rr.components.FillMode.MajorWireframe, line_radii=[0.003],
-                    labels=["cue"], show_labels=True)
-                self._spheres(f"{p}/world/cue", centres, np.full((T, 1), 2.2 * poses.target_radius), idx, style)
+                self._spheres(f"{p}/world/cue", centres, idx, radii=np.array([2.2 * poses.target_radius]),
+                              colors=[_CUE_RGBA], labels=["cue"], show_labels=True,
+                              fill_mode=rr.components.FillMode.MajorWireframe, line_radii=[0.003])
 
-    def _spheres(self, path: str, centres: np.ndarray, radii: np.ndarray, idx, style, *, colors=None) -> None:
-        """Spheres per frame: centres (T, n, 3), NaN = hidden at that frame; radii (T, n); colors (T, n, 4).
+    def _spheres(self, path: str, centres: np.ndarray, idx, *, radii: np.ndarray, frame_colors=None,
+                 fill_mode=_SOLID, **style) -> None:
+        """Spheres per frame: centres (T, n, 3), NaN = hidden at that frame; radii (n,); frame_colors (T, n, 4).
 
-        Hidden spheres are always the trailing ones (parked obstacles, the cue when off), so the static `style`
-        (labels, colours by instance index) stays aligned with the visible instances.
+        Sizes, labels and colours are static, by instance index: hidden spheres are always the trailing ones
+        (parked obstacles, the cue when off), so they stay aligned with the visible instances.
         """
         visible = np.all(np.isfinite(centres), axis=2)  # (T, n)
-        lengths = visible.sum(axis=1)
-        self.rec.log(path, style, static=True)
-        cols = {"centers": centres[visible], "half_sizes": np.repeat(radii[visible][:, None], 3, axis=1)}
-        if colors is not None:
-            cols["colors"] = colors[visible]
-        self.rec.send_columns(path, indexes=idx, columns=rr.Ellipsoids3D.columns(**cols).partition(lengths))
+        half_sizes = np.repeat(np.asarray(radii, dtype=np.float64)[:, None], 3, axis=1)
+        self.rec.log(path, rr.Ellipsoids3D.from_fields(half_sizes=half_sizes, fill_mode=fill_mode, **style),
+                     static=True)
+        cols = {"centers": centres[visible]}
+        if frame_colors is not None:
+            cols["colors"] = frame_colors[visible]
+        self.rec.send_columns(path, indexes=idx,
+                              columns=rr.Ellipsoids3D.columns(**cols).partition(visible.sum(axis=1)))
 
     def _log_cameras(self, p: str, ep: EpisodeData, idx) -> None:
         for cam, vid in ep.videos.items():
@@ -212,9 +218,7 @@ class EpisodeLogger:
         self._series(f"{p}/gripper/opening", poses.gripper_opening, idx, names=["opening (m)"])
         self._series(f"{p}/gripper/command", ep.joint_target[:, -1], idx, names=["closed (command)"], step=True)
 
-    def _log_rewards(self, p: str, ep: EpisodeData) -> None:
-        T = ep.length
-        idx = self._index(np.arange(T), ep.fps)
+    def _log_rewards(self, p: str, ep: EpisodeData, idx) -> None:
         self._series(f"{p}/reward/total", ep.reward, idx, names=["reward"], step=True)
         self._series(f"{p}/reward/terms", ep.reward_terms, idx, names=list(ep.reward_term_names), step=True)
         self._series(f"{p}/status/done", ep.done, idx, names=["done"], step=True)
@@ -259,15 +263,23 @@ class EpisodeLogger:
     def _log_policy(self, p: str, ep: EpisodeData, idx) -> None:
         joints = joint_names(ep.action.shape[1])
         deltas = self.scene.joint_deltas
-        for attr, label in (("command_probs", "probs"), ("q_values", "q_values")):
+        for attr, label in _POLICY_OUTPUTS:
             for d, values in enumerate(ep.policy_output(attr)):
-                dim = joints[d] if d < len(joints) else f"dim{d}"
+                dim = _dim_name(joints, d)
                 K = values.shape[1]
                 if d < len(joints) - 1 and K == len(deltas):
                     names = [f"{k} ({deltas[k]:+.3f} rad)" for k in range(K)]
                 else:
                     names = [str(k) for k in range(K)]
                 self._series(f"{p}/policy/{label}/{dim}", values, idx, names=names)
+
+
+_POLICY_OUTPUTS = (("command_probs", "probs"), ("q_values", "q_values"))  # EpisodeData field, entity name
+_NO_LEGEND = rrb.PlotLegend(visible=False)  # small per-joint plots: the title names the joint, hover names bins
+
+
+def _dim_name(joints: list[str], d: int) -> str:
+    return joints[d] if d < len(joints) else f"dim{d}"
 
 
 _VIDEO_CODECS = {"av1": rr.VideoCodec.AV1, "h264": rr.VideoCodec.H264, "h265": rr.VideoCodec.H265}
@@ -313,7 +325,8 @@ def episode_layout(p: str, ep: EpisodeData, name: str) -> rrb.Container:
     left = rrb.Vertical(threed, rrb.Horizontal(*under), row_shares=[3, 1])
 
     commands = rrb.Vertical(
-        rrb.Grid(*[rrb.TimeSeriesView(name=f"command bin {j}", origin=f"{p}/command/bin/{j}") for j in joints],
+        rrb.Grid(*[rrb.TimeSeriesView(name=f"bin {j}", origin=f"{p}/command/bin/{j}", plot_legend=_NO_LEGEND)
+                   for j in joints],
                  grid_columns=4),
         rrb.TimeSeriesView(name="joint targets (rad)", origin=f"{p}/command/joint_target"),
         rrb.TimeSeriesView(name="gripper", origin=f"{p}/gripper"),
@@ -326,20 +339,20 @@ def episode_layout(p: str, ep: EpisodeData, name: str) -> rrb.Container:
     sensor_tabs = []
     for tab, groups in tabs.items():
         cleaned = [g for g in groups if g in clean_groups]
-        panes = [rrb.TimeSeriesView(name=f"{tab} raw", contents=[f"{p}/sensors/raw/{g}" for g in groups])]
-        if ep.state is not None:
-            panes.append(rrb.TimeSeriesView(
-                name=f"{tab} cleaned" if cleaned else f"{tab} cleaned (channels dropped by cleaning)",
-                contents=[f"{p}/sensors/cleaned/{g}" for g in cleaned] or [f"{p}/sensors/cleaned/{tab}"]))
+        dropped = ep.state is not None and not cleaned
+        panes = [rrb.TimeSeriesView(name=f"{tab} raw" + (" (dropped by cleaning)" if dropped else ""),
+                                    contents=[f"{p}/sensors/raw/{g}" for g in groups])]
+        if cleaned:
+            panes.append(rrb.TimeSeriesView(name=f"{tab} cleaned",
+                                            contents=[f"{p}/sensors/cleaned/{g}" for g in cleaned]))
         sensor_tabs.append(rrb.Horizontal(*panes, name=tab))
     right_tabs = [commands, rrb.Tabs(*sensor_tabs, name="sensors")]
-    policy = [(label, ep.policy_output(attr)) for attr, label in (("command_probs", "probs"), ("q_values", "q_values"))]
-    for label, dims in policy:
+    for attr, label in _POLICY_OUTPUTS:
+        dims = [_dim_name(joints, d) for d in range(len(ep.policy_output(attr)))]
         if dims:
-            right_tabs.append(rrb.Grid(*[rrb.TimeSeriesView(name=f"{label} {joints[d] if d < len(joints) else d}",
-                                                            origin=f"{p}/policy/{label}/"
-                                                                   f"{joints[d] if d < len(joints) else f'dim{d}'}")
-                                         for d in range(len(dims))], grid_columns=4, name=f"policy {label}"))
+            right_tabs.append(rrb.Grid(*[rrb.TimeSeriesView(name=f"{label} {dim}", origin=f"{p}/policy/{label}/{dim}",
+                                                            plot_legend=_NO_LEGEND) for dim in dims],
+                                       grid_columns=4, name=f"policy {label}"))
     rewards = rrb.TimeSeriesView(name="reward, terms, done / success",
                                  contents=[f"{p}/reward/**", f"{p}/status/**"])
     right = rrb.Vertical(rrb.Tabs(*right_tabs, active_tab=0), rewards, row_shares=[3, 1])
@@ -348,7 +361,7 @@ def episode_layout(p: str, ep: EpisodeData, name: str) -> rrb.Container:
 
 def default_blueprint(episode_views: Sequence[rrb.Container]) -> rrb.Blueprint:
     return rrb.Blueprint(rrb.Tabs(*episode_views, active_tab=0), rrb.BlueprintPanel(state="collapsed"),
-                         rrb.SelectionPanel(state="collapsed"), rrb.TimePanel(state="expanded", timeline=TIME),
+                         rrb.SelectionPanel(state="collapsed"), rrb.TimePanel(state="collapsed", timeline=TIME),
                          collapse_panels=False)
 
 
@@ -359,14 +372,15 @@ class Recording:
         with Recording(scene, save="rollouts.rrd") as rec:
             rec.log_episode(EpisodeData.from_rollout(ep, fps=10, command_probs=probs), "episode_0")
 
+    `spawn=True` starts a local viewer, `connect=URL` streams to a running one (e.g. `rerun+http://host:9876/proxy`).
     The blueprint (one tab per episode) is sent when the recording closes. A saved file is written under a
     temporary name and renamed into place at the end, so it is never left half-written.
     """
 
     def __init__(self, scene: ArmScene, *, save: str | Path | None = None, spawn: bool = False,
-                 app_id: str = APP_ID, recording_id: str | None = None):
-        if (save is None) == (not spawn):
-            raise ValueError("Recording needs exactly one of save=PATH or spawn=True")
+                 connect: str | None = None, app_id: str = APP_ID, recording_id: str | None = None):
+        if sum([save is not None, spawn, connect is not None]) != 1:
+            raise ValueError("Recording needs exactly one of save=PATH, spawn=True or connect=URL")
         if "/" in app_id:
             raise ValueError(f"app_id={app_id!r} is invalid: rerun application ids must not contain '/'")
         self.path = Path(save) if save is not None else None
@@ -376,8 +390,10 @@ class Recording:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             self._tmp = self.path.with_name(f".{self.path.name}.{os.getpid()}.tmp")
             self.rec.save(self._tmp)
-        else:
+        elif spawn:
             self.rec.spawn()
+        else:
+            self.rec.connect_grpc(connect)
         self.logger = EpisodeLogger(scene, self.rec)
 
     def log_episode(self, ep: EpisodeData, name: str) -> str:
@@ -385,7 +401,8 @@ class Recording:
 
     def close(self) -> Path | None:
         self.rec.send_blueprint(self.logger.blueprint(), make_active=True, make_default=True)
-        self.rec.flush()
+        # a viewer that went away must not hang the caller forever (the SDK's default flush timeout is infinite)
+        self.rec.flush(timeout_sec=1e9 if self._tmp is not None else 60.0)
         self.rec.disconnect()
         if self._tmp is not None:
             os.replace(self._tmp, self.path)

@@ -8,6 +8,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 from pathlib import Path
@@ -19,14 +20,18 @@ own blueprint tab; all start at 0 on the frame_index and sim_time timelines."""
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="armdata view", description=__doc__.split("\n")[0].strip("`: "),
+    p = argparse.ArgumentParser(prog="armdata view", description="Show dataset episodes in rerun: the arm in 3D, "
+                                "camera video, sensors, commands and rewards on one timeline.",
                                 epilog=USAGE_EPILOG)
     p.add_argument("dataset", help="dataset root directory (written by `armdata build`)")
     p.add_argument("--episode", type=int, action="append", default=[], metavar="N",
                    help="episode index; repeat for several (default: 0)")
     p.add_argument("--episodes", default=None, metavar="A:B",
                    help="a range of episodes, A included, B excluded (Python slice; '3:' = 3 to the end)")
-    p.add_argument("--save", default=None, metavar="FILE.rrd", help="write the recording to FILE.rrd; no viewer")
+    out = p.add_mutually_exclusive_group()
+    out.add_argument("--save", default=None, metavar="FILE.rrd", help="write the recording to FILE.rrd; no viewer")
+    out.add_argument("--connect", default=None, metavar="URL",
+                     help="stream to a running viewer instead of spawning one, e.g. rerun+http://127.0.0.1:9876/proxy")
     return p
 
 
@@ -76,6 +81,12 @@ def main(argv: list[str]) -> int:
         indices = select_episodes(args.episode, args.episodes, len(ds))
         if args.save is not None and Path(args.save).is_dir():
             raise ConfigError(f"--save={args.save!r} is invalid: it is a directory; allowed a file path, e.g. ep.rrd")
+        spawn = args.save is None and args.connect is None
+        if spawn and sys.platform.startswith("linux") and not (os.environ.get("DISPLAY")
+                                                               or os.environ.get("WAYLAND_DISPLAY")):
+            raise ConfigError("no display to open the viewer on (neither DISPLAY nor WAYLAND_DISPLAY is set); "
+                              "write a file with --save FILE.rrd and open it with `rerun FILE.rrd` where there is "
+                              "a display, or stream to a running viewer with --connect URL")
     except ConfigError as e:
         print(f"armdata view: error: {e}", file=sys.stderr)
         return 2
@@ -85,7 +96,8 @@ def main(argv: list[str]) -> int:
     app_id = f"armdata_{ds.name}".replace("/", "_")
     rec_id = f"{ds.name}-episodes-{'-'.join(map(str, indices))}"[:120]
     frames = 0
-    with Recording(scene, save=args.save, spawn=args.save is None, app_id=app_id, recording_id=rec_id) as rec:
+    with Recording(scene, save=args.save, spawn=spawn, connect=args.connect, app_id=app_id,
+                   recording_id=rec_id) as rec:
         for i in indices:
             ep = ds.episode(i)
             rec.log_episode(ep, f"episode_{i}")

@@ -124,9 +124,16 @@ def held_out_seeds(n: int, start: int = HELD_OUT_SEED, exclude: set[int] | None 
 
 
 def evaluate_closed_loop(policy_dir: str | Path, env_config=None, seeds: list[int] | None = None,
-                         episodes: int = 20, progress: bool = False) -> ClosedLoopResult:
-    """Run the policy folder in its task's environment on held-out seeds; success = the env's `is_success`."""
+                         episodes: int = 20, progress: bool = False, threads: int = 1) -> ClosedLoopResult:
+    """Run the policy folder in its task's environment on held-out seeds; success = the env's `is_success`.
+
+    One decision is tiny: it runs on `threads` torch threads (1: no thread hand-offs, no contention)."""
+    import torch
+
     from armdata.envs import make_env
+
+    prev_threads = torch.get_num_threads()
+    torch.set_num_threads(threads)
 
     env_config = env_config or policy_env_config(policy_dir)
     seeds = seeds if seeds is not None else held_out_seeds(episodes, exclude=training_seeds(policy_dir))
@@ -161,6 +168,7 @@ def evaluate_closed_loop(policy_dir: str | Path, env_config=None, seeds: list[in
                 bar.set_postfix(success=f"{res.success_rate:.0%}")
     finally:
         env.close()
+        torch.set_num_threads(prev_threads)
         if bar is not None:
             bar.close()
     res.seconds = time.perf_counter() - t_start

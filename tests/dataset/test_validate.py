@@ -85,10 +85,10 @@ def _stats_inconsistent(root):
 
 def _video_too_short(root):
     """Re-encode the camera's file with only the first episode's frames: the second has none left."""
-    from armdata.dataset.video import encode_video
+    from armdata.dataset.video import encode_video, encoder_settings
 
     n = json.loads((root / ARMDATA_META).read_text())["episodes"][0]["length"]
-    encode_video(np.zeros((n, 32, 32, 3), np.uint8), root / FRONT, fps=10)
+    encode_video(np.zeros((n, 32, 32, 3), np.uint8), root / FRONT, fps=10, settings=encoder_settings())
 
 
 def _video_missing(root):

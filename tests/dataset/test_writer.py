@@ -26,8 +26,10 @@ from armdata.constants import (
 )
 from armdata.dataset.recipe import recipe_hash
 from armdata.dataset.staging import EpisodeStore
+from armdata.dataset.stats import frame_stats
 from armdata.dataset.validate import validate_dataset
-from armdata.dataset.writer import frame_stats, write_dataset
+from armdata.dataset.video import encoder_settings, image_stats, sample_indices
+from armdata.dataset.writer import write_dataset
 
 
 @dataclass
@@ -42,6 +44,7 @@ class HandMadeEpisode:
         T, rng = self.length, np.random.default_rng(self.seed)
         self.task = "reach: a hand-made episode"
         self.success = True
+        self.reason = ""
         self.sensor_names = ["a.x", "a.y", "b.z"]
         self.sensors = rng.normal(size=(T, 3)).astype(np.float32)
         self.sensors[2:4, 1] = np.nan
@@ -71,9 +74,9 @@ def write_hand_made(tmp_path, lengths, cameras=(), **writer_kw):
     for i, T in enumerate(lengths):
         ep = HandMadeEpisode(seed=i, length=T,
                              images={c: np.stack([frame_image(k + 100 * i) for k in range(T)]) for c in cameras})
-        staged.append(store.save(i, ep, fps=10))
+        staged.append(store.save(i, ep, fps=10, video=encoder_settings() if cameras else None))
     stats, report = fit_cleaning(CleaningConfig(), [s.arrays()["sensors"] for s in staged], staged[0].sensor_names)
-    recipe = {"camera": {"width": 48, "height": 32}}
+    recipe = {"name": "hand-made"}
     meta = {"task": "reach", "recipe": recipe, "recipe_hash": recipe_hash(recipe), "git_commit": None,
             "versions": {"armdata": "test", "lerobot": "test"}, "cleaning": {"stats": stats.to_dict()},
             "episodes": [{"seed": s.seed, "success": s.success} for s in staged],
@@ -139,6 +142,16 @@ def test_stats_json_holds_lerobot_stats_consistent_with_the_data(tmp_path):
         assert key in st[OBS_STATE]
 
 
+def test_stat_keys_and_quantiles_are_lerobots():
+    from lerobot.datasets.compute_stats import DEFAULT_QUANTILES, get_feature_stats
+
+    from armdata.dataset.stats import QUANTILES
+
+    assert list(QUANTILES.values()) == DEFAULT_QUANTILES
+    x = np.random.default_rng(0).normal(size=(40, 2))
+    assert frame_stats(x).keys() == get_feature_stats(x, axis=0, keepdims=False).keys()
+
+
 def test_frame_stats_match_numpy_and_ignore_dropped_readings():
     x = np.random.default_rng(0).normal(size=(50, 3))
     x[::4, 1] = np.nan
@@ -190,3 +203,20 @@ def test_episode_metadata_carries_seed_attempt_and_expert_success(tmp_path):
     assert t.column("attempt").to_pylist() == [0, 1]
     assert (root / "README.md").read_text().startswith("---")
     assert json.loads((root / ARMDATA_META).read_text())["task"] == "reach"
+
+
+def test_image_stats_sample_and_summarise_like_lerobot():
+    from lerobot.datasets.compute_stats import get_feature_stats
+    from lerobot.datasets.compute_stats import sample_indices as lerobot_sample_indices
+
+    for n in (1, 7, 99, 100, 101, 640, 5000):
+        assert sample_indices(n) == lerobot_sample_indices(n)
+    frames = np.random.default_rng(0).integers(0, 256, (120, 24, 20, 3), dtype=np.uint8)
+    ours = image_stats(frames)
+    imgs = frames[sample_indices(120)].transpose(0, 3, 1, 2)
+    ref = get_feature_stats(imgs, axis=(0, 2, 3), keepdims=True)
+    for k in ("min", "max", "mean", "std"):  # LeRobot accumulates in float32
+        np.testing.assert_allclose(ours[k], np.squeeze(ref[k] / 255.0, axis=0), atol=1e-4)
+    assert ours["count"].tolist() == ref["count"].tolist()
+    x = imgs[:, 0].ravel()
+    assert ours["q10"][0, 0, 0] == pytest.approx(np.quantile(x, 0.10) / 255)  # exact, where LeRobot's is binned

@@ -158,3 +158,24 @@ def test_invalid_config_value_is_named(policy_dir, tmp_path):
     (d / "config.json").write_text(json.dumps(cfg))
     with pytest.raises(PolicyFolderError, match="policy.gating='highway'"):
         TXLPolicy.from_pretrained(d)
+
+
+def test_lerobot_discovers_the_policy_through_discover_packages_path(policy_dir):
+    """A fresh interpreter knows no 'txl' until LeRobot's plugin loader imports `policies.txl`
+    (what `--policy.discover_packages_path=policies.txl` does in lerobot-train / lerobot-eval)."""
+    import subprocess
+    import sys
+
+    code = (
+        "from lerobot.configs.policies import PreTrainedConfig\n"
+        "assert 'txl' not in PreTrainedConfig.get_known_choices()\n"
+        "from lerobot.configs.parser import load_plugin\n"
+        "load_plugin('policies.txl')\n"
+        "from lerobot.policies.factory import get_policy_class\n"
+        f"cfg = PreTrainedConfig.from_pretrained({str(policy_dir)!r})\n"
+        f"p = get_policy_class(cfg.type).from_pretrained({str(policy_dir)!r})\n"
+        "print(type(p).__module__, type(p).__name__)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert "policies.txl.modeling_txl TXLPolicy" in out.stdout
