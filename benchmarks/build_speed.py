@@ -33,6 +33,7 @@ class BenchConfig:
     episodes: int = 40
     image_size: int = 96  # px, square, when the camera is on
     workers: tuple[int, ...] = (1, 2)
+    cameras: tuple[bool, ...] = (False, True)  # without / with the recipe's camera
     repeat: int = 1  # best of N runs per cell (the machine may be shared)
     out: str | None = None  # also write the results as JSON here
 
@@ -140,7 +141,7 @@ def main(argv: list[str] | None = None) -> int:
         build(warm, progress=False)
         meta = json.loads((tmp / "warm" / ARMDATA_META).read_text())
         lerobot_path(warm, 1, CleaningStats.from_dict(meta["cleaning"]["stats"]), tmp / "warm-lr")
-        for camera in (False, True):
+        for camera in cfg.cameras:
             for w in cfg.workers:
                 args = [f"--episodes={cfg.episodes}", f"--workers={w}", "--keep_failed=true",
                         f"--camera.enabled={str(camera).lower()}", f"--camera.width={cfg.image_size}",

@@ -266,8 +266,9 @@ arm simulated in MuJoCo, built by `armdata build` from a recipe.
 | recipe hash | `{recipe_hash(recipe)}` |
 
 Per frame: `observation.state` (cleaned), `observation.sensors` (raw readings, NaN = dropped), `sim.qpos` /
-`sim.qvel` / `sim.mocap_pos` (exact replay), `action` (discrete command bins per joint, gripper last),
-`command.joint_target`, `next.reward`, `next.reward_terms`, `next.done`, `next.success`, the task string.
+`sim.qvel` / `sim.mocap_pos` (float64 on disk, for exact replay; LeRobot hands them out as float32, so read the
+parquet files for replay), `action` (discrete command bins per joint, gripper last), `command.joint_target`,
+`next.reward`, `next.reward_terms`, `next.done`, `next.success`, the task string.
 Each episode's row in `meta/episodes` also has `seed`, `attempt` and `expert_success`.
 
 ```python

@@ -107,14 +107,17 @@ def inspect_dataset(root: str | Path, out: str | Path | None = None, max_frames:
 
 
 def main(argv: list[str]) -> int:
-    import draccus
-
+    from armdata.dataset.recipe import parse_config
     from armdata.errors import ConfigError
 
     if not argv or argv[0] in ("-h", "--help"):
         print("usage: armdata inspect DATASET [--out=DIR] [--max_frames=N]\n\n" + __doc__.split("\n\n", 1)[1])
         return 0 if argv else 2
-    args = draccus.parse(InspectArgs, args=[f"--dataset={argv[0]}", *argv[1:]])
+    try:
+        args = parse_config(InspectArgs, None, [f"--dataset={argv[0]}", *argv[1:]], source="the command line")
+    except ConfigError as e:
+        print(f"armdata inspect: error: {e}", file=sys.stderr)
+        return 2
     root = Path(args.dataset)
     if not (root / ARMDATA_META).is_file():
         print(f"armdata inspect: error: dataset={str(root)!r} is invalid: allowed a dataset built by armdata "

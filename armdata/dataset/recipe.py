@@ -176,7 +176,7 @@ def parse_recipe(path: str | Path | None, args: list[str] = ()) -> RecipeConfig:
     if path is not None:
         _check_keys(RecipeConfig, _load_yaml(Path(path)), str(path))
     source = f"{path}" + (" with the command-line overrides" if args else "") if path else "the command line"
-    return _parse(RecipeConfig, path, list(args), source=source)
+    return parse_config(RecipeConfig, path, list(args), source=source)
 
 
 def parse_suite(path: str | Path, args: list[str] = ()) -> list[RecipeConfig]:
@@ -185,7 +185,7 @@ def parse_suite(path: str | Path, args: list[str] = ()) -> list[RecipeConfig]:
     own = [a for a in args if a.lstrip("-").split("=", 1)[0] in suite_fields]
     rest = [a for a in args if a not in own]
     _check_keys(SuiteConfig, _load_yaml(Path(path)), str(path))
-    suite = _parse(SuiteConfig, path, own, source=str(path))
+    suite = parse_config(SuiteConfig, path, own, source=str(path))
     root = Path(suite.root) if suite.root else Path("datasets") / suite.suite
     recipes = []
     for i, m in enumerate(suite.members):
@@ -252,7 +252,8 @@ def _unknown_keys(cls, data: dict, path: tuple[str, ...], out: list[str]) -> Non
                         _unknown_keys(item, v, (*path, f"{key}[{i}]"), out)
 
 
-def _parse(cls, path, args: list[str], source: str):
+def parse_config(cls, path, args: list[str], source: str):
+    """draccus.parse with every failure turned into one ConfigError naming the field, value and what is allowed."""
     stderr = io.StringIO()
     try:
         with contextlib.redirect_stderr(stderr):
@@ -290,7 +291,10 @@ def _argparse_message(cls, err: str, args: list[str]) -> str:
             parts.append(f"unknown option --{b}" + (f" (did you mean {', '.join('--' + n for n in near)}?)"
                                                      if near else ""))
         top = sorted({k.split(".")[0] for k in valid})
-        return "; ".join(parts) + f". Valid options: --{', --'.join(top)} and their sub-fields, e.g. --env.task.type"
+        nested = next((k for k in sorted(valid, key=len) if k.count(".") >= 2), None) or \
+            next((k for k in valid if "." in k), None)
+        return ("; ".join(parts) + f". Valid options: --{', --'.join(top)}"
+                + (f" and their sub-fields, e.g. --{nested}" if nested else ""))
     return line
 
 

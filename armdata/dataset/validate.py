@@ -506,7 +506,8 @@ def _check_provenance(root: Path, meta, info: dict, features: dict, eps, data, p
 
 
 def main(argv: list[str]) -> int:
-    import draccus
+    from armdata.dataset.recipe import parse_config
+    from armdata.errors import ConfigError
 
     @dataclass
     class ValidateArgs:
@@ -515,7 +516,11 @@ def main(argv: list[str]) -> int:
     if not argv or argv[0] in ("-h", "--help"):
         print("usage: armdata validate DATASET\n\n" + __doc__.split("\n\n", 2)[1])
         return 0 if argv else 2
-    args = draccus.parse(ValidateArgs, args=[f"--dataset={argv[0]}", *argv[1:]])
+    try:
+        args = parse_config(ValidateArgs, None, [f"--dataset={argv[0]}", *argv[1:]], source="the command line")
+    except ConfigError as e:
+        print(f"armdata validate: error: {e}", file=sys.stderr)
+        return 2
     problems = validate_dataset(args.dataset)
     for prob in problems:
         print(prob)

@@ -260,6 +260,7 @@ def write_dataset(out: Path, episodes: Sequence[StagedEpisode], cleaning: Cleani
 
     (out / ARMDATA_META).write_text(json.dumps(armdata_meta, indent=1, allow_nan=False))
     create_lerobot_dataset_card(tags=["armdata", "simulation", str(armdata_meta.get("task", ""))],
-                                dataset_info=info, dataset_description=card,
-                                license="apache-2.0").save(out / "README.md")
+                                dataset_info=info, dataset_description=card, license="apache-2.0",
+                                paper="Collaborative Operation of Artificial Intelligence and Mechanical Arm "
+                                      "Based on Transformer-XL (reproduced with armdata)").save(out / "README.md")
     return info

@@ -7,7 +7,7 @@ style of dm_control's `initialize_episode` / `get_observation` / `get_reward`.
 
 Observation: a flat float32 vector of sensor channels (names in `sensor_names`): the TCP's position, linear and
 angular velocity and acceleration (position sensor, gyroscope, accelerometer), joint positions and velocities,
-gripper opening, then the task's channels (obstacles, object/target status, cue). Paper 3.3.1.
+gripper opening, the controller's joint targets and gripper command, then the task's channels (obstacles, object/target status, cue). Paper 3.3.1.
 Reward: paper 3.3.3, each term reported in `info["reward_terms"]` (names `REWARD_TERM_NAMES`).
 """
 
@@ -49,6 +49,10 @@ ARM_CHANNELS = (
     + _channels("joint_pos", [f"j{i + 1}" for i in range(6)], 1.0, True)
     + _channels("joint_vel", [f"j{i + 1}" for i in range(6)], 1.0, True)
     + [Channel("gripper.opening", 0.04, True)]
+    # the controller's own state, exact: the servo targets the commands integrate into, and the gripper command.
+    # A policy needs them because the next command depends on the target, not only on where the servos lag to.
+    + _channels("joint_cmd", [f"j{i + 1}" for i in range(6)], 1.0, False)
+    + [Channel("gripper.cmd", 1.0, False)]
 )
 
 
@@ -237,7 +241,8 @@ class ArmEnv(gym.Env):
         parts = [sd[a["tcp_pos"]: a["tcp_pos"] + 3], sd[a["tcp_linvel"]: a["tcp_linvel"] + 3],
                  sd[a["tcp_angvel"]: a["tcp_angvel"] + 3], sd[a["tcp_linacc"]: a["tcp_linacc"] + 3],
                  p.data.qpos[p.qpos_idx], p.data.qvel[p.dof_idx],
-                 [2.0 * p.data.qpos[p.finger_qpos]], self.task.observe(p, self.time)]
+                 [2.0 * p.data.qpos[p.finger_qpos]], self.command, [float(self.gripper_closed)],
+                 self.task.observe(p, self.time)]
         return np.concatenate(parts)
 
     def _observe(self) -> np.ndarray:

@@ -28,7 +28,6 @@ from armdata.experts.planning import (ArmGeometry, SegmentObstacles, SpaceTimePl
 
 MARGINS = (0.03, 0.015)  # m of obstacle clearance, tried in order
 RELAX_SLOPE = 0.15  # m of required clearance regained per rad away from the start (and goal) configuration
-SWEEP_SPACING = 0.03  # m between the spheres that stand for a sweep in the geometric planner
 SNAPSHOT_TIMES = (0.0, 2.0, 4.0)  # s: obstacle snapshots the geometric planner also plans around
 RRT_CHECKS = 8000  # validity checks per RRTConnect run (a deterministic budget)
 HOLD_STEPS = 3  # control steps the goal must stay clear after the command arrives
@@ -42,9 +41,8 @@ class DynamicObstaclesExpert(Expert):
         self.geometry = ArmGeometry(p)
         self.radius = float(p.model.geom_size[p.obstacle_geoms[0], 0])  # as MuJoCo collides (incl. sim margin)
         self.n_max = len(p.obstacle_geoms)
-        sweep_r = self.radius + SWEEP_SPACING
-        n_sweep = self.n_max * (int(np.ceil(_MAX_SWEEP / SWEEP_SPACING)) + 2)
-        self.checker = ValidityChecker(p, n_sweep, MARGINS[0], max_radius=sweep_r + 0.01)
+        self.checker = ValidityChecker(p, MARGINS[0], n_spheres=self.n_max, n_capsules=self.n_max,
+                                       max_radius=self.radius + 0.01, max_half_length=_MAX_SWEEP / 2)
         self.plan: np.ndarray = np.zeros((1, 6))  # (T, 6) command target per control step
         self.margin = np.nan  # the margin the executed plan keeps (nan: no plan)
         self.candidate = ""  # which geometric candidate was executed
@@ -86,9 +84,9 @@ class DynamicObstaclesExpert(Expert):
         """Geometric joint paths (name, (N, 6)) from start to a goal, lazily, cheapest first (cached by name)."""
         ck = self.checker
 
-        def get(name, spheres, goal, k):
+        def get(name, obstacles, goal, k):
             if name not in cache:
-                ck.set_spheres(*spheres)
+                ck.set_obstacles(**obstacles)
                 ck.margin = margin
                 ck.relax_near(start, RELAX_SLOPE)
                 if not ck.valid(goal):
@@ -97,20 +95,20 @@ class DynamicObstaclesExpert(Expert):
                 cache[name] = path if path is not None and ck.path_valid(path) else None
             return cache[name]
 
-        ck.set_spheres(np.zeros((0, 3)), np.zeros(0))
+        ck.set_obstacles()
         for n, g in enumerate(goals):
             line = np.array([start, g])
             if ck.valid(g) and ck.path_valid(line):
                 yield f"line{n}", line
-        centres, radii, owner = obstacles.sweep_points(SWEEP_SPACING)
-        sets = [("sweeps", (centres, radii))]
+        a, b, r = obstacles.a, obstacles.b, obstacles.radius
+        sets = [("sweeps", {"seg_a": a, "seg_b": b, "seg_radii": r})]
         for t in SNAPSHOT_TIMES:
-            sets.append((f"snapshot{t:g}s", (obstacles.positions(t), obstacles.radius)))
-        n_obs = len(obstacles.a)
-        for o in range(n_obs if n_obs > 1 else 0):
-            sets.append((f"sweeps-but-{o}", (centres[owner != o], radii[owner != o])))
-        for k, (name, spheres) in enumerate(sets):
-            path = get(f"{name}@{margin}", spheres, goals[0], k)
+            sets.append((f"snapshot{t:g}s", {"centres": obstacles.positions(t), "radii": r}))
+        for o in range(len(a) if len(a) > 1 else 0):
+            keep = np.arange(len(a)) != o
+            sets.append((f"sweeps-but-{o}", {"seg_a": a[keep], "seg_b": b[keep], "seg_radii": r[keep]}))
+        for k, (name, obs) in enumerate(sets):
+            path = get(f"{name}@{margin}", obs, goals[0], k)
             if path is not None:
                 yield name, path
 

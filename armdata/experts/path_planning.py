@@ -57,7 +57,7 @@ def goal_configs(ik: IKSolver, start: np.ndarray, goal_q: np.ndarray, goal: np.n
 class PathPlanningExpert(Expert):
     def __init__(self, env: PathPlanningEnv):
         super().__init__(env)
-        self.checker = ValidityChecker(env.physics, len(env.physics.obstacle_geoms), MARGINS[0])
+        self.checker = ValidityChecker(env.physics, MARGINS[0], n_spheres=len(env.physics.obstacle_geoms))
         self.ik = IKSolver(env.physics)
         self.plan: np.ndarray = np.zeros((1, 6))  # (T, 6) command target per control step
         self.margin = np.nan  # the margin the plan keeps (nan: no plan)

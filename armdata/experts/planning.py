@@ -122,51 +122,101 @@ def densify(path: np.ndarray, step: float) -> np.ndarray:
 
 # --- static validity ---------------------------------------------------------------------------------------------
 class ValidityChecker:
-    """Joint configurations free of the table (by `table_margin`), the base, the arm itself, and obstacle spheres
-    (by `margin`, or less near a `relax_near` anchor), all decided by MuJoCo's collision pass on a private copy of
-    the scene whose spheres carry a collision margin, so that their exact distances come back as contacts.
+    """Joint configurations free of the table (by `table_margin`), the base, the arm itself, and obstacles (by
+    `margin`, or less near a `relax_near` anchor), all decided by MuJoCo's collision pass on a private copy of the
+    scene whose obstacles carry a collision margin, so that their exact distances come back as contacts.
 
-    The spheres (`set_spheres`) are fixed obstacles, points sampled along a moving obstacle's sweep, or a snapshot
-    of moving ones; up to `capacity` of them.
+    Obstacles are `n_spheres` sphere slots (fixed obstacles, a snapshot of moving ones) and `n_capsules` capsule
+    slots (the volume a sphere sweeps along a segment). Unused slots are switched off, so they cost nothing.
     """
 
-    def __init__(self, physics: ArmPhysics, capacity: int, margin: float, table_margin: float = 0.005,
-                 max_radius: float = 0.5):
-        """`margin` may be lowered later (attribute), not raised: sphere distances are reported up to it + 2 cm.
-        Spheres may not exceed `max_radius`: MuJoCo's bounding volumes come from the compiled size."""
-        self.max_radius = max_radius
-        spec = SceneSpec(n_obstacles=capacity, obstacle_radius=max_radius)
-        self.p = ArmPhysics(physics.arm, float(physics.model.opt.timestep), spec)
-        m = self.p.model
+    def __init__(self, physics: ArmPhysics, margin: float, n_spheres: int, n_capsules: int = 0,
+                 table_margin: float = 0.005, max_radius: float = 0.5, max_half_length: float = 0.5):
+        """`margin` may be lowered later (attribute), not raised: obstacle distances are reported up to it + 2 cm.
+        Sizes may not exceed `max_radius` / `max_half_length`: MuJoCo's bounding volumes come from the compiled
+        sizes."""
         self.margin = margin
         self.table_margin = table_margin
-        self.capacity = capacity
-        m.geom_conaffinity[self.p.obstacle_geoms] = 0  # spheres touch the arm only, not each other
-        self.sphere_margin = max(margin, 0.0) + 0.02
-        m.geom_margin[self.p.obstacle_geoms] = self.sphere_margin
-        m.geom_margin[m.geom("table").id] = table_margin
+        self.max_radius, self.max_half_length = max_radius, max_half_length
+        self.obstacle_margin = max(margin, 0.0) + 0.02
+        spec = mujoco.MjSpec.from_string(physics.xml)
+        slots = []
+        for k in range(n_spheres + n_capsules):
+            body = spec.worldbody.add_body(name=f"_slot{k}", mocap=True, pos=PARK)
+            sphere = k < n_spheres
+            slots.append(body.add_geom(
+                name=f"_slot{k}", type=mujoco.mjtGeom.mjGEOM_SPHERE if sphere else mujoco.mjtGeom.mjGEOM_CAPSULE,
+                size=[max_radius, 0.0 if sphere else max_half_length, 0.0], contype=2, conaffinity=0,
+                margin=self.obstacle_margin))  # compiled collidable: the body-level filter is fixed then
+        spec.geom("table").margin = table_margin
+        for k in range(len(physics.obstacle_geoms)):  # the scene's own obstacles stay out of the way
+            spec.geom(f"obstacle{k}").contype = 0
+            spec.geom(f"obstacle{k}").conaffinity = 0
+        self.model = m = spec.compile()
         self.data = mujoco.MjData(m)
+        self.qpos_idx, self.finger_qpos, self.finger_open = physics.qpos_idx, physics.finger_qpos, physics.finger_open
+        self.joint_low, self.joint_high = physics.joint_low, physics.joint_high
+        self.sphere_geoms = np.array([m.geom(f"_slot{k}").id for k in range(n_spheres)], dtype=int)
+        self.capsule_geoms = np.array([m.geom(f"_slot{k}").id for k in range(n_spheres, n_spheres + n_capsules)],
+                                      dtype=int)
+        self.sphere_mocap = np.array([m.body_mocapid[m.geom_bodyid[g]] for g in self.sphere_geoms], dtype=int)
+        self.capsule_mocap = np.array([m.body_mocapid[m.geom_bodyid[g]] for g in self.capsule_geoms], dtype=int)
+        arm_bodies = {m.body(f"link{i + 1}").id for i in range(6)} | {
+            m.body(n).id for n in ("gripper", "finger_left", "finger_right")}
+        self.is_arm = [int(m.geom_bodyid[g]) in arm_bodies for g in range(m.ngeom)]
+        self.is_obstacle = [False] * m.ngeom
+        for g in (*self.sphere_geoms, *self.capsule_geoms):
+            self.is_obstacle[int(g)] = True
         self.anchors: list[tuple[np.ndarray, float, float]] = []  # (q, clearance kept, slope)
         self.checks = 0
-        self.set_spheres(np.zeros((0, 3)), np.zeros(0))
+        self.set_obstacles()
+
+    def set_obstacles(self, centres: np.ndarray | None = None, radii: np.ndarray | None = None,
+                      seg_a: np.ndarray | None = None, seg_b: np.ndarray | None = None,
+                      seg_radii: np.ndarray | None = None) -> None:
+        """Spheres (centres (n, 3), radii (n,)) and capsules (segments seg_a-seg_b (c, 3), seg_radii (c,)) to
+        avoid, replacing the previous ones; clears the `relax_near` anchors."""
+        m, d = self.model, self.data
+        centres = np.zeros((0, 3)) if centres is None else np.asarray(centres, dtype=float).reshape(-1, 3)
+        radii = np.broadcast_to(np.asarray(0.0 if radii is None else radii, dtype=float), (len(centres),))
+        seg_a = np.zeros((0, 3)) if seg_a is None else np.asarray(seg_a, dtype=float).reshape(-1, 3)
+        seg_b = np.zeros((0, 3)) if seg_b is None else np.asarray(seg_b, dtype=float).reshape(-1, 3)
+        seg_r = np.broadcast_to(np.asarray(0.0 if seg_radii is None else seg_radii, dtype=float), (len(seg_a),))
+        half = 0.5 * np.linalg.norm(seg_b - seg_a, axis=1)
+        for what, n, cap in (("spheres", len(centres), len(self.sphere_geoms)),
+                             ("capsules", len(seg_a), len(self.capsule_geoms))):
+            if n > cap:
+                raise ValueError(f"{n} {what} given, the checker was built with {cap} {what} slots")
+        if (len(radii) and radii.max() > self.max_radius) or (len(seg_r) and seg_r.max() > self.max_radius):
+            raise ValueError(f"an obstacle radius exceeds the checker's max_radius {self.max_radius:.3f} m")
+        if len(half) and half.max() > self.max_half_length:
+            raise ValueError(f"a segment half length {half.max():.3f} m exceeds the checker's max_half_length "
+                             f"{self.max_half_length:.3f} m")
+        for geoms, mocap, n in ((self.sphere_geoms, self.sphere_mocap, len(centres)),
+                                (self.capsule_geoms, self.capsule_mocap, len(seg_a))):
+            bodies = m.geom_bodyid[geoms]
+            m.geom_contype[geoms] = 0
+            m.geom_contype[geoms[:n]] = 2
+            m.body_contype[bodies] = 0  # unused slots drop out of the broadphase too
+            m.body_contype[bodies[:n]] = 2
+            d.mocap_pos[mocap] = PARK
+        n = len(centres)
+        d.mocap_pos[self.sphere_mocap[:n]] = centres
+        m.geom_size[self.sphere_geoms[:n], 0] = radii
+        m.geom_rbound[self.sphere_geoms[:n]] = radii
+        for k, (a, b, r, h) in enumerate(zip(seg_a, seg_b, seg_r, half)):
+            g, mc = self.capsule_geoms[k], self.capsule_mocap[k]
+            d.mocap_pos[mc] = 0.5 * (a + b)
+            quat = np.array([1.0, 0.0, 0.0, 0.0])
+            if h > 1e-9:  # rotate local z onto the segment
+                mujoco.mju_quatZ2Vec(quat, (b - a) / (2 * h))
+            d.mocap_quat[mc] = quat
+            m.geom_size[g, :2] = r, h
+            m.geom_rbound[g] = r + h
+        self.anchors = []
 
     def set_spheres(self, centres: np.ndarray, radii: np.ndarray) -> None:
-        centres = np.asarray(centres, dtype=float).reshape(-1, 3)
-        radii = np.broadcast_to(np.asarray(radii, dtype=float), (len(centres),))
-        if len(centres) > self.capacity:
-            raise ValueError(f"{len(centres)} spheres given, the checker was built for at most {self.capacity}")
-        if len(radii) and radii.max() > self.max_radius:
-            raise ValueError(f"sphere radius {radii.max():.3f} m exceeds the checker's max_radius "
-                             f"{self.max_radius:.3f} m")
-        p, m, d = self.p, self.p.model, self.data
-        n = len(centres)
-        d.mocap_pos[p.obstacle_mocap] = PARK
-        d.mocap_pos[p.obstacle_mocap[:n]] = centres
-        m.geom_size[p.obstacle_geoms[:n], 0] = radii
-        m.geom_rbound[p.obstacle_geoms[:n]] = radii
-        m.geom_contype[p.obstacle_geoms] = 0
-        m.geom_contype[p.obstacle_geoms[:n]] = 2
-        self.anchors = []
+        self.set_obstacles(centres, radii)
 
     def relax_near(self, q: np.ndarray, slope: float = 0.1) -> None:
         """Let configurations near q keep only the clearance q itself has (a start or goal closer to an obstacle
@@ -183,25 +233,26 @@ class ValidityChecker:
         return req
 
     def _collide(self, q: np.ndarray) -> tuple[bool, float]:
-        """(touches the world or itself, smallest obstacle clearance up to the sphere margin) at q."""
-        p, d = self.p, self.data
-        d.qpos[p.qpos_idx] = q
-        d.qpos[p.finger_qpos: p.finger_qpos + 2] = p.finger_open
-        mujoco.mj_kinematics(p.model, d)
-        mujoco.mj_collision(p.model, d)
-        clear = self.sphere_margin
+        """(touches the world or itself, smallest obstacle clearance up to the obstacle margin) at q."""
+        m, d = self.model, self.data
+        d.qpos[self.qpos_idx] = q
+        d.qpos[self.finger_qpos: self.finger_qpos + 2] = self.finger_open
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_collision(m, d)
+        clear = self.obstacle_margin
         if d.ncon == 0:
             return False, clear
-        arm, obs = p.is_arm_geom, p.is_obstacle_geom
+        arm, obs = self.is_arm, self.is_obstacle
+        hit = False
         for (g1, g2), dist in zip(d.contact.geom[: d.ncon].tolist(), d.contact.dist[: d.ncon].tolist()):
             if obs[g1] or obs[g2]:
                 clear = min(clear, dist)
-            elif arm[g1] or arm[g2]:  # arm-arm, or arm-table within the table margin, or arm-base
-                return True, clear
-        return False, clear
+            elif arm[g1] or arm[g2]:  # arm-arm, arm-base, or arm-table within the table margin
+                hit = True
+        return hit, clear
 
     def clearance(self, q: np.ndarray) -> float:
-        """Smallest obstacle clearance (m) of configuration q, capped at the sphere margin."""
+        """Smallest obstacle clearance (m) of configuration q, capped at the obstacle margin."""
         return self._collide(q)[1]
 
     def valid(self, q: np.ndarray) -> bool:
@@ -245,7 +296,8 @@ def plan_rrt_connect(checker: ValidityChecker, start: np.ndarray, goal: np.ndarr
     from ompl import geometric as og
     from ompl import util as ou
 
-    p = checker.p
+    if not (checker.valid(start) and checker.valid(goal)):
+        return None  # (RRTConnect would wait for a valid goal sample until the termination condition)
     level = ou.getLogLevel()
     ou.setLogLevel(ou.LOG_NONE)  # the re-seed warns that earlier RNGs keep their seeds: ours are all new
     try:
@@ -253,8 +305,8 @@ def plan_rrt_connect(checker: ValidityChecker, start: np.ndarray, goal: np.ndarr
         space = ob.RealVectorStateSpace(6)
         bounds = ob.RealVectorBounds(6)
         for j in range(6):
-            bounds.setLow(j, float(p.joint_low[j]))
-            bounds.setHigh(j, float(p.joint_high[j]))
+            bounds.setLow(j, float(checker.joint_low[j]))
+            bounds.setHigh(j, float(checker.joint_high[j]))
         space.setBounds(bounds)
         ss = og.SimpleSetup(space)
         q = np.empty(6)
@@ -272,9 +324,14 @@ def plan_rrt_connect(checker: ValidityChecker, start: np.ndarray, goal: np.ndarr
         ss.setStartAndGoalStates(s, g)
         ss.setPlanner(og.RRTConnect(ss.getSpaceInformation()))
         budget = checker.checks + max_checks
-        status = ss.solve(ob.PlannerTerminationCondition(lambda: checker.checks > budget))
+        polls = [0]  # a second, deterministic bound, in case the planner spins without checking states
+
+        def done() -> bool:
+            polls[0] += 1
+            return checker.checks > budget or polls[0] > 20 * max_checks
+
+        ss.solve(ob.PlannerTerminationCondition(done))
         if not ss.haveExactSolutionPath():
-            del status
             return None
         ss.simplifySolution()  # duration 0: simplifyMax, a fixed amount of work (deterministic)
         path = ss.getSolutionPath()
@@ -301,18 +358,6 @@ class SegmentObstacles:
         ab = self.b - self.a
         P = np.array([self.positions(float(t)) for t in times])  # (T, n, 3)
         return np.clip(np.einsum("tnk,nk->tn", P - self.a, ab) / np.sum(ab * ab, axis=1), 0.0, 1.0)
-
-    def sweep_points(self, spacing: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Spheres covering each obstacle's whole sweep: centres (N, 3) no further apart than `spacing`, radii
-        (N,) grown to cover the gaps, and the obstacle each belongs to (N,)."""
-        centres, radii, owner = [], [], []
-        for o, (a, b, r) in enumerate(zip(self.a, self.b, self.radius)):
-            n = max(2, int(np.ceil(np.linalg.norm(b - a) / spacing)) + 1)
-            s = np.linspace(0, 1, n)[:, None]
-            centres.append(a + s * (b - a))
-            radii.append(np.full(n, r + 0.5 * np.linalg.norm(b - a) / (n - 1)))
-            owner.append(np.full(n, o))
-        return np.concatenate(centres), np.concatenate(radii), np.concatenate(owner)
 
 
 class SpaceTimePlanner:
