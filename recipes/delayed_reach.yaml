@@ -22,7 +22,7 @@ cleaning:
   outliers: clip
   iqr_k: 1.5
   sigma_k: 3.0
-  exempt: [target, cue, go]  # exact task information: not outliers
+  exempt: [joint_cmd, gripper.cmd, target, cue, go]  # exact controller and task information: not outliers
 camera:
   enabled: false
   names: [front]

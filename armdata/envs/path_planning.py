@@ -89,7 +89,8 @@ class PathPlanningTask(ObstacleTask):
             self._place(physics, centres, radii)
             scratch.mocap_pos[:] = d.mocap_pos  # the collision checks below must see the obstacles just placed
             if not (physics.config_collides(start, scratch) or physics.config_collides(goal_q, scratch)
-                    or self._tcp_clear(p_goal, centres, radii) is False):
+                    or self._tcp_clear(p_goal, centres, radii) is False
+                    or not self._shoulder_clear(physics, scratch, start[0], goal_q[0], len(centres))):
                 break
         else:
             raise RuntimeError("could not place obstacles leaving start and goal free")
@@ -103,6 +104,27 @@ class PathPlanningTask(ObstacleTask):
     @staticmethod
     def _tcp_clear(p, centres, radii, margin=0.05) -> bool:
         return all(np.linalg.norm(p - c) > r + margin for c, r in zip(centres, radii))
+
+    @staticmethod
+    def _shoulder_clear(physics: ArmPhysics, data: mujoco.MjData, j1_start: float, j1_goal: float, n: int,
+                        margin: float = 0.02) -> bool:
+        """Whether the first n obstacles (placed in `data`) clear, by `margin`, what turns with joint 1 alone:
+        link 1 and the joint-2 motor (a cylinder about joint 2's axis), at every joint-1 angle between start and
+        goal. Joint 1 cannot wrap around and these geoms cannot dodge, so an obstacle there makes the goal
+        unreachable."""
+        m = physics.model
+        link1 = m.body("link1").id
+        fixed = [g for g in range(m.ngeom) if m.geom_bodyid[g] == link1] + [m.geom("motor2").id]
+        q = physics.home_q.copy()
+        for j1 in np.linspace(j1_start, j1_goal, int(np.ceil(abs(j1_goal - j1_start) / 0.02)) + 1):
+            q[0] = j1
+            data.qpos[physics.qpos_idx] = q
+            mujoco.mj_kinematics(m, data)
+            for g in fixed:
+                for o in physics.obstacle_geoms[:n]:
+                    if mujoco.mj_geomDistance(m, data, g, int(o), margin, None) < margin:
+                        return False
+        return True
 
     def _place(self, physics: ArmPhysics, centres, radii) -> None:
         m, d = physics.model, physics.data

@@ -5,21 +5,16 @@ from __future__ import annotations
 from armdata.envs.base import ArmEnv
 from armdata.experts.base import Expert
 from armdata.experts.delayed_reach import DelayedReachExpert
+from armdata.experts.dynamic_obstacles import DynamicObstaclesExpert
 from armdata.experts.grasp import GraspExpert
+from armdata.experts.path_planning import PathPlanningExpert
 
 EXPERTS: dict[str, type[Expert]] = {
     "grasp": GraspExpert,
+    "path_planning": PathPlanningExpert,
+    "dynamic_obstacles": DynamicObstaclesExpert,
     "delayed_reach": DelayedReachExpert,
 }
-
-try:  # planning experts (OMPL); being added
-    from armdata.experts.dynamic_obstacles import DynamicObstaclesExpert
-    from armdata.experts.path_planning import PathPlanningExpert
-
-    EXPERTS["path_planning"] = PathPlanningExpert
-    EXPERTS["dynamic_obstacles"] = DynamicObstaclesExpert
-except ImportError:
-    pass
 
 
 def make_expert(env: ArmEnv) -> Expert:

@@ -20,7 +20,7 @@ import numpy as np
 from armdata.envs.path_planning import PathPlanningEnv
 from armdata.experts.base import Expert
 from armdata.experts.ik import IKSolver
-from armdata.experts.planning import ValidityChecker, clearance_retime, plan_rrt_connect
+from armdata.experts.planning import ValidityChecker, clearance_retime, densify, plan_rrt_connect
 
 MARGINS = (0.03, 0.015, 0.006)  # m of obstacle clearance, tried in order
 SLOW_CLEARANCE = 0.03  # m: closer than this to an obstacle the plan slows down (to 30% at contact)
@@ -28,12 +28,30 @@ RRT_GOALS = 2  # goal configurations RRTConnect is tried towards, per margin
 RRT_CHECKS = 20000  # validity checks per RRTConnect run (a deterministic budget)
 IK_SEEDS = 12  # position-only IK solutions tried for the goal
 GOAL_SHIFT = 0.4  # fraction of the goal tolerance a goal configuration's TCP may sit from the goal
+STOP_SHORT = 0.5  # a plan ends where its TCP is within this fraction of the goal tolerance
 LONG_PLAN = 0.7  # a plan using more than this fraction of the episode is replanned, keeping the shortest
 
 
 def episode_seed(*arrays: np.ndarray) -> int:
     """A planner seed fixed by the episode's content (start, goal, obstacles): same episode, same plan."""
     return zlib.crc32(b"".join(np.ascontiguousarray(a, dtype=np.float64).tobytes() for a in arrays))
+
+
+def push_clear(checker: ValidityChecker, ik: IKSolver, q: np.ndarray, goal: np.ndarray, shift: float,
+               rng: np.random.Generator, iters: int = 30, step: float = 0.15) -> np.ndarray:
+    """Random local search for more obstacle clearance with the TCP kept within `shift` of `goal`: perturb,
+    re-solve the position by IK, keep improvements."""
+    best, best_c = q, checker.clearance(q) if not checker._collide(q)[0] else -np.inf
+    for _ in range(iters):
+        cand, _ok = ik.solve(goal, None, best + rng.normal(0.0, step, 6), iters=30)
+        if np.linalg.norm(ik.fk(cand)[0] - goal) > shift:
+            continue
+        hit, c = checker._collide(cand)
+        if not hit and c > best_c:
+            best, best_c = cand, c
+            if c >= checker.margin:
+                break
+    return best
 
 
 def goal_configs(ik: IKSolver, start: np.ndarray, goal_q: np.ndarray, goal: np.ndarray, shift: float,
@@ -73,8 +91,9 @@ class PathPlanningExpert(Expert):
         radii = p.model.geom_size[p.obstacle_geoms[: len(centres)], 0].copy()
         start = self.env.command.copy()
         seed = episode_seed(start, task.goal, centres, radii)
-        goals = goal_configs(self.ik, start, task.goal_q, task.goal, GOAL_SHIFT * task.cfg.goal_tolerance,
-                             np.random.default_rng(seed), IK_SEEDS)
+        shift = GOAL_SHIFT * task.cfg.goal_tolerance
+        rng = np.random.default_rng(seed)
+        goals = goal_configs(self.ik, start, task.goal_q, task.goal, shift, rng, IK_SEEDS)
         budget = LONG_PLAN * self.env.max_steps
         self.margin, self.plan = np.nan, np.array([start])
         for margin in (*MARGINS, 0.0):
@@ -86,6 +105,10 @@ class PathPlanningExpert(Expert):
                 valid = [task.goal_q] if checker.valid(task.goal_q) else []
             else:
                 valid = sorted((g for g in goals if checker.valid(g)), key=lambda g: float(np.abs(g - start).max()))
+                if not valid:  # every goal configuration hugs an obstacle: look for a clearer one nearby
+                    q = push_clear(checker, self.ik, goals[0], task.goal, shift, rng)
+                    goals.append(q)
+                    valid = [q] if checker.valid(q) else []
             best = None
             for g in valid:
                 if checker.path_valid(np.array([start, g])):
@@ -108,7 +131,13 @@ class PathPlanningExpert(Expert):
         # no plan at any margin: hold still (the episode times out and is reported failed)
 
     def _timed(self, path: np.ndarray) -> np.ndarray:
-        return clearance_retime(self.checker, path, self.max_step, SLOW_CLEARANCE)
+        """Per-step targets along a path, ending where the TCP first comes within STOP_SHORT of the goal
+        tolerance (the servos settle inside it; the last stretch is often the tightest)."""
+        dense = densify(path, 0.2 * self.max_step)
+        tol = self.env.task.cfg.goal_tolerance
+        near = [np.linalg.norm(self.ik.fk(q)[0] - self.env.task.goal) <= STOP_SHORT * tol for q in dense]
+        end = near.index(True) + 1 if any(near) else len(dense)
+        return clearance_retime(self.checker, dense[:end], self.max_step, SLOW_CLEARANCE)
 
     def desired(self) -> tuple[np.ndarray, bool]:
         k = min(self.env.step_count + 1, len(self.plan) - 1)

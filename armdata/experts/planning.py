@@ -373,7 +373,7 @@ class SpaceTimePlanner:
 
     def __init__(self, geometry: ArmGeometry, obstacles: SegmentObstacles, dt: float, horizon: int,
                  max_step: float, sub: int = 3, window: tuple[float, float] = (0.1, 0.15),
-                 s_spacing: float = 0.005, time_res: float = 0.01, hold_steps: int = 3):
+                 s_spacing: float = 0.005, time_res: float = 0.02, hold_steps: int = 3):
         self.geom = geometry
         self.obs = obstacles
         self.dt = dt
@@ -386,17 +386,18 @@ class SpaceTimePlanner:
         lengths = np.linalg.norm(obstacles.b - obstacles.a, axis=1)
         self.n_s = max(2, int(np.ceil(lengths.max() / s_spacing)) + 1)
         self.s_grid = np.linspace(0.0, 1.0, self.n_s)
-        # the obstacles' segment parameter on a fine time grid, and the range of grid indices each control
-        # step's window covers (widened by one grid cell each side: s moves continuously between samples)
+        # the obstacles' segment parameter on a time grid, and the range of s-grid indices each control step's
+        # window covers, widened by the most s moves between two time samples (plus one cell)
         K = horizon + hold_steps + 2
         times = np.arange(-window[0], K * dt + window[1] + time_res, time_res)
         s_idx = self.obs.s(np.maximum(times, 0.0)) * (self.n_s - 1)  # (T, n)
+        pad = np.ceil(np.abs(np.diff(s_idx, axis=0)).max(axis=0)).astype(int) + 1  # (n,)
         self.lo = np.zeros((K, n_obs), dtype=int)
         self.hi = np.zeros_like(self.lo)
         for k in range(K):
             sel = (times >= k * dt - window[0] - 1e-9) & (times <= k * dt + window[1] + 1e-9)
-            self.lo[k] = np.maximum(np.floor(s_idx[sel].min(axis=0)).astype(int) - 1, 0)
-            self.hi[k] = np.minimum(np.ceil(s_idx[sel].max(axis=0)).astype(int) + 1, self.n_s - 1)
+            self.lo[k] = np.maximum(np.floor(s_idx[sel].min(axis=0)).astype(int) - pad, 0)
+            self.hi[k] = np.minimum(np.ceil(s_idx[sel].max(axis=0)).astype(int) + pad, self.n_s - 1)
 
     def densify(self, path: np.ndarray) -> np.ndarray:
         return densify(path, self.max_step / self.sub)

@@ -40,6 +40,8 @@ def dataset_files(root: Path) -> dict[str, bytes]:
 
 
 def assert_same_dataset(a: Path, b: Path) -> None:
+    keys = [json.loads((r / ARMDATA_META).read_text())["simulation_key"] for r in (a, b)]
+    assert keys[0] == keys[1], "the simulator's sources changed between the two builds (edited during the test?)"
     fa, fb = dataset_files(a), dataset_files(b)
     assert sorted(fa) == sorted(fb)
     differ = [k for k in fa if fa[k] != fb[k]]
