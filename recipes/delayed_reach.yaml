@@ -19,7 +19,9 @@ env:
 cleaning:
   interpolate: true
   max_missing_ratio: 0.3
-  outliers: clip
+  # keep, not clip: the arm rests at home ~90 % of an episode, so Q1..Q3 spans only the resting noise and
+  # formulas 3-4 would flag (and clip) the whole reach. Spikes are still bounded by the mu +- 3 sigma clip.
+  outliers: keep
   iqr_k: 1.5
   sigma_k: 3.0
   exempt: [joint_cmd, gripper.cmd, target, cue, go]  # exact controller and task information: not outliers

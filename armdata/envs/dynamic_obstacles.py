@@ -78,7 +78,9 @@ class DynamicObstaclesTask(ObstacleTask):
 
     def _always_clear(self, physics, data, q) -> bool:
         period = 2 * self.seg_len / self.speed
-        for t in np.linspace(0, float(period.max()), 80):
+        # sample densely enough that no obstacle moves more than 1 cm between checks (a graze is not missed)
+        n = int(np.ceil(float(period.max()) * float(self.speed.max()) / 0.01)) + 1
+        for t in np.linspace(0, float(period.max()), n):
             self.set_obstacles(physics, data, t)
             if physics.config_collides(q, data):
                 return False

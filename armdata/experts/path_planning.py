@@ -13,14 +13,13 @@ that drops where the plan passes close to an obstacle.
 
 from __future__ import annotations
 
-import zlib
-
 import numpy as np
 
 from armdata.envs.path_planning import PathPlanningEnv
 from armdata.experts.base import Expert
 from armdata.experts.ik import IKSolver
-from armdata.experts.planning import ValidityChecker, clearance_retime, densify, plan_rrt_connect
+from armdata.experts.planning import (ValidityChecker, clearance_retime, densify, episode_seed, goal_configs,
+                                      plan_rrt_connect, push_clear)
 
 MARGINS = (0.03, 0.015, 0.006)  # m of obstacle clearance, tried in order
 SLOW_CLEARANCE = 0.03  # m: closer than this to an obstacle the plan slows down (to 30% at contact)
@@ -30,46 +29,6 @@ IK_SEEDS = 12  # position-only IK solutions tried for the goal
 GOAL_SHIFT = 0.4  # fraction of the goal tolerance a goal configuration's TCP may sit from the goal
 STOP_SHORT = 0.5  # a plan ends where its TCP is within this fraction of the goal tolerance
 LONG_PLAN = 0.7  # a plan using more than this fraction of the episode is replanned, keeping the shortest
-
-
-def episode_seed(*arrays: np.ndarray) -> int:
-    """A planner seed fixed by the episode's content (start, goal, obstacles): same episode, same plan."""
-    return zlib.crc32(b"".join(np.ascontiguousarray(a, dtype=np.float64).tobytes() for a in arrays))
-
-
-def push_clear(checker: ValidityChecker, ik: IKSolver, q: np.ndarray, goal: np.ndarray, shift: float,
-               rng: np.random.Generator, iters: int = 30, step: float = 0.15) -> np.ndarray:
-    """Random local search for more obstacle clearance with the TCP kept within `shift` of `goal`: perturb,
-    re-solve the position by IK, keep improvements."""
-    best, best_c = q, checker.clearance(q) if not checker._collide(q)[0] else -np.inf
-    for _ in range(iters):
-        cand, _ok = ik.solve(goal, None, best + rng.normal(0.0, step, 6), iters=30)
-        if np.linalg.norm(ik.fk(cand)[0] - goal) > shift:
-            continue
-        hit, c = checker._collide(cand)
-        if not hit and c > best_c:
-            best, best_c = cand, c
-            if c >= checker.margin:
-                break
-    return best
-
-
-def goal_configs(ik: IKSolver, start: np.ndarray, goal_q: np.ndarray, goal: np.ndarray, shift: float,
-                 rng: np.random.Generator, n_ik: int) -> list[np.ndarray]:
-    """Configurations with the TCP within `shift` of `goal`: goal_q with joint 6 at its start angle, goal_q, then
-    IK solutions from seeds between start and goal_q (perturbed), for targets shifted randomly up to `shift`."""
-    keep6 = goal_q.copy()
-    keep6[5] = start[5]
-    out = [keep6, goal_q.copy()]
-    for n in range(n_ik):
-        seed = start + rng.uniform(0.2, 1.0) * (goal_q - start) + rng.normal(0.0, 0.4, 6)
-        u = rng.normal(0.0, 1.0, 3)
-        target = goal + (0.0 if n == 0 else shift * rng.uniform(0.5, 1.0)) * u / np.linalg.norm(u)
-        q, _ok = ik.solve(target, None, seed, iters=60)
-        if np.linalg.norm(ik.fk(q)[0] - goal) <= shift + 1e-3:
-            q[5] = start[5]
-            out.append(q)
-    return out
 
 
 class PathPlanningExpert(Expert):

@@ -15,9 +15,12 @@ OMPL RRTConnect, and a space-time (path-velocity) planner for obstacles moving a
 
 from __future__ import annotations
 
+import zlib
+
 import mujoco
 import numpy as np
 
+from armdata.experts.ik import IKSolver
 from armdata.sim.physics import ArmPhysics
 from armdata.sim.scene import PARK, SceneSpec
 
@@ -232,7 +235,7 @@ class ValidityChecker:
             req = min(req, ca + slope * float(np.abs(q - qa).max()))
         return req
 
-    def _collide(self, q: np.ndarray) -> tuple[bool, float]:
+    def probe(self, q: np.ndarray) -> tuple[bool, float]:
         """(touches the world or itself, smallest obstacle clearance up to the obstacle margin) at q."""
         m, d = self.model, self.data
         d.qpos[self.qpos_idx] = q
@@ -253,11 +256,11 @@ class ValidityChecker:
 
     def clearance(self, q: np.ndarray) -> float:
         """Smallest obstacle clearance (m) of configuration q, capped at the obstacle margin."""
-        return self._collide(q)[1]
+        return self.probe(q)[1]
 
     def valid(self, q: np.ndarray) -> bool:
         self.checks += 1
-        hit, clear = self._collide(q)
+        hit, clear = self.probe(q)
         return not hit and clear >= self.required(q)
 
     def path_valid(self, path: np.ndarray, step: float = 0.01) -> bool:
@@ -281,6 +284,47 @@ def clearance_retime(checker: ValidityChecker, path: np.ndarray, max_step: float
     out = np.stack([np.interp(ts, t, dense[:, j]) for j in range(dense.shape[1])], axis=1)
     out[-1] = path[-1]
     return out
+
+
+# --- episode helpers ---------------------------------------------------------------------------------------
+def episode_seed(*arrays: np.ndarray) -> int:
+    """A planner seed fixed by the episode's content (start, goal, obstacles): same episode, same plan."""
+    return zlib.crc32(b"".join(np.ascontiguousarray(a, dtype=np.float64).tobytes() for a in arrays))
+
+
+def goal_configs(ik: IKSolver, start: np.ndarray, goal_q: np.ndarray, goal: np.ndarray, shift: float,
+                 rng: np.random.Generator, n_ik: int) -> list[np.ndarray]:
+    """Configurations with the TCP within `shift` of `goal`: goal_q with joint 6 at its start angle, goal_q, then
+    IK solutions from seeds between start and goal_q (perturbed), for targets shifted randomly up to `shift`."""
+    keep6 = goal_q.copy()
+    keep6[5] = start[5]
+    out = [keep6, goal_q.copy()]
+    for n in range(n_ik):
+        seed = start + rng.uniform(0.2, 1.0) * (goal_q - start) + rng.normal(0.0, 0.4, 6)
+        u = rng.normal(0.0, 1.0, 3)
+        target = goal + (0.0 if n == 0 else shift * rng.uniform(0.5, 1.0)) * u / np.linalg.norm(u)
+        q, _ok = ik.solve(target, None, seed, iters=60)
+        if np.linalg.norm(ik.fk(q)[0] - goal) <= shift + 1e-3:
+            q[5] = start[5]
+            out.append(q)
+    return out
+
+
+def push_clear(checker: ValidityChecker, ik: IKSolver, q: np.ndarray, goal: np.ndarray, shift: float,
+               rng: np.random.Generator, iters: int = 30, step: float = 0.15) -> np.ndarray:
+    """Random local search for more obstacle clearance with the TCP kept within `shift` of `goal`: perturb,
+    re-solve the position by IK, keep improvements."""
+    best, best_c = q, checker.clearance(q) if not checker.probe(q)[0] else -np.inf
+    for _ in range(iters):
+        cand, _ok = ik.solve(goal, None, best + rng.normal(0.0, step, 6), iters=30)
+        if np.linalg.norm(ik.fk(cand)[0] - goal) > shift:
+            continue
+        hit, c = checker.probe(cand)
+        if not hit and c > best_c:
+            best, best_c = cand, c
+            if c >= checker.margin:
+                break
+    return best
 
 
 # --- OMPL ----------------------------------------------------------------------------------------------------
@@ -414,9 +458,11 @@ class SpaceTimePlanner:
             ii, gg = np.nonzero(near)
             if len(ii) == 0:
                 continue
-            P = a + self.s_grid[:, None] * (b - a)  # (S, 3)
-            Rg = R[ii, gg][:, None]  # (n, 1, 3, 3)
-            L = np.einsum("nsji,nsj->nsi", Rg, P[None] - C[ii, gg][:, None])  # (n, S, 3) in the geom frames
+            # the sweep in each geom's frame: the map is affine, so transform its ends and interpolate
+            Rg, Cg = R[ii, gg], C[ii, gg]  # (n, 3, 3), (n, 3)
+            La = np.einsum("nji,nj->ni", Rg, a - Cg)
+            Lb = np.einsum("nji,nj->ni", Rg, b - Cg)
+            L = La[:, None, :] + self.s_grid[None, :, None] * (Lb - La)[:, None, :]  # (n, S, 3)
             d = self.geom.local_distance(L, gg[:, None])  # (n, S)
             hit = (d - r < margin[ii][:, None]).astype(int)
             blocked = np.zeros((M, self.n_s), dtype=int)
@@ -432,46 +478,53 @@ class SpaceTimePlanner:
         `path` (M, 6) is the densified geometric path from the current configuration, which is taken as clear
         now; `margin` (M,) the clearance each of its configurations must keep.
         """
+        if (len(path) - 1) / self.sub > self.horizon:
+            return None  # too long to traverse within the horizon even at full speed
         idx = self.search(self.clear_table(path, margin))
         return None if idx is None else path[idx]
 
     def search(self, ok: np.ndarray) -> np.ndarray | None:
-        """Breadth-first over control steps: the path indices (k_arrive + 1,) of the earliest arrival, or None."""
+        """Breadth-first over control steps: the path indices (k_arrive + 1,) of the earliest arrival, or None.
+
+        Sets of path indices are Python ints used as bit sets (bit i = index i), so a step of the search is a few
+        shifts and ands whatever the path length."""
         M = ok.shape[1]
-        reach = np.zeros(M, dtype=bool)
-        reach[0] = True
-        parents = []
-        ar = np.arange(M)
+        full = (1 << M) - 1
+        rows = [int.from_bytes(np.packbits(r, bitorder="little").tobytes(), "little") for r in ok]
+        goal_bit = 1 << (M - 1)
+        reach = 1  # index 0 at step 0
+        history = [reach]
         for k in range(self.horizon):
-            V = ok[k + 1]
-            new = np.zeros(M, dtype=bool)
-            par = np.full(M, -1)
-            # forward moves, fastest first, so that reconstructed plans prefer progress to waiting
-            chains = []
-            f = reach
+            V = rows[k + 1]
+            new = reach & V  # wait
+            f = b = reach
             for _d in range(self.sub):
-                f = np.concatenate([[False], f[:-1]]) & V  # f[j]: reach[j - d] and V on j-d+1 .. j
-                chains.append(f)
-            for d in range(self.sub, 0, -1):
-                m = chains[d - 1] & ~new
-                par[m] = ar[m] - d
-                new |= m
-            m = reach & V & ~new
-            par[m] = ar[m]
-            new |= m
-            b = reach
-            for d in range(1, self.sub + 1):
-                b = np.concatenate([b[1:], [False]]) & V
-                m = b & ~new
-                par[m] = ar[m] + d
-                new |= m
-            parents.append(par)
-            reach = new
-            if not reach.any():
+                f = (f << 1) & V & full  # forward one index per shift, every index passed over accepted
+                b = (b >> 1) & V
+                new |= f | b
+            if not new:
                 return None
-            if reach[M - 1] and ok[k + 2: k + 2 + self.hold_steps, M - 1].all():
-                out = [M - 1]
-                for par in reversed(parents):
-                    out.append(par[out[-1]])
-                return np.array(out[::-1])
+            history.append(new)
+            reach = new
+            if reach & goal_bit and all(rows[j] & goal_bit for j in range(k + 2, k + 2 + self.hold_steps)):
+                return self._backtrack(history, rows, M - 1)
         return None
+
+    def _backtrack(self, history: list[int], rows: list[int], last: int) -> np.ndarray:
+        """Indices (len(history),) of a feasible sequence ending at `last` (latest steps first: the biggest
+        forward move into each state, then waiting, then backing up)."""
+        out = [last]
+        for k in range(len(history) - 1, 0, -1):
+            j, V, prev = out[-1], rows[k], history[k - 1]
+            for d in [*range(self.sub, 0, -1), 0, *range(-1, -self.sub - 1, -1)]:
+                i = j - d  # came from i, passing over the indices between i and j (all accepted at step k)
+                if i < 0 or not (prev >> i) & 1:
+                    continue
+                lo, hi = (i + 1, j) if d > 0 else (j, i - 1) if d < 0 else (j, j)  # indices entered this step
+                span = ((1 << (hi - lo + 1)) - 1) << lo
+                if V & span == span:
+                    out.append(i)
+                    break
+            else:  # unreachable: every index in history[k] has a predecessor by construction
+                raise RuntimeError("space-time backtracking lost the path")
+        return np.array(out[::-1])
