@@ -80,7 +80,9 @@ class DynamicObstaclesExpert(Expert):
             for name, path in self._candidates(start, goals, obstacles, margin, seed, cache):
                 dense = st.densify(path)
                 for relax_goal in (False, True):
-                    timed = st.plan(dense, self._margins(dense, margin, relax_goal))
+                    # the task's goal_q (unlike other goal configurations) is clear at all times too
+                    ends = (True, relax_goal and bool(np.array_equal(path[-1], task.goal_q)))
+                    timed = st.plan(dense, self._margins(dense, margin, relax_goal), ends)
                     if timed is not None:
                         self.plan, self.margin, self.candidate = timed, margin, name
                         return
@@ -121,9 +123,9 @@ class DynamicObstaclesExpert(Expert):
                 ck.margin = rrt_margin
                 ck.relax_near(start, RELAX_SLOPE)
                 goal = next((g for g in goals if ck.valid(g)), None)
-                if goal is None:  # every goal inside the inflated obstacles: the nearest keeps what it has
-                    ck.relax_near(goals[0], RELAX_SLOPE)
+                if goal is None:  # every goal near or inside these obstacles: the nearest keeps what it has
                     goal = goals[0]
+                    ck.relax_near(goal, RELAX_SLOPE)
                 path = plan_rrt_connect(ck, start, goal, seed + 7919 * k, max_checks=RRT_CHECKS)
                 cache[key] = path if path is not None and ck.path_valid(path) else None
             if cache[key] is not None:

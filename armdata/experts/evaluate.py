@@ -60,3 +60,7 @@ def main(argv: list[str] | None = None) -> int:
     for task, ok, n, steps, per, wall, why in rows:
         print(f"| {task} | {ok}/{n} | {100 * ok / n:.1f} % | {steps:.0f} | {per:.3f} | {wall:.1f} | {why} |")
     return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -223,10 +223,11 @@ class ValidityChecker:
 
     def relax_near(self, q: np.ndarray, slope: float = 0.1) -> None:
         """Let configurations near q keep only the clearance q itself has (a start or goal closer to an obstacle
-        than `margin`): within ||dq||_inf the required clearance grows back to `margin` at `slope` m per rad."""
-        c = self.clearance(q)
-        if c < self.margin:
-            self.anchors.append((np.array(q, dtype=float), max(c - 0.001, 0.0), slope))
+        than `margin`, or even inside one: then nearby configurations may be as deep, and must get out of it as
+        they move away): the required clearance grows back to `margin` at `slope` m per rad of ||dq||_inf."""
+        hit, c = self.probe(q)
+        if not hit and c < self.margin:
+            self.anchors.append((np.array(q, dtype=float), c - 0.001, slope))
 
     def required(self, q: np.ndarray) -> float:
         """The clearance (m) configuration q must keep: `margin`, or less near a `relax_near` anchor."""
@@ -472,15 +473,21 @@ class SpaceTimePlanner:
             ok &= (hits == 0).T
         return ok
 
-    def plan(self, path: np.ndarray, margin: np.ndarray) -> np.ndarray | None:
+    def plan(self, path: np.ndarray, margin: np.ndarray, clear_ends: tuple[bool, bool] = (True, False)
+             ) -> np.ndarray | None:
         """Per-control-step command targets (k_arrive + 1, 6), starting with path[0], or None within the horizon.
 
-        `path` (M, 6) is the densified geometric path from the current configuration, which is taken as clear
-        now; `margin` (M,) the clearance each of its configurations must keep.
+        `path` (M, 6) is the densified geometric path from the current configuration; `margin` (M,) the clearance
+        each of its configurations must keep. `clear_ends`: whether path[0] / path[-1] are known to be clear of the
+        obstacles at all times (the task samples its start and goal configurations so), which the conservative
+        time windows cannot show for a configuration an obstacle grazes: they are then accepted at every step.
         """
         if (len(path) - 1) / self.sub > self.horizon:
             return None  # too long to traverse within the horizon even at full speed
-        idx = self.search(self.clear_table(path, margin))
+        ok = self.clear_table(path, margin)
+        ok[:, 0] |= clear_ends[0]
+        ok[:, -1] |= clear_ends[1]
+        idx = self.search(ok)
         return None if idx is None else path[idx]
 
     def search(self, ok: np.ndarray) -> np.ndarray | None:

@@ -21,6 +21,17 @@ from armdata.constants import ACTION, ARMDATA_META, OBS_SENSORS, OBS_STATE
 RAW_NAMES = [f"sensor.{i}" for i in range(7)]
 
 
+@pytest.fixture(autouse=True, scope="session")
+def _one_torch_thread():
+    """Tiny models: one thread is as fast, and immune to contention on a shared 2-core machine."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
 def tiny_policy_config(state_dim: int = 7, **kw):
     from lerobot.configs.types import FeatureType, PolicyFeature
 
@@ -135,6 +146,23 @@ def armdata_dataset(tmp_path_factory) -> Path:
     rc = armdata_main(["build", str(recipe), "--episodes=4", f"--root={root}", "--workers=1"])
     assert rc == 0, f"armdata build {recipe} --episodes=4 failed (rc {rc})"
     return root
+
+
+TINY_TRAINING = ["--policy.d_model=32", "--policy.n_layers=2", "--policy.n_heads=2", "--policy.d_head=8",
+                 "--policy.d_inner=64", "--policy.mem_len=16", "--lanes=3", "--segment_len=8", "--progress=false",
+                 "--threads=1"]
+
+
+@pytest.fixture(scope="session")
+def trained_policy(training_dataset, tmp_path_factory) -> Path:
+    """`armdata pretrain recipes/pretrain_grasp.yaml --dataset=<training_dataset> --epochs=2` (tiny model)."""
+    from armdata.cli import main as armdata_main
+
+    out = tmp_path_factory.mktemp("txl_trained") / "policy"
+    rc = armdata_main(["pretrain", str(REPO / "recipes/pretrain_grasp.yaml"), f"--dataset={training_dataset}",
+                       "--epochs=2", f"--output={out}", *TINY_TRAINING])
+    assert rc == 0
+    return out
 
 
 @pytest.fixture(scope="session")

@@ -163,6 +163,7 @@ def test_invalid_config_value_is_named(policy_dir, tmp_path):
 def test_lerobot_discovers_the_policy_through_discover_packages_path(policy_dir):
     """A fresh interpreter knows no 'txl' until LeRobot's plugin loader imports `policies.txl`
     (what `--policy.discover_packages_path=policies.txl` does in lerobot-train / lerobot-eval)."""
+    import os
     import subprocess
     import sys
 
@@ -176,6 +177,7 @@ def test_lerobot_discovers_the_policy_through_discover_packages_path(policy_dir)
         f"p = get_policy_class(cfg.type).from_pretrained({str(policy_dir)!r})\n"
         "print(type(p).__module__, type(p).__name__)\n"
     )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, env=env)
     assert out.returncode == 0, out.stderr[-2000:]
     assert "policies.txl.modeling_txl TXLPolicy" in out.stdout

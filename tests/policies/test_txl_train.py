@@ -19,7 +19,8 @@ from policies.txl.train import LRSchedule, PretrainConfig, TrainingDivergedError
 
 ROOT = Path(__file__).resolve().parents[2]
 TINY = ["--policy.d_model=32", "--policy.n_layers=2", "--policy.n_heads=2", "--policy.d_head=8",
-        "--policy.d_inner=64", "--policy.mem_len=16", "--lanes=3", "--segment_len=8", "--progress=false"]
+        "--policy.d_inner=64", "--policy.mem_len=16", "--lanes=3", "--segment_len=8", "--progress=false",
+        "--threads=1"]
 
 
 def _episodes(lengths):
@@ -73,23 +74,28 @@ def test_shipped_recipes_parse_and_span_delayed_reach():
             assert cfg.policy.n_layers * cfg.policy.mem_len + 1 >= 990
 
 
-def test_pretrain_command_writes_policy_folder_figure_and_table(training_dataset, tmp_path, capsys):
-    out = tmp_path / "policy"
-    rc = armdata_main(["pretrain", str(ROOT / "recipes/pretrain_grasp.yaml"), f"--dataset={training_dataset}",
-                       "--epochs=2", f"--output={out}", *TINY])
-    assert rc == 0
-    printed = capsys.readouterr().out
-    assert "| Epoch | Learning Rate | Training Loss | Validation Loss |" in printed
+def test_pretrain_command_writes_policy_folder_figure_and_table(trained_policy, capsys):
+    out = trained_policy  # armdata pretrain recipes/pretrain_grasp.yaml --dataset=... --epochs=2 --output=...
     hist = json.loads((out / "training/history.json").read_text())
     assert [h["epoch"] for h in hist] == [1, 2] and all(math.isfinite(h["train_loss"]) for h in hist)
+    table = (out / "training/lr_table.md").read_text()
+    assert table.startswith("| Epoch | Learning Rate | Training Loss | Validation Loss |") and table.count("\n") == 4
     assert (out / "training/loss_curve.png").stat().st_size > 10_000
-    assert (out / "training/lr_table.md").read_text().count("\n") == 4
     from policies.txl.folder import load_policy_folder
 
     policy, pre, post = load_policy_folder(out)
     assert policy.config.d_model == 32
     assert sorted(p.name for p in (out / "checkpoints").iterdir()) == ["epoch_001", "epoch_002"]
     assert (out / "checkpoints/epoch_002/training_state/optimizer_state.safetensors").is_file()
+
+
+def test_pretrain_prints_table_1(synthetic_dataset, tmp_path, capsys):
+    rc = armdata_main(["pretrain", str(ROOT / "recipes/pretrain_grasp.yaml"), f"--dataset={synthetic_dataset}",
+                       "--epochs=1", f"--output={tmp_path / 'p'}", *TINY])
+    assert rc == 0
+    printed = capsys.readouterr().out
+    assert "| Epoch | Learning Rate | Training Loss | Validation Loss |" in printed
+    assert f"policy folder: {tmp_path / 'p'}" in printed
 
 
 def test_resume_gives_the_same_curve_as_an_uninterrupted_run(synthetic_dataset, tmp_path):
