@@ -77,7 +77,7 @@ _MB = 1024**2
 
 
 def joint_names(n_action: int) -> list[str]:
-    return [f"j{i}" for i in range(n_action - 1)] + ["gripper"]
+    return [f"j{i + 1}" for i in range(n_action - 1)] + ["gripper"]  # j1..j6, as the MuJoCo joints and sensor channels
 
 
 def video_key(camera: str) -> str:

@@ -76,14 +76,32 @@ class DynamicObstaclesTask(ObstacleTask):
         mujoco.mj_kinematics(physics.model, data)
         return data.site_xpos[physics.tcp].copy()
 
-    def _always_clear(self, physics, data, q) -> bool:
-        period = 2 * self.seg_len / self.speed
-        # sample densely enough that no obstacle moves more than 1 cm between checks (a graze is not missed)
-        n = int(np.ceil(float(period.max()) * float(self.speed.max()) / 0.01)) + 1
-        for t in np.linspace(0, float(period.max()), n):
-            self.set_obstacles(physics, data, t)
-            if physics.config_collides(q, data):
-                return False
+    def _always_clear(self, physics, data, q, spacing: float = 0.01) -> bool:
+        """Whether configuration q clears every obstacle at all times. Each period an obstacle visits its whole
+        segment, so q must clear the segment: sampled every `spacing`, by more than spacing / 2 at each sample (a
+        distance changes no faster than the point moves, so no graze between samples is missed)."""
+        m = physics.model
+        data.qpos[physics.qpos_idx] = q
+        data.qpos[physics.finger_qpos: physics.finger_qpos + 2] = physics.finger_open
+        data.mocap_pos[physics.obstacle_mocap] = PARK
+        mujoco.mj_kinematics(m, data)
+        arm = np.flatnonzero(physics.is_arm_geom)
+        centres, reach = data.geom_xpos[arm], m.geom_rbound[arm]
+        for k in range(self.n_active):
+            mid, geom = physics.obstacle_mocap[k], int(physics.obstacle_geoms[k])
+            a, ab = self.seg_a[k], self.seg_b[k] - self.seg_a[k]
+            # only geoms whose bounding sphere comes near the segment can touch the obstacle on it
+            u = np.clip((centres - a) @ ab / (ab @ ab), 0.0, 1.0)
+            gap = np.linalg.norm(centres - a - u[:, None] * ab, axis=1) - reach - m.geom_size[geom, 0]
+            near = [int(g) for g in arm[gap <= spacing]]
+            if not near:
+                continue
+            for u in np.linspace(0.0, 1.0, int(np.ceil(self.seg_len[k] / spacing)) + 1):
+                data.mocap_pos[mid] = a + u * ab
+                mujoco.mj_kinematics(m, data)
+                for g in near:
+                    if mujoco.mj_geomDistance(m, data, g, geom, spacing, None) <= spacing / 2:
+                        return False
         return True
 
     def obstacle_positions(self, t: float) -> np.ndarray:

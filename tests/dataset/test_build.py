@@ -143,14 +143,14 @@ def _staged(root: Path) -> int:
 
 
 def test_kill_9_then_rerun_resumes_and_gives_the_same_dataset(tmp_path):
-    n = 24
+    n = 40  # ~3 s of simulation on 2 workers: the kill lands mid-simulation even on a busy machine
     recipe = write_recipe(tmp_path, "k", {"type": "delayed_reach", "delay_s": 5.0}, episodes=n,
                           env={"sensors": DIRTY}, workers=2)
     root = tmp_path / "k"
     cmd = [sys.executable, "-m", "armdata.cli", "build", str(recipe), f"--root={root}"]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
     deadline = time.monotonic() + 120
-    while _staged(root) < 4 and proc.poll() is None and time.monotonic() < deadline:
+    while _staged(root) < 3 and proc.poll() is None and time.monotonic() < deadline:
         time.sleep(0.01)
     assert proc.poll() is None, "the build finished before it could be killed"
     os.kill(proc.pid, signal.SIGKILL)
@@ -166,7 +166,7 @@ def test_kill_9_then_rerun_resumes_and_gives_the_same_dataset(tmp_path):
         os.killpg(proc.pid, signal.SIGKILL)
         pytest.fail("worker processes outlived the killed build")
     staged = _staged(root)
-    assert 4 <= staged < n
+    assert 3 <= staged < n, f"{staged} of {n} episodes staged: the kill missed the simulation"
     assert not root.exists()  # nothing half-written at the output path
 
     done = subprocess.run(cmd, capture_output=True, text=True, timeout=300)

@@ -99,7 +99,7 @@ def test_lerobot_loads_every_feature_with_the_values_written(tmp_path):
     assert len(ds) == 21 and ds.num_episodes == 3 and ds.fps == 10
     assert ds.meta.features[OBS_SENSORS]["names"] == ["a.x", "a.y", "b.z"]
     assert ds.meta.features[REWARD_TERMS]["names"] == list(REWARD_TERM_NAMES)
-    assert ds.meta.features[ACTION]["names"] == ["j0", "j1", "j2", "j3", "j4", "j5", "gripper"]
+    assert ds.meta.features[ACTION]["names"] == ["j1", "j2", "j3", "j4", "j5", "j6", "gripper"]
     g = 0
     for e, s in enumerate(staged):
         a = s.arrays()
