@@ -15,7 +15,8 @@ motion at reset:
    lag, with a clearance margin. The first candidate that arrives within the episode is executed.
    A candidate that cannot is timed again with the margin relaxed near the goal too (the task guarantees only
    that `goal_q` itself is clear at all times, by no margin).
-4. If no candidate arrives, all again with the smaller margin.
+4. If no candidate arrives, all again with a smaller margin, then with a smaller margin and shorter time windows
+   (`TIERS`).
 
 The start configuration keeps only its own clearance nearby (the margin grows back with joint distance): the task
 samples it clear at all times, but not by any margin.
@@ -28,10 +29,19 @@ import numpy as np
 from armdata.envs.dynamic_obstacles import DynamicObstaclesEnv
 from armdata.experts.base import Expert
 from armdata.experts.ik import IKSolver
-from armdata.experts.planning import (ArmGeometry, SegmentObstacles, SpaceTimePlanner, ValidityChecker,
-                                      episode_seed, goal_configs, plan_rrt_connect)
+from armdata.experts.planning import (
+    ArmGeometry,
+    SegmentObstacles,
+    SpaceTimePlanner,
+    ValidityChecker,
+    episode_seed,
+    goal_configs,
+    plan_rrt_connect,
+)
 
-MARGINS = (0.03, 0.015)  # m of obstacle clearance kept in space-time, tried in order
+# (m of obstacle clearance kept in space-time, s of time window before / after each state), tried in order: the
+# last tier, for episodes the conservative ones cannot solve, trusts the servo-lag estimate more (~0.05 s, notes)
+TIERS = ((0.03, (0.1, 0.15)), (0.015, (0.1, 0.15)), (0.01, (0.05, 0.1)))
 RELAX_SLOPE = 0.15  # m of required clearance regained per rad away from the start (and goal) configuration
 SNAPSHOT_TIMES = (0.0, 2.0, 4.0, 1.0, 3.0, 6.0)  # s: obstacle snapshots the geometric planner plans around
 RRT_CHECKS = 6000  # validity checks per RRTConnect run (a deterministic budget)
@@ -50,7 +60,7 @@ class DynamicObstaclesExpert(Expert):
         self.ik = IKSolver(p)
         self.radius = float(p.model.geom_size[p.obstacle_geoms[0], 0])  # as MuJoCo collides (incl. sim margin)
         n = len(p.obstacle_geoms)
-        self.checker = ValidityChecker(p, MARGINS[0], n_spheres=n, n_capsules=n, max_radius=self.radius + 0.01,
+        self.checker = ValidityChecker(p, TIERS[0][0], n_spheres=n, n_capsules=n, max_radius=self.radius + 0.01,
                                        max_half_length=_MAX_SWEEP / 2)
         self.plan: np.ndarray = np.zeros((1, 6))  # (T, 6) command target per control step
         self.margin = np.nan  # the margin the executed plan keeps (nan: no plan)
@@ -66,8 +76,6 @@ class DynamicObstaclesExpert(Expert):
         obstacles = SegmentObstacles(task.seg_a, task.seg_b, self.radius, task.obstacle_positions)
         seed = episode_seed(start, task.goal, task.seg_a, task.seg_b, task.speed, task.phase)
         rng = np.random.default_rng(seed)
-        st = SpaceTimePlanner(self.geometry, obstacles, env.dt, env.max_steps - HOLD_STEPS - 1, self.max_step,
-                              hold_steps=HOLD_STEPS)
         ck.set_obstacles()
         goals = goal_configs(self.ik, start, task.goal_q, task.goal, GOAL_SHIFT * task.cfg.goal_tolerance, rng,
                              IK_SEEDS)
@@ -76,7 +84,12 @@ class DynamicObstaclesExpert(Expert):
         if not goals:
             return  # no goal configuration free of the table and the arm itself: hold still (reported failed)
         cache: dict[str, np.ndarray | None] = {}
-        for margin in MARGINS:
+        planners: dict[tuple[float, float], SpaceTimePlanner] = {}
+        for margin, window in TIERS:
+            if window not in planners:
+                planners[window] = SpaceTimePlanner(self.geometry, obstacles, env.dt, env.max_steps - HOLD_STEPS - 1,
+                                                    self.max_step, window=window, hold_steps=HOLD_STEPS)
+            st = planners[window]
             for name, path in self._candidates(start, goals, obstacles, margin, seed, cache):
                 dense = st.densify(path)
                 for relax_goal in (False, True):

@@ -18,8 +18,15 @@ import numpy as np
 from armdata.envs.path_planning import PathPlanningEnv
 from armdata.experts.base import Expert
 from armdata.experts.ik import IKSolver
-from armdata.experts.planning import (ValidityChecker, clearance_retime, densify, episode_seed, goal_configs,
-                                      plan_rrt_connect, push_clear)
+from armdata.experts.planning import (
+    ValidityChecker,
+    clearance_retime,
+    densify,
+    episode_seed,
+    goal_configs,
+    plan_rrt_connect,
+    push_clear,
+)
 
 MARGINS = (0.03, 0.015, 0.006)  # m of obstacle clearance, tried in order
 SLOW_CLEARANCE = 0.03  # m: closer than this to an obstacle the plan slows down (to 30% at contact)

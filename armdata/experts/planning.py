@@ -1,11 +1,12 @@
-"""Planning helpers shared by the obstacle experts: a conservative arm geometry, a joint-space validity checker,
-OMPL RRTConnect, and a space-time (path-velocity) planner for obstacles moving along known segments.
+"""Planning helpers shared by the obstacle experts: exact clearances, a joint-space validity checker, OMPL
+RRTConnect, and a space-time (path-velocity) planner for obstacles moving along known segments.
 
+* `ValidityChecker`: MuJoCo's collision pass on a private copy of the scene decides contact with the table, the
+  base and the arm itself, and - through a collision margin on sphere and capsule obstacle slots - the exact
+  clearance from obstacles, which must exceed a margin: the servos lag the command and the quantised command
+  wanders around the plan by ~0.01 rad (shared/notes/mujoco-arm.md section 5).
 * `ArmGeometry` poses the arm's collision geoms (capsules, cylinders, boxes) per configuration and gives exact
-  point-to-geom distances, so clearance from obstacle spheres is a vectorised numpy expression.
-* `ValidityChecker`: MuJoCo decides arm-world and arm-arm contact (exact geometry, obstacles ignored); `ArmGeometry`
-  decides obstacle clearance with a margin, because the servos lag the command and the quantised command wanders
-  around the plan by ~0.01 rad (shared/notes/mujoco-arm.md section 5).
+  point-to-geom distances as numpy expressions, for the space-time planner's batched checks.
 * `plan_rrt_connect`: OMPL RRTConnect in joint space. Deterministic: OMPL's seed generator is re-seeded before any
   planner object exists, and planning stops after a fixed number of validity checks instead of a wall-clock time.
 * `SpaceTimePlanner`: path-velocity decomposition. Along a fixed joint path it searches (control step, path
@@ -22,7 +23,7 @@ import numpy as np
 
 from armdata.experts.ik import IKSolver
 from armdata.sim.physics import ArmPhysics
-from armdata.sim.scene import PARK, SceneSpec
+from armdata.sim.scene import PARK
 
 _CAPSULE, _CYLINDER, _BOX = int(mujoco.mjtGeom.mjGEOM_CAPSULE), int(mujoco.mjtGeom.mjGEOM_CYLINDER), int(
     mujoco.mjtGeom.mjGEOM_BOX)
@@ -44,9 +45,6 @@ class ArmGeometry:
             raise ValueError(f"arm geoms {bad} are not capsules, cylinders or boxes: ArmGeometry cannot bound them")
         self.size = m.geom_size[self.geoms].copy()  # (G, 3)
         self.rbound = m.geom_rbound[self.geoms].copy()  # (G,) radius of a ball about the centre holding the geom
-        # geoms of the first link never leave the base column; the table margin applies to the others
-        link1 = m.body("link1").id
-        self.table_checked = np.array([m.geom_bodyid[g] != link1 for g in self.geoms])
 
     def from_data(self, data: mujoco.MjData) -> tuple[np.ndarray, np.ndarray]:
         """Geom centres (G, 3) and rotation matrices (G, 3, 3) of the configuration whose kinematics `data` holds."""
@@ -93,17 +91,6 @@ class ArmGeometry:
         d = self.distance(centres[None, :, :], C[:, None, :], R[:, None, :, :])  # (G, n)
         return float((d - radii[None, :]).min())
 
-    def lowest_z(self, C: np.ndarray, R: np.ndarray) -> np.ndarray:
-        """(G,) lowest world z of each geom (exact for capsules and boxes, for cylinders too)."""
-        s = self.size
-        # per type: support point in direction -z; R[:, 2, :] is the world z row in geom coordinates
-        rz = R[:, 2, :]  # (G, 3): world z of each local axis
-        box = np.sum(np.abs(rz) * s, axis=1)
-        cap = np.abs(rz[:, 2]) * s[:, 1] + s[:, 0]
-        cyl = np.abs(rz[:, 2]) * s[:, 1] + s[:, 0] * np.hypot(rz[:, 0], rz[:, 1])
-        down = np.where(self.type == _BOX, box, np.where(self.type == _CYLINDER, cyl, cap))
-        return C[:, 2] - down
-
 
 def point_segment_distance(P: np.ndarray, A: np.ndarray, B: np.ndarray) -> np.ndarray:
     """Distance from points P (..., 3) to segments A-B (..., 3), broadcast over the leading axes."""
@@ -143,14 +130,15 @@ class ValidityChecker:
         self.max_radius, self.max_half_length = max_radius, max_half_length
         self.obstacle_margin = max(margin, 0.0) + 0.02
         spec = mujoco.MjSpec.from_string(physics.xml)
-        slots = []
         for k in range(n_spheres + n_capsules):
             body = spec.worldbody.add_body(name=f"_slot{k}", mocap=True, pos=PARK)
             sphere = k < n_spheres
-            slots.append(body.add_geom(
+            # compiled collidable (contype 2: the arm only) and at full size: MuJoCo derives the body-level
+            # filter and the bounding volumes at compile time
+            body.add_geom(
                 name=f"_slot{k}", type=mujoco.mjtGeom.mjGEOM_SPHERE if sphere else mujoco.mjtGeom.mjGEOM_CAPSULE,
                 size=[max_radius, 0.0 if sphere else max_half_length, 0.0], contype=2, conaffinity=0,
-                margin=self.obstacle_margin))  # compiled collidable: the body-level filter is fixed then
+                margin=self.obstacle_margin)
         spec.geom("table").margin = table_margin
         for k in range(len(physics.obstacle_geoms)):  # the scene's own obstacles stay out of the way
             spec.geom(f"obstacle{k}").contype = 0
@@ -219,6 +207,7 @@ class ValidityChecker:
         self.anchors = []
 
     def set_spheres(self, centres: np.ndarray, radii: np.ndarray) -> None:
+        """Sphere obstacles only (see `set_obstacles`)."""
         self.set_obstacles(centres, radii)
 
     def relax_near(self, q: np.ndarray, slope: float = 0.1) -> None:

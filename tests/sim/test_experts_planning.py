@@ -1,0 +1,163 @@
+"""Planning experts (path_planning, dynamic_obstacles) and their helpers: honest success, determinism, exact
+clearances, a correct space-time search, and the task-sampler invariants the planners rely on."""
+
+import mujoco
+import numpy as np
+import pytest
+
+from armdata.config import EnvConfig, task_config
+from armdata.envs import make_env
+from armdata.experts import make_expert
+from armdata.experts.planning import (
+    ArmGeometry,
+    SegmentObstacles,
+    SpaceTimePlanner,
+    ValidityChecker,
+    clearance_retime,
+    plan_rrt_connect,
+)
+from armdata.rollout import run_expert_episode
+
+PLANNING_TASKS = ("path_planning", "dynamic_obstacles")
+
+
+@pytest.mark.parametrize("task", PLANNING_TASKS)
+def test_expert_reaches_the_goal_without_touching_obstacles(task):
+    cfg = EnvConfig(task=task_config(task))
+    env = make_env(cfg)
+    expert = make_expert(env)
+    for seed in range(3):
+        env.reset(seed=seed)
+        expert.reset()
+        assert expert.planned, seed
+        while True:
+            _, _, terminated, truncated, info = env.step(expert.act())
+            assert not info["contacts"]["obstacle"], (seed, env.step_count)
+            if terminated or truncated:
+                break
+        assert info["is_success"] and terminated, (seed, info["reason"])
+        assert info["distance"] <= cfg.task.goal_tolerance
+
+
+@pytest.mark.parametrize("task", PLANNING_TASKS)
+def test_same_seed_gives_the_same_actions_whatever_ran_before(task):
+    cfg = EnvConfig(task=task_config(task))
+    a = run_expert_episode(cfg, 5)
+    env = make_env(cfg)  # a second env that plans another episode first (OMPL's RNG is process-wide)
+    run_expert_episode(cfg, 6, env=env)
+    b = run_expert_episode(cfg, 5, env=env)
+    assert a.action.tobytes() == b.action.tobytes()
+    assert a.qpos.tobytes() == b.qpos.tobytes()
+
+
+@pytest.mark.parametrize("task", PLANNING_TASKS)
+def test_episode_without_a_plan_is_reported_failed(task):
+    # far too little time to reach the goal: the expert must not be credited
+    cfg = EnvConfig(task=task_config(task, max_seconds=0.5, time_threshold_s=0.4))
+    ep = run_expert_episode(cfg, 0)
+    assert not ep.success and not ep.success_flags.any()
+
+
+def test_planned_commands_never_exceed_the_largest_bin():
+    cfg = EnvConfig(task=task_config("path_planning"))
+    env = make_env(cfg)
+    expert = make_expert(env)
+    env.reset(seed=1)
+    expert.reset()
+    steps = np.abs(np.diff(expert.plan, axis=0)).max(axis=1)
+    assert steps.max() <= expert.max_step + 1e-9 < cfg.actions.max_delta
+
+
+def test_checker_clearance_matches_exact_geom_distances():
+    env = make_env(EnvConfig(task=task_config("dynamic_obstacles")))
+    env.reset(seed=0)
+    p, task = env.physics, env.task
+    geo = ArmGeometry(p)
+    r = float(p.model.geom_size[p.obstacle_geoms[0], 0])
+    checker = ValidityChecker(p, 0.03, n_spheres=3, n_capsules=3, max_radius=r + 0.01)
+    rng = np.random.default_rng(0)
+    qs = np.clip(task.start_q + rng.normal(0.0, 0.4, (60, 6)), p.joint_low, p.joint_high)
+    s = np.linspace(0.0, 1.0, 400)[:, None]
+    for kind in ("spheres", "capsules"):
+        if kind == "spheres":
+            checker.set_obstacles(centres=task.obstacle_positions(0.7), radii=r)
+        else:
+            checker.set_obstacles(seg_a=task.seg_a, seg_b=task.seg_b, seg_radii=r)
+        compared = 0
+        for q in qs:
+            hit, clear = checker.probe(q)
+            if hit:
+                continue
+            C, R = geo.poses(q)
+            pts = task.obstacle_positions(0.7) if kind == "spheres" else np.concatenate(
+                [a + s * (b - a) for a, b in zip(task.seg_a, task.seg_b)])
+            exact = (geo.distance(pts[None], C[0][:, None], R[0][:, None]) - r).min()
+            if 0.0 < exact < checker.obstacle_margin - 1e-3:
+                assert clear == pytest.approx(exact, abs=1e-3 if kind == "capsules" else 1e-6), kind
+                compared += 1
+            elif exact <= 0.0:
+                assert clear <= 1e-6, kind
+        assert compared > 0, kind
+
+
+def test_rrt_connect_path_is_valid_and_deterministic():
+    env = make_env(EnvConfig(task=task_config("path_planning")))
+    env.reset(seed=3)
+    p, task = env.physics, env.task
+    checker = ValidityChecker(p, 0.02, n_spheres=len(p.obstacle_geoms))
+    centres, _ = task.obstacles
+    checker.set_spheres(centres, p.model.geom_size[p.obstacle_geoms[: len(centres)], 0])
+    a = plan_rrt_connect(checker, task.start_q, task.goal_q, seed=11)
+    b = plan_rrt_connect(checker, task.start_q, task.goal_q, seed=11)
+    assert a is not None and np.array_equal(a, b)
+    assert np.array_equal(a[0], task.start_q) and np.array_equal(a[-1], task.goal_q)
+    assert checker.path_valid(a)
+    timed = clearance_retime(checker, a, 0.048, 0.03)
+    assert np.abs(np.diff(timed, axis=0)).max() <= 0.048 + 1e-9
+    assert np.array_equal(timed[-1], a[-1])
+
+
+def test_space_time_search_waits_for_a_blocked_stretch():
+    env = make_env(EnvConfig(task=task_config("dynamic_obstacles")))
+    env.reset(seed=0)
+    st = SpaceTimePlanner(ArmGeometry(env.physics), SegmentObstacles(
+        env.task.seg_a, env.task.seg_b, 0.06, env.task.obstacle_positions), env.dt, horizon=40, max_step=0.048)
+    M, K = 30, 40 + st.hold_steps + 2
+    ok = np.ones((K, M), dtype=bool)
+    ok[:12, 10:15] = False  # indices 10..14 blocked until step 12
+    idx = st.search(ok)
+    assert idx is not None and idx[0] == 0 and idx[-1] == M - 1
+    assert np.abs(np.diff(idx)).max() <= st.sub
+    for k, (i, j) in enumerate(zip(idx[:-1], idx[1:])):  # every index entered during a step is accepted then
+        lo, hi = (i + 1, j) if j > i else (j, i - 1) if j < i else (j, j)
+        assert ok[k + 1, lo: hi + 1].all()
+    # the earliest arrival: index 10 can be entered at step 12 at the soonest, then full speed to the end
+    assert len(idx) - 1 == 11 + int(np.ceil((M - 1 - 9) / st.sub))
+    ok[:, 20] = False  # a wall that never opens
+    assert st.search(ok) is None
+
+
+def test_path_planning_start_and_goal_clear_the_obstacles():
+    env = make_env(EnvConfig(task=task_config("path_planning")))
+    p = env.physics
+    for seed in range(20):
+        env.reset(seed=seed)
+        d = mujoco.MjData(p.model)
+        d.mocap_pos[:] = p.data.mocap_pos
+        assert not p.config_collides(env.task.start_q, d), seed
+        assert not p.config_collides(env.task.goal_q, d), seed
+
+
+def test_dynamic_start_and_goal_clear_the_obstacles_at_all_times():
+    env = make_env(EnvConfig(task=task_config("dynamic_obstacles")))
+    p = env.physics
+    geo = ArmGeometry(p)
+    r = float(p.model.geom_size[p.obstacle_geoms[0], 0])
+    for seed in range(5):
+        env.reset(seed=seed)
+        task = env.task
+        for q in (task.start_q, task.goal_q):
+            C, R = geo.poses(q)
+            for t in np.arange(0.0, 15.0, 0.01):
+                d = geo.distance(task.obstacle_positions(t)[None], C[0][:, None], R[0][:, None]) - r
+                assert d.min() > 0.0, (seed, t)
