@@ -90,6 +90,8 @@ class PathPlanningTask(ObstacleTask):
             scratch.mocap_pos[:] = d.mocap_pos  # the collision checks below must see the obstacles just placed
             if not (physics.config_collides(start, scratch) or physics.config_collides(goal_q, scratch)
                     or self._tcp_clear(p_goal, centres, radii) is False
+                    or not self._arm_clear(physics, scratch, start, len(centres))
+                    or not self._arm_clear(physics, scratch, goal_q, len(centres))
                     or not self._shoulder_clear(physics, scratch, start[0], goal_q[0], len(centres))):
                 break
         else:
@@ -104,6 +106,16 @@ class PathPlanningTask(ObstacleTask):
     @staticmethod
     def _tcp_clear(p, centres, radii, margin=0.05) -> bool:
         return all(np.linalg.norm(p - c) > r + margin for c, r in zip(centres, radii))
+
+    @staticmethod
+    def _arm_clear(physics: ArmPhysics, data: mujoco.MjData, q: np.ndarray, n: int, margin: float = 0.005) -> bool:
+        """Whether configuration q keeps `margin` from the first n obstacles (placed in `data`): a start that
+        grazes an obstacle is touched as soon as the servos move."""
+        data.qpos[physics.qpos_idx] = q
+        data.qpos[physics.finger_qpos: physics.finger_qpos + 2] = physics.finger_open
+        mujoco.mj_kinematics(physics.model, data)
+        return all(mujoco.mj_geomDistance(physics.model, data, int(g), int(o), margin, None) >= margin
+                   for g in np.flatnonzero(physics.is_arm_geom) for o in physics.obstacle_geoms[:n])
 
     @staticmethod
     def _shoulder_clear(physics: ArmPhysics, data: mujoco.MjData, j1_start: float, j1_goal: float, n: int,
