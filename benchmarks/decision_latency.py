@@ -243,25 +243,22 @@ def main(argv: list[str] | None = None) -> int:
               f"{T}-step episode")
         print(f"{'variant':<48} | {'median':>7} {'p99':>7} | {'vs a':>6} | {'vs previous':>11}")
         print("-" * 90)
-        prev = base = None
         full_ref = policy.model(xs[:, :min(T, cfg.mem_len + 1)])[0][:, -1]
-        for name, make in levers:
-            if name.startswith("a."):  # O(T^2) per episode: time only the tail, at the full context
-                ts = recompute_cost(policy.model, xs, T, max(args.reps, 10))
-            else:
-                runs = []
-                for _ in range(2):
-                    stepper = make()
-                    runs.append(time_episode(stepper, xs, T - tail))
-                ts = runs[-1]
-                # every variant computes the same function: check it at the step where the window just fills
-                stepper = make()
-                for t in range(min(T, cfg.mem_len + 1)):
-                    out = stepper.step(xs[:, t])
-                err = (out - full_ref).abs().max().item()
-                if not math.isfinite(err) or err > 1e-4:
-                    raise RuntimeError(f"{name}: logits differ from the full forward by {err}")
-            med, p99 = _stats(ts)
+        times: dict[str, list[float]] = {name: [] for name, _ in levers}
+        for name, make in levers[1:]:  # every variant computes the same function: check it where the window fills
+            stepper = make()
+            for t in range(min(T, cfg.mem_len + 1)):
+                out = stepper.step(xs[:, t])
+            err = (out - full_ref).abs().max().item()
+            if not math.isfinite(err) or err > 1e-4:
+                raise RuntimeError(f"{name}: logits differ from the full forward by {err}")
+        for _ in range(args.episodes):  # interleaved, so that a busy spell of the machine hits every variant
+            times[levers[0][0]] += recompute_cost(policy.model, xs, T, max(2, args.reps // args.episodes))
+            for name, make in levers[1:]:
+                times[name] += time_episode(make(), xs, T - tail)
+        prev = base = None
+        for name, _ in levers:
+            med, p99 = _stats(times[name])
             base = base or med
             print(f"{name:<48} | {med:>7.3f} {p99:>7.3f} | {base / med:>5.0f}x | "
                   + (f"{prev / med:>10.2f}x" if prev else f"{'':>11}"))

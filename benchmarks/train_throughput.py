@@ -63,16 +63,23 @@ def _episodes(dataset: str | None, state_dim: int, n: int = 64) -> tuple[list[Ep
     return eps, state_dim
 
 
-def bench(name: str, step, batches, seconds: float) -> tuple[float, float, int]:
-    """Samples/s of `step(batch) -> n_valid` over the batches, cycled for `seconds` after a warm-up."""
-    for b in batches[:3]:
-        step(b, warm=True)
-    n, k, t0 = 0, 0, time.perf_counter()
-    while time.perf_counter() - t0 < seconds:
-        n += step(batches[k % len(batches)])
-        k += 1
-    dt = time.perf_counter() - t0
-    return n / dt, dt / k * 1e3, k
+def bench(steps: dict, batches, seconds: float, rounds: int = 4) -> dict:
+    """Samples/s of each `step(batch) -> n_valid` over the batches (cycled), `seconds` per model in total, in
+    interleaved rounds so that a busy spell of a shared machine hits both models."""
+    acc = {name: [0, 0, 0.0] for name in steps}  # samples, steps, seconds
+    pos = dict.fromkeys(steps, 0)
+    for step in steps.values():  # warm-up
+        for b in batches[:3]:
+            step(b)
+    for _ in range(rounds):
+        for name, step in steps.items():
+            t0 = time.perf_counter()
+            while time.perf_counter() - t0 < seconds / rounds:
+                acc[name][0] += step(batches[pos[name] % len(batches)])
+                acc[name][1] += 1
+                pos[name] += 1
+            acc[name][2] += time.perf_counter() - t0
+    return {name: (n / dt, dt / k * 1e3, k) for name, (n, k, dt) in acc.items()}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -101,7 +108,7 @@ def main(argv: list[str] | None = None) -> int:
     opt_t = torch.optim.Adam(txl.parameters(), 1e-3)
     memory = [TXLMemory.empty(cfg, len(batches[0].reset))]
 
-    def txl_step(b, warm=False):
+    def txl_step(b):
         x, a, v, reset, n = b
         memory[0].reset_lanes(reset)
         loss, _, memory[0] = txl.forward_segment(x, a, v, memory[0])
@@ -113,7 +120,7 @@ def main(argv: list[str] | None = None) -> int:
 
     opt_b = torch.optim.Adam(base.parameters(), 1e-3)
 
-    def base_step(b, warm=False):
+    def base_step(b):
         x, a, v, _, n = b
         loss, _ = txl_cross_entropy(base(x), a, cfg.action_nvec, v)
         opt_b.zero_grad(set_to_none=True)
@@ -127,10 +134,10 @@ def main(argv: list[str] | None = None) -> int:
     print(f"batches: {args.lanes} lanes x {args.segment_len} steps ({len(batches)} segment batches, "
           f"{sum(b.n_valid for b in batches)} valid steps, {'dataset ' + args.dataset if args.dataset else 'random'}"
           f"), state width {D}; torch {torch.__version__}, {torch.get_num_threads()} thread(s)")
+    res = bench({"txl": txl_step, "enc": base_step}, tensors, args.seconds)
     rows = [(f"Transformer-XL, mem_len {cfg.mem_len} (keys per query <= {cfg.mem_len + args.segment_len})", p_t,
-             *bench("txl", txl_step, tensors, args.seconds)),
-            (f"nn.TransformerEncoder, no memory (keys per query <= {args.segment_len})", p_b,
-             *bench("enc", base_step, tensors, args.seconds))]
+             *res["txl"]),
+            (f"nn.TransformerEncoder, no memory (keys per query <= {args.segment_len})", p_b, *res["enc"])]
     print(f"\n{'model':<62} | {'params':>7} | {'samples/s':>9} | {'ms/step':>7} | {'steps':>5}")
     print("-" * 104)
     for name, params, sps, ms, k in rows:

@@ -187,6 +187,8 @@ class TransformerXL(nn.Module):
         the full-recompute baseline). `valid` (B, T) marks real steps; padded ones never enter the memory as keys.
         """
         B, T, _ = states.shape
+        if memory is not None:
+            memory = memory.trimmed()  # after lane resets, the oldest steps may be invisible to every lane
         M = 0 if memory is None else memory.length
         h = self.drop(self.inp(states))  # (B, T, d)
         # relative distances of the K = M + T keys, oldest first: K-1, ..., 0 (rel_shift aligns them per query)
@@ -325,31 +327,42 @@ class SinusoidalEmbedding(nn.Module):
 
 @dataclass
 class TXLMemory:
-    """Stop-gradient memory: the last `length` inputs of every layer, per lane, with a validity mask.
+    """Stop-gradient memory: up to `max_len` (mem_len) past inputs of every layer, per lane, with a validity mask.
 
-    hids: n_layers x (B, M, d); valid (B, M) bool. A lane whose episode ends is `reset` (all invalid) so that the
-    next episode never attends to it; the fixed length M keeps the batch rectangular.
+    hids: n_layers x (B, M, d); valid (B, M) bool, M <= max_len. A lane whose episode ends is `reset` (all
+    invalid) so that the next episode never attends to it. Steps that are invalid in every lane are dropped from the
+    old end (they would only be masked), so short episodes do not pay for a long mem_len; relative distances are
+    unchanged by this, and the result is exactly the same.
     """
 
     hids: list[Tensor]
     valid: Tensor
+    max_len: int
 
     @classmethod
     def empty(cls, config: TXLConfig, batch_size: int, device=None, dtype=torch.float32) -> TXLMemory:
-        M, d = config.mem_len, config.d_model
-        return cls([torch.zeros(batch_size, M, d, device=device, dtype=dtype) for _ in range(config.n_layers)],
-                   torch.zeros(batch_size, M, dtype=torch.bool, device=device))
+        d = config.d_model
+        return cls([torch.zeros(batch_size, 0, d, device=device, dtype=dtype) for _ in range(config.n_layers)],
+                   torch.zeros(batch_size, 0, dtype=torch.bool, device=device), config.mem_len)
 
     @property
     def length(self) -> int:
         return self.valid.size(1)
 
     def update(self, hids: list[Tensor], valid: Tensor) -> TXLMemory:
-        """Append the segment (per-layer inputs (B, T, d), valid (B, T)) and keep the last M steps, detached."""
-        M = self.length
+        """Append the segment (per-layer inputs (B, T, d), valid (B, T)) and keep the last max_len steps, detached."""
+        M = self.max_len
         with torch.no_grad():
             new = [torch.cat([m, h], 1)[:, -M:].detach() for m, h in zip(self.hids, hids)]
-            return TXLMemory(new, torch.cat([self.valid, valid], 1)[:, -M:])
+            return TXLMemory(new, torch.cat([self.valid, valid], 1)[:, -M:], M).trimmed()
+
+    def trimmed(self) -> TXLMemory:
+        """Drop the oldest steps that no lane may attend to."""
+        any_valid = self.valid.any(0)
+        first = int(any_valid.float().argmax()) if bool(any_valid.any()) else self.length
+        if first == 0:
+            return self
+        return TXLMemory([m[:, first:] for m in self.hids], self.valid[:, first:], self.max_len)
 
     def reset_lanes(self, lanes: Tensor) -> None:
         """Forget lanes (B,) bool in place: they start a new episode."""

@@ -179,7 +179,8 @@ def test_kill_9_then_rerun_resumes_and_gives_the_same_dataset(tmp_path):
 
 
 def test_ctrl_c_stops_the_build_and_a_rerun_resumes(tmp_path):
-    recipe = write_recipe(tmp_path, "c", {"type": "delayed_reach", "delay_s": 5.0}, episodes=24, workers=2)
+    n = 120  # several seconds of simulation: the interrupt lands mid-simulation even on a busy machine
+    recipe = write_recipe(tmp_path, "c", {"type": "delayed_reach", "delay_s": 5.0}, episodes=n, workers=2)
     root = tmp_path / "c"
     cmd = [sys.executable, "-m", "armdata.cli", "build", str(recipe), f"--root={root}"]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
@@ -189,7 +190,7 @@ def test_ctrl_c_stops_the_build_and_a_rerun_resumes(tmp_path):
     os.killpg(proc.pid, signal.SIGINT)  # what the terminal does: the whole foreground group
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 130 and "rerun the same command to resume" in err
-    assert not root.exists() and _staged(root) >= 2
+    assert not root.exists() and 2 <= _staged(root) < n
     build_ok(recipe, f"--root={root}")
     assert validate_dataset(root) == []
 
