@@ -3,19 +3,20 @@
 # Every step is an `armdata` command a user can run alone; sizes here are small so the whole job takes minutes.
 set -euo pipefail
 OUT="${OUT:-out}"
+EPISODES="${EPISODES:-30}"
 mkdir -p "$OUT"
-echo "== scripted experts: success over 50 seeds per task"
-armdata experts --episodes 50
+echo "== scripted experts: success over 20 seeds per task"
+armdata experts --episodes 20
 for task in grasp path_planning dynamic_obstacles delayed_reach; do
-    if [ -f "recipes/$task.yaml" ]; then
-        echo "== build $task dataset"
-        armdata build "recipes/$task.yaml" --episodes=30 --root="$OUT/datasets/$task" --overwrite=true
-    fi
+    echo "== build the $task dataset ($EPISODES episodes; validated as part of the build)"
+    armdata build "recipes/$task.yaml" --episodes="$EPISODES" --root="$OUT/datasets/$task" --overwrite=true
 done
+echo "== inspect: raw vs cleaned sensors (box plots, paper Figure 1)"
+armdata inspect "$OUT/datasets/grasp" --out="$OUT/inspect/grasp"
+echo "== view: a rerun recording of two episodes (open with: rerun $OUT/grasp_episodes.rrd)"
+armdata view "$OUT/datasets/grasp" --episode 0 --episode 1 --save "$OUT/grasp_episodes.rrd"
 for task in grasp path_planning; do
-    if [ -f "recipes/pretrain_$task.yaml" ] && [ -d "$OUT/datasets/$task" ]; then
-        echo "== pretrain on $task"
-        armdata pretrain "recipes/pretrain_$task.yaml" --dataset="$OUT/datasets/$task" --output="$OUT/policies/$task"
-    fi
+    echo "== pretrain the Transformer-XL policy on $task"
+    armdata pretrain "recipes/pretrain_$task.yaml" --dataset="$OUT/datasets/$task" --output="$OUT/policies/$task"
 done
-echo "== done: datasets in $OUT/datasets, policies in $OUT/policies"
+echo "== done: datasets in $OUT/datasets, policies in $OUT/policies, recording $OUT/grasp_episodes.rrd"
