@@ -6,7 +6,7 @@
 # Several delays train one policy: --dataset=datasets/delayed_reach_30 --dataset=datasets/delayed_reach_90
 dataset: [datasets/delayed_reach]        # built by: armdata build recipes/delayed_reach.yaml
 output: out/policy_delayed_reach
-epochs: 15                    # the span of the paper's Figure 3 / Table 1
+epochs: 60                    # Figure 3 / Table 1 span 15; closed-loop precision needs the later, smaller lr
 lanes: 16                     # episodes in parallel (the batch)
 segment_len: 32               # steps per segment; the memory carries mem_len steps across segments
 val_fraction: 0.1             # validation episodes (split by episode)

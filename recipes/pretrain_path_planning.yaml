@@ -3,7 +3,7 @@
 # Fields: policies/txl/train.py (PretrainConfig) and policies/txl/configuration_txl.py (TXLConfig).
 dataset: [datasets/path_planning]        # built by: armdata build recipes/path_planning.yaml
 output: out/policy_path_planning
-epochs: 15                    # the span of the paper's Figure 3 / Table 1
+epochs: 60                    # Figure 3 / Table 1 span 15; closed-loop precision needs the later, smaller lr
 lanes: 16                     # episodes in parallel (the batch)
 segment_len: 32               # steps per segment; the memory carries mem_len steps across segments
 val_fraction: 0.1             # validation episodes (split by episode)

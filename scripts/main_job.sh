@@ -17,6 +17,7 @@ echo "== view: a rerun recording of two episodes (open with: rerun $OUT/grasp_ep
 armdata view "$OUT/datasets/grasp" --episode 0 --episode 1 --save "$OUT/grasp_episodes.rrd"
 for task in grasp path_planning; do
     echo "== pretrain the Transformer-XL policy on $task"
-    armdata pretrain "recipes/pretrain_$task.yaml" --dataset="$OUT/datasets/$task" --output="$OUT/policies/$task"
+    armdata pretrain "recipes/pretrain_$task.yaml" --dataset="$OUT/datasets/$task" --output="$OUT/policies/$task" \
+        --epochs="${EPOCHS:-15}"
 done
 echo "== done: datasets in $OUT/datasets, policies in $OUT/policies, recording $OUT/grasp_episodes.rrd"

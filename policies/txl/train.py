@@ -367,7 +367,12 @@ def pretrain(cfg: PretrainConfig) -> list[dict]:
         history, start, best_val = state["history"], state["epoch"], state["best_val"]
         best_val = math.inf if best_val is None else best_val
         print(f"[pretrain] resuming from {ckpt} (epoch {start} done)", file=sys.stderr)
-
+    elif (out / CHECKPOINTS_DIR).is_dir():  # a fresh run must not leave an older run's checkpoints to resume from
+        old = sorted((out / CHECKPOINTS_DIR).iterdir())
+        print(f"[pretrain] starting afresh in {out}: removing {len(old)} checkpoint(s) of an earlier run "
+              "(--resume=true continues one instead)", file=sys.stderr)
+        shutil.rmtree(out / CHECKPOINTS_DIR)
+        shutil.rmtree(out / TRAINING_REPORT_DIR, ignore_errors=True)
     out.mkdir(parents=True, exist_ok=True)
     (out / TRAINING_REPORT_DIR).mkdir(exist_ok=True)
     (out / TRAINING_REPORT_DIR / "pretrain_config.json").write_text(json.dumps(draccus.encode(cfg), indent=1))

@@ -21,7 +21,7 @@ from armdata.constants import ACTION, ARMDATA_META, OBS_SENSORS, OBS_STATE
 RAW_NAMES = [f"sensor.{i}" for i in range(7)]
 
 
-@pytest.fixture(autouse=True, scope="session")
+@pytest.fixture(autouse=True, scope="module")
 def _one_torch_thread():
     """Tiny models: one thread is as fast, and immune to contention on a shared 2-core machine."""
     import torch

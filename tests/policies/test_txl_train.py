@@ -117,6 +117,9 @@ def test_resume_gives_the_same_curve_as_an_uninterrupted_run(synthetic_dataset, 
     # a changed recipe cannot resume
     assert armdata_main(["pretrain", recipe, *args, "--epochs=4", f"--output={tmp_path / 'b'}", "--resume=true",
                          "--lr=0.01"]) == 1
+    # a fresh run in the same folder starts afresh: no checkpoint of the earlier run is left to resume from
+    assert armdata_main(["pretrain", recipe, *args, "--epochs=1", f"--output={tmp_path / 'b'}"]) == 0
+    assert sorted(p.name for p in (tmp_path / "b/checkpoints").iterdir()) == ["epoch_001"]
 
 
 def test_nan_loss_stops_training_with_a_clear_message(synthetic_dataset, tmp_path, monkeypatch, capsys):
