@@ -12,7 +12,7 @@ import mujoco
 import numpy as np
 
 from armdata.config import DynamicObstaclesConfig
-from armdata.envs.base import ArmEnv, Channel, Evaluation, _channels
+from armdata.envs.base import ArmEnv, Channel, _channels
 from armdata.envs.path_planning import ObstacleTask, sample_tcp_config
 from armdata.sim.physics import ArmPhysics
 from armdata.sim.scene import PARK, SceneSpec
@@ -130,9 +130,6 @@ class DynamicObstaclesTask(ObstacleTask):
         obs[: self.n_active, :3] = self.obstacle_positions(t)
         obs[: self.n_active, 3:] = self.obstacle_velocities(t)
         return np.concatenate([self.goal, obs.ravel()])
-
-    def evaluate(self, physics: ArmPhysics, t: float, contacts: dict[str, bool]) -> Evaluation:
-        return super().evaluate(physics, t, contacts)
 
 
 class DynamicObstaclesEnv(ArmEnv):

@@ -73,7 +73,7 @@ def build_xml(arm: str, physics_dt: float, spec: SceneSpec) -> str:
     indent = "    "
     for i in range(table.n):
         lo, hi = JOINT_RANGE_DEG[i]
-        d, a, alpha = table.d[i], table.a[i], float(table.alpha[i])
+        d, a = table.d[i], table.a[i]
         r = RADIUS[i]
         pad = indent * (i + 2)
         geoms = [f'<geom name="motor{i + 1}" type="cylinder" size="{r * 1.1:.3f} {r * 1.2:.3f}" '
@@ -95,7 +95,6 @@ def build_xml(arm: str, physics_dt: float, spec: SceneSpec) -> str:
             f'diaginertia="{MASS[i] * 0.01:.4f} {MASS[i] * 0.01:.4f} {MASS[i] * 0.005:.4f}"/>\n'
             + "".join(f"{pad}  {g}\n" for g in geoms))
         body_close.append(f"{pad}</body>\n")
-        del alpha
     pad = indent * (table.n + 2)
     a6, d6, al6 = table.a[-1], table.d[-1], float(table.alpha[-1])
     gripper = f"""{pad}<site name="flange" pos="{a6:.10g} 0 {d6:.10g}" quat="{_fmt(_quat_rx(al6))}" size="0.01"/>
