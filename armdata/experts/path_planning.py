@@ -1,14 +1,18 @@
-"""PathPlanning expert: OMPL RRTConnect in joint space around the (static) obstacles, then tracking at a speed
-that drops where the plan passes close to an obstacle.
+"""PathPlanning expert: a joint-space path around the (static) obstacles - straight, a detour through vias beside
+the straight TCP line, or OMPL RRTConnect - tracked at a speed that drops where it passes close to an obstacle.
 
+* Demonstrations a policy can learn: the policy sees the start, the goal position and the obstacles, so the plan
+  must be a function of those. The first goal configuration is position-only IK from the start, the fallbacks are
+  IK solutions seeded from it (the task's hidden `goal_q` only as the last resort), and detours (`detour_paths`) are fixed
+  functions of start and goal, the shortest valid one taken. (RRT's random paths to goal configurations drawn at
+  random left a Transformer-XL nothing to learn from: 0/50 closed loop after 2000 demonstrations.)
 * Margin: the obstacles are avoided by `MARGINS[0]` (the servos lag the command, and the quantised command wanders
   around the plan); a start configuration closer than that keeps its own clearance nearby (`relax_near`), and if no
   plan exists the next smaller margin is tried.
-* Goal: only the TCP position counts (within the task's tolerance), so the goal configuration is chosen among
-  several: the task's `goal_q` (with joint 6 at its start angle: it spins the tool about its own axis and never
-  moves the TCP), and position-only IK solutions for the goal and for points up to `GOAL_SHIFT` from it. Those that
-  keep the margin are tried, closest to the start first.
-* The direct joint-space line is used when it is valid; otherwise RRTConnect (simplified) to the nearest goals.
+* Goal: only the TCP position counts (within the task's tolerance); joint 6 stays at its start angle (it spins the
+  tool about its own axis and never moves the TCP).
+* Path, per margin: the direct joint-space line when valid, else the shortest valid detour, else RRTConnect
+  (simplified) towards the first `RRT_GOALS` valid goal configurations; `method` says which.
 """
 
 from __future__ import annotations
@@ -22,6 +26,7 @@ from armdata.experts.planning import (
     ValidityChecker,
     clearance_retime,
     densify,
+    detour_paths,
     episode_seed,
     goal_configs,
     plan_rrt_connect,
@@ -36,6 +41,9 @@ IK_SEEDS = 12  # position-only IK solutions tried for the goal
 GOAL_SHIFT = 0.4  # fraction of the goal tolerance a goal configuration's TCP may sit from the goal
 STOP_SHORT = 0.5  # a plan ends where its TCP is within this fraction of the goal tolerance
 LONG_PLAN = 0.7  # a plan using more than this fraction of the episode is replanned, keeping the shortest
+DETOUR_OFFSETS = (0.1, 0.16, 0.23, 0.3, 0.4)  # m from the start-goal TCP line
+DETOUR_DIRECTIONS = 8  # around the line
+DETOUR_GOALS = 2  # goal configurations detours are tried towards, per margin
 
 
 class PathPlanningExpert(Expert):
@@ -45,6 +53,7 @@ class PathPlanningExpert(Expert):
         self.ik = IKSolver(env.physics)
         self.plan: np.ndarray = np.zeros((1, 6))  # (T, 6) command target per control step
         self.margin = np.nan  # the margin the plan keeps (nan: no plan)
+        self.method = "none"  # how the plan was made: "direct", "detour", "rrt" or "none"
 
     @property
     def planned(self) -> bool:
@@ -59,9 +68,13 @@ class PathPlanningExpert(Expert):
         seed = episode_seed(start, task.goal, centres, radii)
         shift = GOAL_SHIFT * task.cfg.goal_tolerance
         rng = np.random.default_rng(seed)
-        goals = goal_configs(self.ik, start, task.goal_q, task.goal, shift, rng, IK_SEEDS)
+        # goal configurations from what the policy observes (IK from the start first); the task's hidden goal_q
+        # only as the last resort
+        near, _ok = self.ik.solve(task.goal, None, start, iters=100)
+        near[5] = start[5]
+        seen = [near, *goal_configs(self.ik, start, near, task.goal, shift, rng, IK_SEEDS)[2:]]
         budget = LONG_PLAN * self.env.max_steps
-        self.margin, self.plan = np.nan, np.array([start])
+        self.margin, self.plan, self.method = np.nan, np.array([start]), "none"
         for margin in (*MARGINS, 0.0):
             checker.set_spheres(centres, radii)
             checker.margin = margin
@@ -70,15 +83,22 @@ class PathPlanningExpert(Expert):
                 checker.relax_near(task.goal_q)
                 valid = [task.goal_q] if checker.valid(task.goal_q) else []
             else:
-                valid = sorted((g for g in goals if checker.valid(g)), key=lambda g: float(np.abs(g - start).max()))
+                valid = [near] if checker.valid(near) else []
+                valid += sorted((g for g in seen[1:] if checker.valid(g)), key=lambda g: float(np.abs(g - start).max()))
                 if not valid:  # every goal configuration hugs an obstacle: look for a clearer one nearby
-                    q = push_clear(checker, self.ik, goals[0], task.goal, shift, rng)
-                    goals.append(q)
+                    q = push_clear(checker, self.ik, near, task.goal, shift, rng)
+                    seen.append(q)
                     valid = [q] if checker.valid(q) else []
-            best = None
+            best, method = None, "direct"
             for g in valid:
                 if checker.path_valid(np.array([start, g])):
                     best = self._timed(np.array([start, g]))
+                    break
+            for g in valid[:DETOUR_GOALS] if best is None else []:
+                path = next((p for p in detour_paths(self.ik, start, g, DETOUR_OFFSETS, DETOUR_DIRECTIONS)
+                             if checker.path_valid(p)), None)
+                if path is not None:
+                    best, method = self._timed(path), "detour"
                     break
             attempts = 0
             while (best is None or len(best) > budget) and attempts < 2 * RRT_GOALS:
@@ -90,9 +110,9 @@ class PathPlanningExpert(Expert):
                 if path is not None and checker.path_valid(path):
                     timed = self._timed(path)
                     if best is None or len(timed) < len(best):
-                        best = timed
+                        best, method = timed, "rrt"
             if best is not None:
-                self.margin, self.plan = margin, best
+                self.margin, self.plan, self.method = margin, best, method
                 return
         # no plan at any margin: hold still (the episode times out and is reported failed)
 

@@ -300,6 +300,50 @@ def goal_configs(ik: IKSolver, start: np.ndarray, goal_q: np.ndarray, goal: np.n
     return out
 
 
+def detour_paths(ik: IKSolver, start: np.ndarray, goal: np.ndarray, offsets: tuple[float, ...], n_dirs: int,
+                 stops: tuple[tuple[float, ...], ...] = ((0.5,), (0.3, 0.7), (0.0, 0.5), (0.5, 1.0), (0.0, 1.0)),
+                 min_z: float = 0.06):
+    """Joint paths start -> via(s) -> goal whose vias put the TCP beside the straight TCP line from start to goal,
+    yielded in order of the TCP polyline's length (the shortest detour first; IK runs only for those yielded).
+
+    A via sits `offset` m from the line in one of `n_dirs` directions around it ("up" first), at the fractions
+    `stops` along it (0: beside the start, for leaving an obstacle the start is close to), and comes from
+    position-only IK seeded on the joint-space line. Everything here is a smooth function of the episode's start
+    and goal (the caller checks the paths against the obstacles), unlike a sampling planner's paths: demonstrations
+    a policy can imitate."""
+    p_start, p_goal = ik.fk(start)[0], ik.fk(goal)[0]
+    line = p_goal - p_start
+    u = line / max(np.linalg.norm(line), 1e-9)
+    up = np.array([0.0, 0.0, 1.0]) - u[2] * u
+    if np.linalg.norm(up) < 1e-6:  # vertical line: "up" is world x instead
+        up = np.array([1.0, 0.0, 0.0]) - u[0] * u
+    up /= np.linalg.norm(up)
+    side = np.cross(u, up)
+    candidates = []  # (TCP length, order, via TCP points, fractions)
+    for d in offsets:
+        for k in range(n_dirs):
+            th = 2 * np.pi * k / n_dirs
+            off = d * (np.cos(th) * up + np.sin(th) * side)
+            for fr in stops:
+                pts = [p_start + f * line + off for f in fr]
+                for pt in pts:
+                    pt[2] = max(pt[2], min_z)
+                poly = [p_start, *pts, p_goal]
+                length = sum(float(np.linalg.norm(b - a)) for a, b in zip(poly[:-1], poly[1:]))
+                candidates.append((length, len(candidates), pts, fr))
+    candidates.sort(key=lambda c: c[:2])
+    for _length, _n, pts, fr in candidates:
+        vias = []
+        for pt, f in zip(pts, fr):
+            q, _ok = ik.solve(pt, None, start + f * (goal - start), iters=40, tol_pos=1e-3)
+            if np.linalg.norm(ik.fk(q)[0] - pt) > 0.02:
+                break
+            q[5] = start[5] + f * (goal[5] - start[5])  # joint 6 spins the tool about its axis only
+            vias.append(q)
+        else:
+            yield np.array([start, *vias, goal])
+
+
 def push_clear(checker: ValidityChecker, ik: IKSolver, q: np.ndarray, goal: np.ndarray, shift: float,
                rng: np.random.Generator, iters: int = 30, step: float = 0.15) -> np.ndarray:
     """Random local search for more obstacle clearance with the TCP kept within `shift` of `goal`: perturb,

@@ -8,12 +8,14 @@ import pytest
 from armdata.config import EnvConfig, task_config
 from armdata.envs import make_env
 from armdata.experts import make_expert
+from armdata.experts.ik import IKSolver
 from armdata.experts.planning import (
     ArmGeometry,
     SegmentObstacles,
     SpaceTimePlanner,
     ValidityChecker,
     clearance_retime,
+    detour_paths,
     plan_rrt_connect,
 )
 from armdata.rollout import run_expert_episode
@@ -135,6 +137,44 @@ def test_space_time_search_waits_for_a_blocked_stretch():
     assert len(idx) - 1 == 11 + int(np.ceil((M - 1 - 9) / st.sub))
     ok[:, 20] = False  # a wall that never opens
     assert st.search(ok) is None
+
+
+def test_detours_are_ordered_by_tcp_length_and_join_start_to_goal():
+    env = make_env(EnvConfig(task=task_config("path_planning")))
+    env.reset(seed=2)
+    ik = IKSolver(env.physics)
+    start, goal = env.task.start_q, env.task.goal_q
+    paths = list(detour_paths(ik, start, goal, offsets=(0.1, 0.2), n_dirs=4))
+    assert len(paths) > 8
+    lengths = []
+    for path in paths:
+        assert np.array_equal(path[0], start) and np.array_equal(path[-1], goal)
+        assert path.shape[1] == 6 and 3 <= len(path) <= 4
+        assert np.all(path >= env.physics.joint_low - 1e-9) and np.all(path <= env.physics.joint_high + 1e-9)
+        tcp = [ik.fk(q)[0] for q in path]
+        lengths.append(sum(np.linalg.norm(b - a) for a, b in zip(tcp[:-1], tcp[1:])))
+    # ordered by the polyline through the via *targets*; IK lands within 2 cm of each
+    assert np.all(np.diff(lengths) > -4 * 0.02 - 1e-9)
+    assert lengths[0] < lengths[-1]
+
+
+def test_path_planning_plan_depends_only_on_what_the_policy_observes():
+    # the task's own goal configuration is hidden from the policy (it sees the goal position): the expert's
+    # demonstration must not change with it, or the policy is asked to imitate something it cannot see
+    env = make_env(EnvConfig(task=task_config("path_planning")))
+    expert = make_expert(env)
+    compared = 0
+    for seed in range(6):
+        env.reset(seed=seed)
+        expert.reset()
+        if expert.method not in ("direct", "detour"):  # a sampling planner's fallback may use the hidden goal
+            continue
+        plan = expert.plan.copy()
+        env.task.goal_q = env.task.goal_q + np.array([0.0, 0.0, 0.0, 0.3, -0.3, 0.5])
+        expert.reset()
+        assert np.array_equal(plan, expert.plan), seed
+        compared += 1
+    assert compared >= 4
 
 
 def test_path_planning_start_and_goal_clear_the_obstacles():
