@@ -47,7 +47,9 @@ def episode_seed(base_seed: int, index: int) -> int:
 
 
 def run_expert_episode(env_cfg: EnvConfig, seed: int, cameras: tuple[str, ...] = (),
-                       image_size: tuple[int, int] = (96, 96), env=None) -> Episode:
+                       image_size: tuple[int, int] = (96, 96), env=None, expert_noise: float = 0.0) -> Episode:
+    """`expert_noise`: chance per joint and step that the executed command is one bin off the expert's (DART);
+    `Episode.action` keeps the expert's label. Drawn from its own stream of `seed`."""
     from armdata.envs import make_env
     from armdata.experts import make_expert
 
@@ -58,6 +60,8 @@ def run_expert_episode(env_cfg: EnvConfig, seed: int, cameras: tuple[str, ...] =
     env = make_env(env_cfg) if own else env
     try:
         expert = make_expert(env)
+        noise_rng = np.random.default_rng([seed, 0xDA27])
+        n_joints, n_bins = env.codec.n_joints, env.config.actions.bins
         obs, _ = env.reset(seed=seed)
         expert.reset()
         d = env.physics.data
@@ -74,7 +78,12 @@ def run_expert_episode(env_cfg: EnvConfig, seed: int, cameras: tuple[str, ...] =
             for c in cameras:
                 images[c].append(env.render_camera(c, w, h))
             action = expert.act()
-            obs, reward, terminated, truncated, info = env.step(action)
+            executed = action
+            if expert_noise > 0.0:
+                off = np.where(noise_rng.random(n_joints) < expert_noise, noise_rng.choice([-1, 1], n_joints), 0)
+                executed = action.copy()
+                executed[:n_joints] = np.clip(action[:n_joints] + off, 0, n_bins - 1)
+            obs, reward, terminated, truncated, info = env.step(executed)
             rec["action"].append(action)
             rec["target"].append(info["joint_target"])
             rec["reward"].append(reward)

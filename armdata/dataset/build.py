@@ -100,12 +100,14 @@ def _worker_init() -> None:
     os.environ.setdefault("SVT_LOG", "1")
 
 
-def simulate_attempt(store_dir: str, env_cfg, seed_base: int, attempt: int, cameras: tuple[str, ...],
-                     image_size: tuple[int, int], fps: int, video: dict | None) -> tuple[int, bool, int]:
+def simulate_attempt(store_dir: str, env_cfg, seed_base: int, expert_noise: float, attempt: int,
+                     cameras: tuple[str, ...], image_size: tuple[int, int], fps: int, video: dict | None
+                     ) -> tuple[int, bool, int]:
     """Simulate and stage one expert attempt; returns (attempt, success, length)."""
     from armdata.rollout import episode_seed, run_expert_episode
 
-    ep = run_expert_episode(env_cfg, episode_seed(seed_base, attempt), cameras=cameras, image_size=image_size)
+    ep = run_expert_episode(env_cfg, episode_seed(seed_base, attempt), cameras=cameras, image_size=image_size,
+                            expert_noise=expert_noise)
     staged = EpisodeStore(Path(store_dir)).save(attempt, ep, fps, video)
     return attempt, staged.success, staged.length
 
@@ -171,7 +173,7 @@ def simulate(recipe: RecipeConfig, store: EpisodeStore, *, progress: bool = True
     workers = n_workers(recipe)
     cameras = recipe.camera.active
     image_size = (recipe.camera.width, recipe.camera.height)
-    args = (str(store.directory), recipe.env, recipe.seed)
+    args = (str(store.directory), recipe.env, recipe.seed, float(recipe.expert_noise))
     video = None
     if cameras:
         from armdata.dataset.video import encoder_settings

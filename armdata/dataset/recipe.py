@@ -69,6 +69,10 @@ class RecipeConfig:
     episodes: int = 20  # episodes in the dataset (successful ones, unless keep_failed)
     seed: int = 0  # per-episode seeds derive from it: armdata.rollout.episode_seed(seed, attempt)
     keep_failed: bool = False  # keep failed expert episodes (marked: next.success stays false, meta says so)
+    # DART (Laskey et al. 2017): chance, per joint and step, that the command executed is one bin off the expert's.
+    # `action` keeps the expert's label, so a policy sees the drift it will cause and the expert's correction;
+    # `command.joint_target` holds what was executed.
+    expert_noise: float = 0.0
     max_attempts: int = 0  # expert episodes to try at most (0 = 3 x episodes + 10)
     cleaning: CleaningConfig = field(default_factory=CleaningConfig)
     camera: CameraConfig = field(default_factory=CameraConfig)
@@ -86,6 +90,8 @@ class RecipeConfig:
         _check_int("max_attempts", self.max_attempts, 0, "an integer >= 0 (0 = 3 x episodes + 10)")
         check(self.max_attempts == 0 or self.max_attempts >= self.episodes, "max_attempts", self.max_attempts,
               f"0 or at least episodes ({self.episodes})")
+        check(isinstance(self.expert_noise, (int, float)) and 0.0 <= self.expert_noise <= 0.5, "expert_noise",
+              self.expert_noise, "a probability in 0..0.5")
         for f_ in ("keep_failed", "overwrite"):
             check(isinstance(getattr(self, f_), bool), f_, getattr(self, f_), "true or false")
         check(self.root is None or (isinstance(self.root, str) and self.root.strip() != ""), "root", self.root,

@@ -86,6 +86,10 @@ class PathPlanningTask(ObstacleTask):
                 ctr[2] = max(ctr[2], 0.08)
                 centres.append(ctr)
                 radii.append(rng.uniform(*c.obstacle_radius))
+            # slots in the order the obstacles come along the way: the observation's obstacle k means the same
+            # thing in every episode (a policy need not learn to be invariant to their order)
+            order = np.argsort([float(np.dot(c_ - p_start, p_goal - p_start)) for c_ in centres], kind="stable")
+            centres, radii = [centres[k] for k in order], [radii[k] for k in order]
             self._place(physics, centres, radii)
             scratch.mocap_pos[:] = d.mocap_pos  # the collision checks below must see the obstacles just placed
             if not (physics.config_collides(start, scratch) or physics.config_collides(goal_q, scratch)

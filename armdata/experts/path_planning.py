@@ -33,7 +33,7 @@ from armdata.experts.planning import (
     push_clear,
 )
 
-MARGINS = (0.03, 0.015, 0.006)  # m of obstacle clearance, tried in order
+MARGINS = (0.06, 0.03, 0.015, 0.006)  # m of obstacle clearance, tried in order (wide first: room for an imitator)
 SLOW_CLEARANCE = 0.03  # m: closer than this to an obstacle the plan slows down (to 30% at contact)
 RRT_GOALS = 2  # goal configurations RRTConnect is tried towards, per margin
 RRT_CHECKS = 20000  # validity checks per RRTConnect run (a deterministic budget)

@@ -90,6 +90,7 @@ def test_unknown_command_line_options_suggest_the_closest(capsys, no_simulation)
     ("--cleaning.outliers=remove", ["cleaning.outliers='remove'", "'keep', 'clip', 'drop'"]),
     ("--camera.names=[top]", ["camera.names", "front", "wrist"]),
     ("--camera.width=95", ["camera.width=95", "even integer"]),
+    ("--expert_noise=0.7", ["expert_noise=0.7", "0..0.5"]),
     ("--env.task.type=walk", ["walk", "grasp", "delayed_reach"]),
 ])
 def test_wrong_types_and_out_of_range_values_name_field_value_and_allowed(arg, words, capsys, no_simulation):

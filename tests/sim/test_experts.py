@@ -47,6 +47,23 @@ def test_expert_episode_is_deterministic_per_seed():
         assert getattr(a, f).tobytes() == getattr(b, f).tobytes()
 
 
+def test_expert_noise_executes_off_by_one_bins_and_records_the_experts_labels():
+    from armdata.actions import CommandCodec
+
+    cfg = EnvConfig(task=task_config("grasp"))
+    clean, noisy = run_expert_episode(cfg, 3), run_expert_episode(cfg, 3, expert_noise=0.2)
+    again = run_expert_episode(cfg, 3, expert_noise=0.2)
+    assert noisy.action.tobytes() == again.action.tobytes() and noisy.qpos.tobytes() == again.qpos.tobytes()
+    # what ran: the joint targets' steps are the executed bins, one bin off the label in ~20 % of joint-steps
+    codec = CommandCodec(cfg.actions)
+    prev = np.vstack([noisy.qpos[:1, :6], noisy.joint_target[:-1, :6]])
+    executed = np.abs(noisy.joint_target[:, :6] - prev - codec.deltas[noisy.action[:, :6]]) > 1e-4
+    assert 0.1 < executed.mean() < 0.3
+    # the labels are the expert's answers to the states it drifted into, not a copy of the clean run
+    assert noisy.action.shape[1] == clean.action.shape[1] and noisy.qpos.tobytes() != clean.qpos.tobytes()
+    assert noisy.success
+
+
 def test_failed_episode_is_reported_as_failed():
     # a time limit too short to lift the cube: the expert must not be credited
     cfg = EnvConfig(task=task_config("grasp", max_seconds=2.0, time_threshold_s=1.0))

@@ -164,7 +164,7 @@ def test_path_planning_plan_depends_only_on_what_the_policy_observes():
     env = make_env(EnvConfig(task=task_config("path_planning")))
     expert = make_expert(env)
     compared = 0
-    for seed in range(6):
+    for seed in range(10):
         env.reset(seed=seed)
         expert.reset()
         if expert.method not in ("direct", "detour"):  # a sampling planner's fallback may use the hidden goal
@@ -174,7 +174,7 @@ def test_path_planning_plan_depends_only_on_what_the_policy_observes():
         expert.reset()
         assert np.array_equal(plan, expert.plan), seed
         compared += 1
-    assert compared >= 4
+    assert compared >= 5
 
 
 def test_path_planning_start_and_goal_clear_the_obstacles():
