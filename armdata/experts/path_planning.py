@@ -13,6 +13,11 @@ the straight TCP line, or OMPL RRTConnect - tracked at a speed that drops where 
   tool about its own axis and never moves the TCP).
 * Path, per margin: the direct joint-space line when valid, else the shortest valid detour, else RRTConnect
   (simplified) towards the first `RRT_GOALS` valid goal configurations; `method` says which.
+* Timing: direct and detour paths are run point to point (`_ptp`): each joint heads for the next waypoint at the
+  cruise bin, on its own, and the motion this makes (not the straight segments) is what is checked. The expert
+  then acts by feedback on the waypoints, so every demonstrated command is exactly one bin per joint and a
+  function of (waypoint - command): with `expert_noise` (DART) it answers from wherever a perturbed command left
+  the arm. RRT paths are timed along the path instead, slowing near obstacles (`_timed`).
 """
 
 from __future__ import annotations
@@ -44,6 +49,9 @@ LONG_PLAN = 0.7  # a plan using more than this fraction of the episode is replan
 DETOUR_OFFSETS = (0.1, 0.16, 0.23, 0.3, 0.4)  # m from the start-goal TCP line
 DETOUR_DIRECTIONS = 8  # around the line
 DETOUR_GOALS = 2  # goal configurations detours are tried towards, per margin
+TIMING = "ptp"  # direct and detour paths: "ptp", each joint at the cruise bin on its own (`_ptp`), or "line"
+# (along the path, slowing near obstacles: `_timed`); RRT paths are always timed along the line
+CRUISE = 0.03  # rad per control step: ptp moves joints at the largest bin not above this
 
 
 class PathPlanningExpert(Expert):
@@ -54,6 +62,8 @@ class PathPlanningExpert(Expert):
         self.plan: np.ndarray = np.zeros((1, 6))  # (T, 6) command target per control step
         self.margin = np.nan  # the margin the plan keeps (nan: no plan)
         self.method = "none"  # how the plan was made: "direct", "detour", "rrt" or "none"
+        self.waypoints: np.ndarray | None = None  # ptp plans: the joint waypoints the commands head for
+        self.wp = 0  # index of the waypoint being approached
 
     @property
     def planned(self) -> bool:
@@ -75,6 +85,7 @@ class PathPlanningExpert(Expert):
         seen = [near, *goal_configs(self.ik, start, near, task.goal, shift, rng, IK_SEEDS)[2:]]
         budget = LONG_PLAN * self.env.max_steps
         self.margin, self.plan, self.method = np.nan, np.array([start]), "none"
+        self.waypoints, self.wp = None, 1
         for margin in (*MARGINS, 0.0):
             checker.set_spheres(centres, radii)
             checker.margin = margin
@@ -91,14 +102,13 @@ class PathPlanningExpert(Expert):
                     valid = [q] if checker.valid(q) else []
             best, method = None, "direct"
             for g in valid:
-                if checker.path_valid(np.array([start, g])):
-                    best = self._timed(np.array([start, g]))
+                if (best := self._timed_valid(np.array([start, g]))) is not None:
                     break
             for g in valid[:DETOUR_GOALS] if best is None else []:
-                path = next((p for p in detour_paths(self.ik, start, g, DETOUR_OFFSETS, DETOUR_DIRECTIONS)
-                             if checker.path_valid(p)), None)
-                if path is not None:
-                    best, method = self._timed(path), "detour"
+                timed = next((t for p in detour_paths(self.ik, start, g, DETOUR_OFFSETS, DETOUR_DIRECTIONS)
+                              if (t := self._timed_valid(p)) is not None), None)
+                if timed is not None:
+                    best, method = timed, "detour"
                     break
             attempts = 0
             while (best is None or len(best) > budget) and attempts < 2 * RRT_GOALS:
@@ -107,14 +117,54 @@ class PathPlanningExpert(Expert):
                 if g is None:
                     continue
                 path = plan_rrt_connect(checker, start, g, seed + 7919 * attempts, max_checks=RRT_CHECKS)
-                if path is not None and checker.path_valid(path):
-                    timed = self._timed(path)
-                    if best is None or len(timed) < len(best):
-                        best, method = timed, "rrt"
+                # RRT's many waypoints would make point-to-point motion slow: timed along the path instead
+                timed = None if path is None else self._timed_valid(path, ptp=False)
+                if timed is not None and (best is None or len(timed) < len(best)):
+                    best, method = timed, "rrt"
             if best is not None:
                 self.margin, self.plan, self.method = margin, best, method
+                if method != "rrt" and TIMING == "ptp":
+                    self.waypoints = self._accepted
                 return
         # no plan at any margin: hold still (the episode times out and is reported failed)
+
+    def _timed_valid(self, path: np.ndarray, ptp: bool = True) -> np.ndarray | None:
+        """The per-step command targets for a joint path, or None where the motion they make is not valid."""
+        if ptp and TIMING == "ptp":
+            if not all(self.checker.valid(q) for q in path[1:]):  # cheap: most rejected paths fail at a waypoint
+                return None
+            timed = self._ptp(path)
+            self._accepted = path
+            dense = densify(timed, 0.01)
+            coarse = np.zeros(len(dense), bool)
+            coarse[::8] = True  # coarse pass first: an invalid stretch is usually found there
+            ok = all(self.checker.valid(q) for q in dense[coarse]) and all(self.checker.valid(q) for q in dense[~coarse])
+            return timed if ok else None
+        return self._timed(path) if self.checker.path_valid(path) else None
+
+    def _ptp_step(self, w: np.ndarray, cmd: np.ndarray) -> np.ndarray:
+        """One point-to-point step from command `cmd` towards waypoint `w`: per joint the bin nearest to what
+        remains, at most the cruise bin."""
+        codec = self.codec
+        cruise = float(codec.deltas[codec.deltas <= CRUISE + 1e-12].max())
+        return codec.deltas[codec.encode(np.clip(w - cmd, -cruise, cruise), False)[:-1]]
+
+    def _ptp(self, path: np.ndarray) -> np.ndarray:
+        """Point-to-point timing: every joint heads for the next waypoint at the cruise bin on its own, then
+        settles with the bins nearest to what remains; the next waypoint once all joints are there. Each step is
+        exactly one bin, so a demonstrated command is a function of (waypoint - command) alone, where timing
+        along the line (`_timed`) makes the bins alternate in patterns only the exact plan predicts."""
+        p = self.env.physics
+        cmd = path[0].astype(float).copy()
+        out = [cmd.copy()]
+        for w in path[1:]:
+            for _ in range(self.env.max_steps):
+                step = self._ptp_step(w, cmd)
+                if not step.any():  # every joint within half the smallest bin of the waypoint
+                    break
+                cmd = np.clip(cmd + step, p.joint_low, p.joint_high)
+                out.append(cmd.copy())
+        return np.array(out)
 
     def _timed(self, path: np.ndarray) -> np.ndarray:
         """Per-step targets along a path, ending where the TCP first comes within STOP_SHORT of the goal
@@ -126,5 +176,12 @@ class PathPlanningExpert(Expert):
         return clearance_retime(self.checker, dense[:end], self.max_step, SLOW_CLEARANCE)
 
     def desired(self) -> tuple[np.ndarray, bool]:
+        if self.waypoints is not None:
+            # feedback on the waypoints, not on time: the same commands as the checked plan when every command
+            # is executed as given, and the expert's answer from wherever a perturbed command left the arm
+            cmd = self.env.command
+            while self.wp < len(self.waypoints) - 1 and not self._ptp_step(self.waypoints[self.wp], cmd).any():
+                self.wp += 1
+            return cmd + self._ptp_step(self.waypoints[self.wp], cmd), False
         k = min(self.env.step_count + 1, len(self.plan) - 1)
         return self.plan[k], False

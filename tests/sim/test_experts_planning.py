@@ -158,6 +158,37 @@ def test_detours_are_ordered_by_tcp_length_and_join_start_to_goal():
     assert lengths[0] < lengths[-1]
 
 
+def test_point_to_point_plans_step_one_bin_per_joint_and_are_replayed_exactly():
+    env = make_env(EnvConfig(task=task_config("path_planning")))
+    expert = make_expert(env)
+    deltas = env.codec.deltas
+    checked = 0
+    for seed in range(6):
+        env.reset(seed=seed)
+        expert.reset()
+        if expert.waypoints is None:  # RRT fallback: timed along its path
+            continue
+        steps = np.diff(expert.plan, axis=0)
+        assert np.all(np.min(np.abs(steps[..., None] - deltas), axis=-1) < 1e-12), seed
+        commands = [env.command.copy()]
+        while True:
+            _, _, terminated, truncated, info = env.step(expert.act())
+            commands.append(env.command.copy())
+            if terminated or truncated:
+                break
+        assert info["is_success"], seed
+        n = min(len(commands), len(expert.plan))
+        assert np.array_equal(np.array(commands[:n]), expert.plan[:n]), seed  # feedback == the checked plan
+        checked += 1
+    assert checked >= 3
+
+
+def test_path_planning_expert_recovers_from_perturbed_commands():
+    cfg = EnvConfig(task=task_config("path_planning"))
+    eps = [run_expert_episode(cfg, seed, expert_noise=0.2) for seed in range(4)]
+    assert sum(e.success for e in eps) >= 3
+
+
 def test_path_planning_plan_depends_only_on_what_the_policy_observes():
     # the task's own goal configuration is hidden from the policy (it sees the goal position): the expert's
     # demonstration must not change with it, or the policy is asked to imitate something it cannot see
