@@ -2,6 +2,13 @@
 
     python -m policies.txl.closed_loop --policy=out/policy_grasp --episodes=50
     python -m policies.txl.closed_loop --policy=out/policy_dr --episodes=20 --env.task.delay_s=90
+    python -m policies.txl.closed_loop --policy=out/policy_pp --episodes=20 --agreement --expert_steps=20
+
+Diagnostics for imitation: `--agreement` also runs the task's scripted expert beside the policy and reports, per
+joint, how often the policy's command equals the expert's answer in the states the *policy* reached (on-policy,
+unlike the teacher-forced validation loss); `--expert_steps=K` lets the expert act for the first K steps (the
+policy sees every observation, so its memory fills) and hands over: success that rises with K says the policy
+can finish what it could not start.
 
 The environment defaults to the one the policy's training dataset was recorded in (its recipe's `env` block, kept
 in <policy>/training/dataset_meta.json); `--env.<field>=value` overrides any field. Seeds are held out: they start
@@ -53,6 +60,7 @@ class EpisodeResult:
     success: bool
     steps: int
     reason: str
+    agreement: list[float] | None = None  # per joint: policy command == expert's answer, over the steps
 
 
 @dataclass
@@ -73,9 +81,21 @@ class ClosedLoopResult:
             if not e.success:
                 reasons[e.reason or "timeout"] = reasons.get(e.reason or "timeout", 0) + 1
         fails = ", ".join(f"{r}: {c}" for r, c in sorted(reasons.items(), key=lambda x: -x[1]))
-        return (f"{self.task}: {k}/{n} successful ({100 * k / max(n, 1):.1f} %), mean length "
-                f"{np.mean([e.steps for e in self.episodes]):.0f} steps, decision {self.decision_ms:.2f} ms median, "
-                f"{self.seconds:.0f} s" + (f"; failures: {fails}" if fails else ""))
+        out = (f"{self.task}: {k}/{n} successful ({100 * k / max(n, 1):.1f} %), mean length "
+               f"{np.mean([e.steps for e in self.episodes]):.0f} steps, decision {self.decision_ms:.2f} ms median, "
+               f"{self.seconds:.0f} s" + (f"; failures: {fails}" if fails else ""))
+        agree = self.agreement
+        if agree is not None:
+            out += "\non-policy agreement with the expert, per joint: " + " ".join(f"{a:.2f}" for a in agree)
+        return out
+
+    @property
+    def agreement(self) -> list[float] | None:
+        """Per-joint agreement over all steps of all episodes (None when not measured)."""
+        per = [(e.agreement, e.steps) for e in self.episodes if e.agreement is not None]
+        if not per:
+            return None
+        return np.average([a for a, _ in per], axis=0, weights=[n for _, n in per]).tolist()
 
 
 def policy_env_config(policy_dir: str | Path, overrides: list[str] | None = None):
@@ -124,10 +144,15 @@ def held_out_seeds(n: int, start: int = HELD_OUT_SEED, exclude: set[int] | None 
 
 
 def evaluate_closed_loop(policy_dir: str | Path, env_config=None, seeds: list[int] | None = None,
-                         episodes: int = 20, progress: bool = False, threads: int = 1) -> ClosedLoopResult:
+                         episodes: int = 20, progress: bool = False, threads: int = 1, agreement: bool = False,
+                         expert_steps: int = 0) -> ClosedLoopResult:
     """Run the policy folder in its task's environment on held-out seeds; success = the env's `is_success`.
 
-    One decision is tiny: it runs on `threads` torch threads (1: no thread hand-offs, no contention)."""
+    One decision is tiny: it runs on `threads` torch threads (1: no thread hand-offs, no contention).
+    `agreement`: also ask the task's expert what it would command in every state reached (per-joint agreement);
+    `expert_steps`: the expert acts for the first K steps, the policy after (it sees every observation)."""
+    if not (isinstance(expert_steps, int) and expert_steps >= 0):
+        raise ValueError(f"expert_steps={expert_steps!r} is invalid: an integer >= 0")
     import torch
 
     from armdata.envs import make_env
@@ -139,6 +164,11 @@ def evaluate_closed_loop(policy_dir: str | Path, env_config=None, seeds: list[in
     seeds = seeds if seeds is not None else held_out_seeds(episodes, exclude=training_seeds(policy_dir))
     ctrl = TXLController(policy_dir)
     env = make_env(env_config)
+    expert = None
+    if agreement or expert_steps:
+        from armdata.experts import make_expert
+
+        expert = make_expert(env)
     if ctrl.sensor_names is not None and list(env.unwrapped.sensor_names) != ctrl.sensor_names:
         raise ValueError(f"the policy was trained on sensor channels {ctrl.sensor_names}, the environment has "
                          f"{list(env.unwrapped.sensor_names)}")
@@ -154,15 +184,24 @@ def evaluate_closed_loop(policy_dir: str | Path, env_config=None, seeds: list[in
         for seed in seeds:
             obs, info = env.reset(seed=seed)
             ctrl.reset()
+            if expert is not None:
+                expert.reset()
             steps, terminated, truncated = 0, False, False
+            same = []
             while not (terminated or truncated):
                 t0 = time.perf_counter()
                 action = ctrl(obs)
                 times.append(time.perf_counter() - t0)
+                if expert is not None:
+                    answer = expert.act()  # (feedback experts read the env's current command: ask every step)
+                    same.append(action[:-1] == answer[:-1])
+                    if steps < expert_steps:
+                        action = answer
                 obs, _, terminated, truncated, info = env.step(action)
                 steps += 1
             res.episodes.append(EpisodeResult(seed, bool(info.get("is_success")), steps,
-                                              "" if info.get("is_success") else str(info.get("reason", ""))))
+                                              "" if info.get("is_success") else str(info.get("reason", "")),
+                                              np.mean(same, axis=0).tolist() if agreement else None))
             if bar is not None:
                 bar.update(1)
                 bar.set_postfix(success=f"{res.success_rate:.0%}")
@@ -185,17 +224,23 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--episodes", type=int, default=20)
     ap.add_argument("--seed", type=int, default=HELD_OUT_SEED, help="first held-out seed")
     ap.add_argument("--json", default=None, help="also write the per-episode results here")
+    ap.add_argument("--agreement", action="store_true", help="report per-joint agreement with the task's expert")
+    ap.add_argument("--expert_steps", type=int, default=0, help="the expert acts for the first K steps")
     args, env_overrides = ap.parse_known_args(argv)
     bad = [a for a in env_overrides if not a.startswith("--env.")]
     if bad:
         ap.error(f"unknown arguments {bad} (environment overrides are spelled --env.<field>=value)")
     env_cfg = policy_env_config(args.policy, [a.replace("--env.", "--", 1) for a in env_overrides])
     seeds = held_out_seeds(args.episodes, args.seed, training_seeds(args.policy))
-    res = evaluate_closed_loop(args.policy, env_cfg, seeds, progress=True)
+    if args.expert_steps < 0:
+        ap.error(f"--expert_steps={args.expert_steps} is invalid: an integer >= 0")
+    res = evaluate_closed_loop(args.policy, env_cfg, seeds, progress=True, agreement=args.agreement,
+                               expert_steps=args.expert_steps)
     print(res.summary())
     if args.json:
         Path(args.json).write_text(json.dumps({"task": res.task, "success_rate": res.success_rate,
                                                "decision_ms": res.decision_ms, "seconds": res.seconds,
+                                               "expert_steps": args.expert_steps, "agreement": res.agreement,
                                                "episodes": [e.__dict__ for e in res.episodes]}, indent=1))
     return 0
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import pytest
 
 from policies.txl.closed_loop import evaluate_closed_loop, held_out_seeds, policy_env_config, training_seeds
 
@@ -22,3 +23,22 @@ def test_policy_folder_drives_the_env_on_held_out_seeds(armdata_dataset, trained
     assert all(1 <= e.steps <= 15 for e in res.episodes) and 0.0 <= res.success_rate <= 1.0
     assert np.isfinite(res.decision_ms) and res.decision_ms > 0
     assert "grasp: " in res.summary()
+
+
+def test_expert_handover_and_on_policy_agreement(armdata_dataset, trained_policy):
+    out = trained_policy
+    env_cfg = policy_env_config(out, ["--task.max_seconds=1.5"])
+    seeds = held_out_seeds(2, exclude=training_seeds(out))
+    # the expert acting for every step: exactly the expert's own episodes, whatever the policy would have done
+    from armdata.rollout import run_expert_episode
+
+    driven = evaluate_closed_loop(out, env_cfg, seeds, agreement=True, expert_steps=10_000)
+    for e, seed in zip(driven.episodes, seeds):
+        ref = run_expert_episode(env_cfg, seed)
+        assert (e.success, e.steps) == (ref.success, ref.length)
+        assert len(e.agreement) == 6 and all(0.0 <= a <= 1.0 for a in e.agreement)
+    assert len(driven.agreement) == 6 and "agreement with the expert" in driven.summary()
+    plain = evaluate_closed_loop(out, env_cfg, seeds)
+    assert plain.agreement is None and all(e.agreement is None for e in plain.episodes)
+    with pytest.raises(ValueError, match="expert_steps=-1"):
+        evaluate_closed_loop(out, env_cfg, seeds, expert_steps=-1)
