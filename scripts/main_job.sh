@@ -20,4 +20,8 @@ for task in grasp path_planning; do
     armdata pretrain "recipes/pretrain_$task.yaml" --dataset="$OUT/datasets/$task" --output="$OUT/policies/$task" \
         --epochs="${EPOCHS:-15}"
 done
+for task in grasp path_planning; do
+    echo "== closed loop: the pretrained $task policy alone on 10 held-out seeds (small default: expect little)"
+    python -m policies.txl.closed_loop --policy="$OUT/policies/$task" --episodes=10 --json="$OUT/policies/$task/closed_loop.json"
+done
 echo "== done: datasets in $OUT/datasets, policies in $OUT/policies, recording $OUT/grasp_episodes.rrd"
