@@ -180,10 +180,21 @@ class SegmentBatch:
     actions: np.ndarray  # (B, S, A) int64
     valid: np.ndarray  # (B, S) bool: real steps (a lane's episode ends mid-segment: the rest is padding)
     reset: np.ndarray  # (B,) bool: the lane starts a new episode (or has run dry): clear its memory first
+    changes: np.ndarray | None = None  # (B, S, A) bool: the command differs from the episode's previous one
 
     @property
     def n_valid(self) -> int:
         return int(self.valid.sum())
+
+
+def change_points(actions: np.ndarray) -> np.ndarray:
+    """(T, A) bool: where an episode's command (T, A) differs from the one before it (the first step counts).
+
+    These are the decisions (start, stop, reverse a joint); everywhere else "repeat the last command" is right, a
+    shortcut a model with history learns first (the copycat problem of behaviour cloning)."""
+    out = np.ones(actions.shape, dtype=bool)
+    out[1:] = actions[1:] != actions[:-1]
+    return out
 
 
 def plan_lanes(lengths: list[int], n_lanes: int, seg_len: int, order: np.ndarray) -> list[list[int]]:
@@ -198,9 +209,11 @@ def plan_lanes(lengths: list[int], n_lanes: int, seg_len: int, order: np.ndarray
     return lanes
 
 
-def iterate_segments(episodes: list[Episode], n_lanes: int, seg_len: int, order: np.ndarray | None = None):
+def iterate_segments(episodes: list[Episode], n_lanes: int, seg_len: int, order: np.ndarray | None = None,
+                     with_changes: bool = False):
     """Yield `SegmentBatch`es: each lane plays its episodes' segments in time order; an episode always starts at a
-    segment boundary (with its lane's memory reset), so a segment never mixes two episodes."""
+    segment boundary (with its lane's memory reset), so a segment never mixes two episodes. `with_changes`: also
+    fill `SegmentBatch.changes` (`change_points` of each episode)."""
     if not episodes:
         return
     order = np.arange(len(episodes)) if order is None else order
@@ -213,6 +226,7 @@ def iterate_segments(episodes: list[Episode], n_lanes: int, seg_len: int, order:
         actions = np.zeros((B, seg_len, A), dtype=np.int64)
         valid = np.zeros((B, seg_len), dtype=bool)
         reset = np.zeros(B, dtype=bool)
+        changes = np.zeros((B, seg_len, A), dtype=bool) if with_changes else None
         live = False
         for b in range(B):
             if current[b] < len(lanes[b]) and cursor[b] >= len(episodes[lanes[b][current[b]]]):
@@ -227,9 +241,11 @@ def iterate_segments(episodes: list[Episode], n_lanes: int, seg_len: int, order:
             n = min(seg_len, len(e) - t)
             states[b, :n] = e.states[t:t + n]
             actions[b, :n] = e.actions[t:t + n]
+            if changes is not None:
+                changes[b, :n] = change_points(e.actions)[t:t + n]
             valid[b, :n] = True
             cursor[b] = t + n
             live = True
         if not live:
             return
-        yield SegmentBatch(states, actions, valid, reset)
+        yield SegmentBatch(states, actions, valid, reset, changes)

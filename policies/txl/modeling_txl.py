@@ -100,16 +100,17 @@ class TXLPolicy(PreTrainedPolicy):
 
     # --- Transformer-XL training and inference -----------------------------------------------------------------
     def forward_segment(self, states: Tensor, actions: Tensor, valid: Tensor,
-                        memory: TXLMemory | None) -> tuple[Tensor, Tensor, TXLMemory]:
+                        memory: TXLMemory | None, weight: Tensor | None = None) -> tuple[Tensor, Tensor, TXLMemory]:
         """One training segment with recurrence: (loss, per-head CE (A,), memory for the next segment).
 
         states (B, T, D) float; actions (B, T, A) int64; valid (B, T) bool (False = padding after an episode end);
-        memory from the previous segment (lanes reset by the caller at episode starts), or None for a fresh one.
+        memory from the previous segment (lanes reset by the caller at episode starts), or None for a fresh one;
+        weight (B, T, A) per-step, per-head loss weights (see `txl_cross_entropy`).
         """
         if memory is None:
             memory = TXLMemory.empty(self.config, states.size(0), states.device, states.dtype)
         logits, memory = self.model(states, memory, valid)
-        loss, per_head = txl_cross_entropy(logits, actions, self.config.action_nvec, valid)
+        loss, per_head = txl_cross_entropy(logits, actions, self.config.action_nvec, valid, weight)
         return loss, per_head, memory
 
     @torch.no_grad()
@@ -513,36 +514,41 @@ def rel_shift(x: Tensor) -> Tensor:
     return x.view(*lead, K + 1, T)[..., 1:, :].reshape(*lead, T, K)
 
 
-def txl_cross_entropy(logits: Tensor, target: Tensor, nvec: list[int],
-                      valid: Tensor | None = None) -> tuple[Tensor, Tensor]:
+def txl_cross_entropy(logits: Tensor, target: Tensor, nvec: list[int], valid: Tensor | None = None,
+                      weight: Tensor | None = None) -> tuple[Tensor, Tensor]:
     """Formula 17 for factorised heads: loss = sum over heads of the mean CE over valid steps.
 
     The sum over heads is the negative log-likelihood of the whole command under the factorised model.
-    logits (B, T, C) with C = sum(nvec); target (B, T, A) int64 class per head; valid (B, T) bool or None.
-    Returns (loss scalar, per-head mean CE (A,)).
+    logits (B, T, C) with C = sum(nvec); target (B, T, A) int64 class per head; valid (B, T) bool or None;
+    weight (B, T, A) float or None: the loss then takes each head's weighted mean instead (sum w CE / sum w).
+    Returns (loss scalar, per-head mean CE (A,), unweighted, detached: comparable whatever the weights).
     """
     C, A = logits.size(-1), target.size(-1)
     if C != sum(nvec) or A != len(nvec):
         raise ValueError(f"logits have {C} classes and targets {A} heads, but nvec {nvec} needs "
                          f"{sum(nvec)} and {len(nvec)}")
     flat, tgt = logits.reshape(-1, C), target.reshape(-1, A)
+    w = None if weight is None else weight.reshape(-1, A).to(flat.dtype)
     if valid is not None:
         keep = valid.reshape(-1)
         flat, tgt = flat[keep], tgt[keep]
+        w = None if w is None else w[keep]
     N = flat.size(0)
     if N == 0:
         raise ValueError("txl_cross_entropy: no valid steps in the batch")
-    # equal-sized leading heads (the joints) in one call, the rest (the gripper) one by one
+    # equal-sized leading heads (the joints) in one call, the rest (the gripper) one by one: ce (N, A)
     k0 = nvec[0]
     n_eq = next((i for i, k in enumerate(nvec) if k != k0), len(nvec))
-    per_head = [F.cross_entropy(flat[:, :n_eq * k0].reshape(N, n_eq, k0).transpose(1, 2), tgt[:, :n_eq],
-                                reduction="none").mean(0)]
+    ce = [F.cross_entropy(flat[:, :n_eq * k0].reshape(N, n_eq, k0).transpose(1, 2), tgt[:, :n_eq],
+                          reduction="none")]
     off = n_eq * k0
     for i in range(n_eq, A):
-        per_head.append(F.cross_entropy(flat[:, off:off + nvec[i]], tgt[:, i]).reshape(1))
+        ce.append(F.cross_entropy(flat[:, off:off + nvec[i]], tgt[:, i], reduction="none")[:, None])
         off += nvec[i]
-    per_head = torch.cat(per_head)
-    return per_head.sum(), per_head.detach()
+    ce = torch.cat(ce, dim=1)
+    per_head = ce.mean(0)
+    loss = per_head.sum() if w is None else ((w * ce).sum(0) / w.sum(0).clamp_min(1e-12)).sum()
+    return loss, per_head.detach()
 
 
 def argmax_commands(logits: Tensor, nvec: list[int]) -> Tensor:

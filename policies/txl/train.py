@@ -62,6 +62,9 @@ class PretrainConfig:
     lr_factor: float = 0.5
     lr_threshold: float = 1e-4  # relative improvement that counts as "better"
     grad_clip: float = 1.0  # max gradient norm (0 = off)
+    # training loss weight of the steps where a joint's command changes (`data.change_points`) against 1 for the
+    # rest: > 1 counters the copycat shortcut ("repeat the last command"); validation loss stays unweighted
+    change_weight: float = 1.0
     threads: int = 0  # torch CPU threads (0 = torch's default)
     keep_checkpoints: int = 2  # newest checkpoints kept (the best epoch is also kept as the output folder)
     resume: bool = False  # continue from output/checkpoints/ (the recipe must match, except epochs)
@@ -82,6 +85,8 @@ class PretrainConfig:
         check(0 < self.lr_factor < 1, "lr_factor", self.lr_factor, "a number in (0, 1)")
         check(self.lr_threshold >= 0, "lr_threshold", self.lr_threshold, ">= 0")
         check(self.grad_clip >= 0, "grad_clip", self.grad_clip, ">= 0 (0 = off)")
+        check(isinstance(self.change_weight, (int, float)) and self.change_weight > 0, "change_weight",
+              self.change_weight, "> 0 (1 = plain cross-entropy)")
         check(isinstance(self.threads, int) and self.threads >= 0, "threads", self.threads, "an integer >= 0")
         check(isinstance(self.keep_checkpoints, int) and self.keep_checkpoints >= 1, "keep_checkpoints",
               self.keep_checkpoints, "an integer >= 1")
@@ -141,8 +146,10 @@ class LRSchedule:
 
 
 def run_epoch(policy, episodes, *, lanes: int, seg_len: int, optimizer=None, grad_clip: float = 0.0,
-              order: np.ndarray | None = None, epoch: int = 0, progress: bool = False, desc: str = "") -> dict:
-    """One pass over `episodes` in lanes of consecutive segments; trains when `optimizer` is given.
+              order: np.ndarray | None = None, epoch: int = 0, progress: bool = False, desc: str = "",
+              change_weight: float = 1.0) -> dict:
+    """One pass over `episodes` in lanes of consecutive segments; trains when `optimizer` is given, with the
+    change points' loss weighted by `change_weight` (the reported losses are unweighted).
 
     Returns {"loss": mean CE over valid steps, "per_head": [...], "samples": valid steps, "seconds": wall time}.
     """
@@ -168,14 +175,17 @@ def run_epoch(policy, episodes, *, lanes: int, seg_len: int, optimizer=None, gra
 
         bar = tqdm(total=n_segments, desc=desc, unit="seg", leave=False, dynamic_ncols=True, file=sys.stderr)
     with torch.set_grad_enabled(train):
-        for i, batch in enumerate(iterate_segments(episodes, lanes, seg_len, order)):
+        weighted = train and change_weight != 1.0
+        for i, batch in enumerate(iterate_segments(episodes, lanes, seg_len, order, with_changes=weighted)):
             memory.reset_lanes(torch.from_numpy(batch.reset))
             n = batch.n_valid
             if n:
                 states = torch.from_numpy(batch.states)
                 actions = torch.from_numpy(batch.actions)
                 valid = torch.from_numpy(batch.valid)
-                loss, per_head, memory = policy.forward_segment(states, actions, valid, memory)
+                weight = None if not weighted else torch.from_numpy(
+                    np.where(batch.changes, np.float32(change_weight), np.float32(1.0)))
+                loss, per_head, memory = policy.forward_segment(states, actions, valid, memory, weight)
                 if not torch.isfinite(loss):
                     lr = optimizer.param_groups[0]["lr"] if train else None
                     raise TrainingDivergedError(
@@ -188,7 +198,7 @@ def run_epoch(policy, episodes, *, lanes: int, seg_len: int, optimizer=None, gra
                     if grad_clip > 0:
                         torch.nn.utils.clip_grad_norm_(policy.parameters(), grad_clip)
                     optimizer.step()
-                total += loss.item() * n
+                total += float(per_head.sum()) * n  # unweighted: comparable across change_weight values
                 total_heads = per_head * n if total_heads is None else total_heads + per_head * n
                 n_total += n
             if bar is not None:
@@ -393,6 +403,7 @@ def pretrain(cfg: PretrainConfig) -> list[dict]:
             len(train_eps))
         tr = run_epoch(policy, train_eps, lanes=cfg.lanes, seg_len=cfg.segment_len, optimizer=optimizer,
                        grad_clip=cfg.grad_clip, order=order, epoch=epoch, progress=cfg.progress,
+                       change_weight=cfg.change_weight,
                        desc=f"epoch {epoch + 1}/{cfg.epochs}")
         va = run_epoch(policy, val_eps, lanes=cfg.lanes, seg_len=cfg.segment_len, epoch=epoch)
         val_loss = va["loss"] if val_eps else tr["loss"]  # no validation split: the schedule follows training

@@ -134,6 +134,28 @@ def test_cross_entropy_is_the_sum_over_heads_of_the_mean_nll_over_valid_steps():
         txl_cross_entropy(logits, target, [3, 3, 3], valid)
 
 
+def test_weighted_cross_entropy_is_each_heads_weighted_mean_and_reports_the_plain_one():
+    nvec = [3, 3, 2]
+    logits = torch.randn(2, 5, sum(nvec))
+    target = torch.stack([torch.randint(0, k, (2, 5)) for k in nvec], -1)
+    valid = torch.tensor([[1, 1, 1, 1, 0], [1, 1, 1, 0, 0]], dtype=torch.bool)
+    plain, plain_heads = txl_cross_entropy(logits, target, nvec, valid)
+    ones, ones_heads = txl_cross_entropy(logits, target, nvec, valid, torch.ones(2, 5, 3))
+    torch.testing.assert_close(ones, plain)
+    # 0/1 weights: each head's loss is its mean over the selected steps only; the reported per-head CE is plain
+    w = (torch.rand(2, 5, 3) > 0.5).float()
+    w[0, 0] = 1.0  # every head selects at least one valid step
+    loss, heads = txl_cross_entropy(logits, target, nvec, valid, w)
+    torch.testing.assert_close(heads, plain_heads)
+    ref, off = [], 0
+    for h, k in enumerate(nvec):
+        nll = -torch.log_softmax(logits[..., off:off + k], -1).gather(-1, target[..., h:h + 1])[..., 0]
+        sel = valid & (w[..., h] > 0)
+        ref.append(nll[sel].mean())
+        off += k
+    torch.testing.assert_close(loss, torch.stack(ref).sum())
+
+
 def test_select_action_returns_int64_bins_in_range_and_argmax_matches_logits():
     p = _policy()
     x = torch.rand(4, 7)

@@ -149,6 +149,35 @@ def test_run_epoch_raises_on_infinite_weights(synthetic_dataset):
         run_epoch(p, per[0], lanes=2, seg_len=8)
 
 
+def test_change_points_and_change_weighted_training(synthetic_dataset, tmp_path, capsys):
+    from policies.txl.data import change_points
+    from policies.txl.train import pretrain
+
+    a = np.array([[5, 5], [5, 6], [5, 6], [4, 6]])
+    np.testing.assert_array_equal(change_points(a), [[1, 1], [0, 1], [0, 0], [1, 0]])
+    _, per = load_datasets([synthetic_dataset])
+    batches = list(iterate_segments(per[0], 2, 8, with_changes=True))
+    assert all(b.changes is not None and b.changes.shape == b.actions.shape for b in batches)
+    assert all(b.changes[b.reset & b.valid[:, 0], 0].all() for b in batches)  # an episode's first step is a decision
+    assert all(b.changes is None for b in iterate_segments(per[0], 2, 8))
+    # the weights change the gradient, not what is reported: with lr 0 (no update) both report the same loss
+    from policies.txl import TXLPolicy
+
+    p = TXLPolicy(tiny_policy_config(state_dim=7))
+    reported = []
+    for w in (1.0, 10.0):
+        torch.manual_seed(0)
+        opt = torch.optim.Adam(p.parameters(), lr=0.0)
+        reported.append(run_epoch(p, per[0], lanes=2, seg_len=8, optimizer=opt, change_weight=w)["loss"])
+    assert reported[0] == pytest.approx(reported[1], rel=1e-6)
+    args = [f"--dataset=[{synthetic_dataset}]", "--epochs=2", "--lr=0.003", f"--output={tmp_path / 'p'}", *TINY]
+    hist = pretrain(draccus.parse(PretrainConfig, config_path=str(ROOT / "recipes/pretrain_grasp.yaml"),
+                                  args=[*args, "--change_weight=10"]))
+    assert hist[-1]["train_loss"] < hist[0]["train_loss"] and all(np.isfinite(h["val_loss"]) for h in hist)
+    assert armdata_main(["pretrain", str(ROOT / "recipes/pretrain_grasp.yaml"), "--change_weight=0"]) == 2
+    assert "change_weight=0" in capsys.readouterr().err
+
+
 def test_training_lowers_the_loss(synthetic_dataset, tmp_path):
     from policies.txl.train import pretrain
 
