@@ -49,9 +49,7 @@ LONG_PLAN = 0.7  # a plan using more than this fraction of the episode is replan
 DETOUR_OFFSETS = (0.1, 0.16, 0.23, 0.3, 0.4)  # m from the start-goal TCP line
 DETOUR_DIRECTIONS = 8  # around the line
 DETOUR_GOALS = 2  # goal configurations detours are tried towards, per margin
-TIMING = "ptp"  # direct and detour paths: "ptp", each joint at the cruise bin on its own (`_ptp`), or "line"
-# (along the path, slowing near obstacles: `_timed`); RRT paths are always timed along the line
-CRUISE = 0.03  # rad per control step: ptp moves joints at the largest bin not above this
+CRUISE = 0.03  # rad per control step: point-to-point motion moves joints at the largest bin not above this
 
 
 class PathPlanningExpert(Expert):
@@ -64,6 +62,7 @@ class PathPlanningExpert(Expert):
         self.method = "none"  # how the plan was made: "direct", "detour", "rrt" or "none"
         self.waypoints: np.ndarray | None = None  # ptp plans: the joint waypoints the commands head for
         self.wp = 0  # index of the waypoint being approached
+        self.cruise = float(self.codec.deltas[self.codec.deltas <= CRUISE + 1e-12].max())
 
     @property
     def planned(self) -> bool:
@@ -100,54 +99,47 @@ class PathPlanningExpert(Expert):
                     q = push_clear(checker, self.ik, near, task.goal, shift, rng)
                     seen.append(q)
                     valid = [q] if checker.valid(q) else []
+            # best: (per-step targets, the waypoints a ptp plan heads for or None), method
             best, method = None, "direct"
             for g in valid:
-                if (best := self._timed_valid(np.array([start, g]))) is not None:
+                if (best := self._ptp_valid(np.array([start, g]))) is not None:
                     break
             for g in valid[:DETOUR_GOALS] if best is None else []:
-                timed = next((t for p in detour_paths(self.ik, start, g, DETOUR_OFFSETS, DETOUR_DIRECTIONS)
-                              if (t := self._timed_valid(p)) is not None), None)
-                if timed is not None:
-                    best, method = timed, "detour"
+                best = next((t for p in detour_paths(self.ik, start, g, DETOUR_OFFSETS, DETOUR_DIRECTIONS)
+                             if (t := self._ptp_valid(p)) is not None), None)
+                if best is not None:
+                    method = "detour"
                     break
             attempts = 0
-            while (best is None or len(best) > budget) and attempts < 2 * RRT_GOALS:
+            while (best is None or len(best[0]) > budget) and attempts < 2 * RRT_GOALS:
                 g = valid[attempts % RRT_GOALS] if len(valid) > attempts % RRT_GOALS else None
                 attempts += 1
                 if g is None:
                     continue
                 path = plan_rrt_connect(checker, start, g, seed + 7919 * attempts, max_checks=RRT_CHECKS)
                 # RRT's many waypoints would make point-to-point motion slow: timed along the path instead
-                timed = None if path is None else self._timed_valid(path, ptp=False)
-                if timed is not None and (best is None or len(timed) < len(best)):
-                    best, method = timed, "rrt"
+                if path is None or not checker.path_valid(path):
+                    continue
+                timed = self._timed(path)
+                if best is None or len(timed) < len(best[0]):
+                    best, method = (timed, None), "rrt"
             if best is not None:
-                self.margin, self.plan, self.method = margin, best, method
-                if method != "rrt" and TIMING == "ptp":
-                    self.waypoints = self._accepted
+                self.margin, (self.plan, self.waypoints), self.method = margin, best, method
                 return
         # no plan at any margin: hold still (the episode times out and is reported failed)
 
-    def _timed_valid(self, path: np.ndarray, ptp: bool = True) -> np.ndarray | None:
-        """The per-step command targets for a joint path, or None where the motion they make is not valid."""
-        if ptp and TIMING == "ptp":
-            if not all(self.checker.valid(q) for q in path[1:]):  # cheap: most rejected paths fail at a waypoint
-                return None
-            timed = self._ptp(path)
-            self._accepted = path
-            dense = densify(timed, 0.01)
-            coarse = np.zeros(len(dense), bool)
-            coarse[::8] = True  # coarse pass first: an invalid stretch is usually found there
-            ok = all(self.checker.valid(q) for q in dense[coarse]) and all(self.checker.valid(q) for q in dense[~coarse])
-            return timed if ok else None
-        return self._timed(path) if self.checker.path_valid(path) else None
+    def _ptp_valid(self, path: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+        """(per-step command targets, path) of the point-to-point motion along a joint path, or None where that
+        motion (not the straight segments) is not valid."""
+        if not all(self.checker.valid(q) for q in path[1:]):  # cheap: most rejected paths fail at a waypoint
+            return None
+        timed = self._ptp(path)
+        return (timed, path) if self.checker.path_valid(timed) else None
 
     def _ptp_step(self, w: np.ndarray, cmd: np.ndarray) -> np.ndarray:
         """One point-to-point step from command `cmd` towards waypoint `w`: per joint the bin nearest to what
         remains, at most the cruise bin."""
-        codec = self.codec
-        cruise = float(codec.deltas[codec.deltas <= CRUISE + 1e-12].max())
-        return codec.deltas[codec.encode(np.clip(w - cmd, -cruise, cruise), False)[:-1]]
+        return self.codec.deltas[self.codec.encode(np.clip(w - cmd, -self.cruise, self.cruise), False)[:-1]]
 
     def _ptp(self, path: np.ndarray) -> np.ndarray:
         """Point-to-point timing: every joint heads for the next waypoint at the cruise bin on its own, then

@@ -253,9 +253,14 @@ class ValidityChecker:
         hit, clear = self.probe(q)
         return not hit and clear >= self.required(q)
 
-    def path_valid(self, path: np.ndarray, step: float = 0.01) -> bool:
-        """Whether every configuration of the joint path, densified to `step` rad per joint, is valid."""
-        return all(self.valid(q) for q in densify(path, step))
+    def path_valid(self, path: np.ndarray, step: float = 0.01, coarse: int = 8) -> bool:
+        """Whether every configuration of the joint path, densified to `step` rad per joint, is valid. Every
+        `coarse`-th configuration is checked first: an invalid stretch is usually found there, for a fraction of
+        the checks (the answer is the same)."""
+        dense = densify(path, step)
+        first = np.zeros(len(dense), dtype=bool)
+        first[::coarse] = True
+        return all(self.valid(q) for q in dense[first]) and all(self.valid(q) for q in dense[~first])
 
 
 def clearance_retime(checker: ValidityChecker, path: np.ndarray, max_step: float, slow_clearance: float,

@@ -242,7 +242,7 @@ def iterate_segments(episodes: list[Episode], n_lanes: int, seg_len: int, order:
             states[b, :n] = e.states[t:t + n]
             actions[b, :n] = e.actions[t:t + n]
             if changes is not None:
-                changes[b, :n] = change_points(e.actions)[t:t + n]
+                changes[b, :n] = change_points(e.actions[max(t - 1, 0):t + n])[-n:]  # (one step of context)
             valid[b, :n] = True
             cursor[b] = t + n
             live = True
