@@ -48,6 +48,9 @@ class CleaningConfig:
     # channel-name prefixes exempt from steps 2 and 4 (still filled and normalised): exact task information such
     # as an object's or target's position, which the outlier rules would otherwise clip (a lifted cube's height)
     exempt: list[str] = field(default_factory=list)
+    # channel-name prefixes left out of observation.state altogether (still recorded raw in observation.sensors):
+    # e.g. the velocities, which show a memoryless imitator its last command (the "copycat" shortcut)
+    drop: list[str] = field(default_factory=list)
 
     def __post_init__(self):
         check(isinstance(self.interpolate, bool), "cleaning.interpolate", self.interpolate, "true or false")
@@ -59,6 +62,8 @@ class CleaningConfig:
               "a number >= 0 (0 turns the mu +- k sigma clip off)")
         check(isinstance(self.exempt, list) and all(isinstance(x, str) and x for x in self.exempt),
               "cleaning.exempt", self.exempt, "a list of channel-name prefixes, e.g. [object_pos, cue]")
+        check(isinstance(self.drop, list) and all(isinstance(x, str) and x for x in self.drop),
+              "cleaning.drop", self.drop, "a list of channel-name prefixes, e.g. [joint_vel, tcp_linvel]")
 
 
 def _is_number(x) -> bool:
@@ -229,6 +234,7 @@ def fit_cleaning(cfg: CleaningConfig, episodes: list[np.ndarray],
     missing = np.isnan(allx)
     ratio = missing.sum(axis=0) / max(n_total, 1)  # formula 2
     dropped = (ratio > cfg.max_missing_ratio) | missing.all(axis=0)
+    dropped |= np.array([any(n.startswith(p) for p in cfg.drop) for n in names], dtype=bool)
     keep = np.flatnonzero(~dropped)
     report = CleaningReport(n_frames=n_total, n_episodes=len(episodes), channels=[
         ChannelReport(name=n, missing_ratio=float(r), dropped=bool(d)) for n, r, d in zip(names, ratio, dropped)])

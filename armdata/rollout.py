@@ -47,9 +47,15 @@ def episode_seed(base_seed: int, index: int) -> int:
 
 
 def run_expert_episode(env_cfg: EnvConfig, seed: int, cameras: tuple[str, ...] = (),
-                       image_size: tuple[int, int] = (96, 96), env=None, expert_noise: float = 0.0) -> Episode:
+                       image_size: tuple[int, int] = (96, 96), env=None, expert_noise: float = 0.0,
+                       driver=None, expert_prob: float = 1.0) -> Episode:
     """`expert_noise`: chance per joint and step that the executed command is one bin off the expert's (DART);
-    `Episode.action` keeps the expert's label. Drawn from its own stream of `seed`."""
+    `Episode.action` keeps the expert's label. Drawn from its own stream of `seed`.
+
+    `driver` (DAgger, Ross et al. 2011): a controller (`reset()`, `__call__(observation) -> command`, e.g. a
+    policy folder's `TXLController`) that sees every observation and whose command is executed on each step
+    except with chance `expert_prob`, when the expert's is. The expert answers every state (`replan` on, where it
+    has it) and `Episode.action` is always its answer: the labels of the states the driver leads to."""
     from armdata.envs import make_env
     from armdata.experts import make_expert
 
@@ -61,6 +67,11 @@ def run_expert_episode(env_cfg: EnvConfig, seed: int, cameras: tuple[str, ...] =
     try:
         expert = make_expert(env)
         noise_rng = np.random.default_rng([seed, 0xDA27])
+        mix_rng = np.random.default_rng([seed, 0xDA66])
+        if driver is not None:
+            if hasattr(expert, "replan"):
+                expert.replan = True
+            driver.reset()
         n_joints, n_bins = env.codec.n_joints, env.config.actions.bins
         obs, _ = env.reset(seed=seed)
         expert.reset()
@@ -79,7 +90,11 @@ def run_expert_episode(env_cfg: EnvConfig, seed: int, cameras: tuple[str, ...] =
                 images[c].append(env.render_camera(c, w, h))
             action = expert.act()
             executed = action
-            if expert_noise > 0.0:
+            if driver is not None:
+                driven = driver(obs)  # every step: the driver's memory must hold every observation
+                if mix_rng.random() >= expert_prob:
+                    executed = np.asarray(driven, dtype=np.int64)
+            if expert_noise > 0.0 and executed is action:
                 off = np.where(noise_rng.random(n_joints) < expert_noise, noise_rng.choice([-1, 1], n_joints), 0)
                 executed = action.copy()
                 executed[:n_joints] = np.clip(action[:n_joints] + off, 0, n_bins - 1)

@@ -21,7 +21,7 @@ cleaning:
   outliers: clip
   iqr_k: 1.5
   sigma_k: 3.0
-  exempt: [joint_cmd, gripper.cmd, goal_pos, obstacle]  # exact controller and task information: not outliers
+  exempt: [joint_cmd, gripper.cmd, goal_pos, obstacle, start_pos]  # exact controller and task information: not outliers
 camera:
   enabled: false
   names: [front]

@@ -100,14 +100,31 @@ def _worker_init() -> None:
     os.environ.setdefault("SVT_LOG", "1")
 
 
-def simulate_attempt(store_dir: str, env_cfg, seed_base: int, expert_noise: float, attempt: int,
-                     cameras: tuple[str, ...], image_size: tuple[int, int], fps: int, video: dict | None
-                     ) -> tuple[int, bool, int]:
-    """Simulate and stage one expert attempt; returns (attempt, success, length)."""
+_DRIVERS: dict = {}  # per worker process: policy folder -> loaded controller (DAgger)
+
+
+def _driver(policy: str):
+    """The DAgger policy as a controller, loaded once per process; one torch thread (the workers fill the cores)."""
+    if policy not in _DRIVERS:
+        import torch
+
+        from policies.txl.closed_loop import TXLController
+
+        torch.set_num_threads(1)
+        _DRIVERS[policy] = TXLController(policy)
+    return _DRIVERS[policy]
+
+
+def simulate_attempt(store_dir: str, env_cfg, seed_base: int, expert_noise: float, dagger: tuple | None,
+                     attempt: int, cameras: tuple[str, ...], image_size: tuple[int, int], fps: int,
+                     video: dict | None) -> tuple[int, bool, int]:
+    """Simulate and stage one attempt (the expert's, or with `dagger` = (policy folder, expert_prob) the
+    policy's, labelled by the expert); returns (attempt, success, length)."""
     from armdata.rollout import episode_seed, run_expert_episode
 
+    driver, expert_prob = (_driver(dagger[0]), dagger[1]) if dagger else (None, 1.0)
     ep = run_expert_episode(env_cfg, episode_seed(seed_base, attempt), cameras=cameras, image_size=image_size,
-                            expert_noise=expert_noise)
+                            expert_noise=expert_noise, driver=driver, expert_prob=expert_prob)
     staged = EpisodeStore(Path(store_dir)).save(attempt, ep, fps, video)
     return attempt, staged.success, staged.length
 
@@ -157,7 +174,7 @@ def simulate(recipe: RecipeConfig, store: EpisodeStore, *, progress: bool = True
     target, limit = recipe.episodes, recipe.attempts_limit
 
     def kept(a: int) -> bool:
-        return recipe.keep_failed or done[a].success
+        return recipe.keep_failed or recipe.dagger.active or done[a].success
 
     def selection() -> list[int] | None:
         sel = []
@@ -173,7 +190,8 @@ def simulate(recipe: RecipeConfig, store: EpisodeStore, *, progress: bool = True
     workers = n_workers(recipe)
     cameras = recipe.camera.active
     image_size = (recipe.camera.width, recipe.camera.height)
-    args = (str(store.directory), recipe.env, recipe.seed, float(recipe.expert_noise))
+    dagger = (str(recipe.dagger.policy), float(recipe.dagger.expert_prob)) if recipe.dagger.active else None
+    args = (str(store.directory), recipe.env, recipe.seed, float(recipe.expert_noise), dagger)
     video = None
     if cameras:
         from armdata.dataset.video import encoder_settings
@@ -254,6 +272,11 @@ def dataset_card(recipe: RecipeConfig, episodes: list[StagedEpisode], attempts: 
     frames = sum(e.length for e in episodes)
     failed = sum(not e.success for e in episodes)
     cams = ", ".join(recipe.camera.active) or "none"
+    driver = "the scripted expert" + (f" (DART noise {recipe.expert_noise})" if recipe.expert_noise else "")
+    if recipe.dagger.active:
+        driver = (f"DAgger: policy `{recipe.dagger.policy}` drives (the expert's command with chance "
+                  f"{recipe.dagger.expert_prob}); `action` is the expert's answer in every state; \"expert success\" "
+                  "below is the driven episodes' success")
     dropped = ", ".join(report.dropped) or "none"
     return f"""Scripted-expert demonstrations of the **{recipe.task}** task ("{episodes[0].task}") for a 6-joint \
 arm simulated in MuJoCo, built by `armdata build` from a recipe.
@@ -262,6 +285,7 @@ arm simulated in MuJoCo, built by `armdata build` from a recipe.
 |---|---|
 | episodes | {len(episodes)} ({frames} frames at {recipe.fps} fps) |
 | expert success | {successes} of {attempts} attempts; {failed} failed episodes kept (`keep_failed={recipe.keep_failed}`) |
+| driver | {driver} |
 | cameras | {cams} |
 | `observation.state` | {len(names_out)} cleaned, min-max normalised sensor channels in [0, 1] (paper 3.1) |
 | dropped channels | {dropped} |
@@ -288,6 +312,42 @@ rebuilds this dataset: `armdata build meta/recipe.yaml --root=<new dir>`. (A dat
 
 
 # --- the build -----------------------------------------------------------------------------------------------
+def behaviour_key(recipe: RecipeConfig) -> dict:
+    """What decides the executed commands besides the env and seed (part of the staging key, so that a resumed
+    build never mixes episodes of another noise level or driver); empty for the plain expert."""
+    from armdata.dataset.recipe import policy_fingerprint
+
+    out: dict = {}
+    if recipe.expert_noise:
+        out["expert_noise"] = float(recipe.expert_noise)
+    if recipe.dagger.active:
+        out["dagger"] = {"policy": policy_fingerprint(recipe.dagger.policy),
+                         "expert_prob": float(recipe.dagger.expert_prob)}
+    return out
+
+
+def check_dagger_policy(recipe: RecipeConfig) -> None:
+    """The DAgger policy folder loads and reads this recipe's sensor channels; ConfigError naming what is wrong."""
+    from armdata.envs import make_env
+    from policies.txl.closed_loop import TXLController
+
+    path = recipe.dagger.policy
+    try:
+        names = TXLController(path).sensor_names
+    except Exception as e:  # noqa: BLE001 - reported as a recipe error, with the loader's reason
+        raise ConfigError(f"dagger.policy={path!r} is invalid: allowed a policy folder written by "
+                          f"`armdata pretrain` ({type(e).__name__}: {e})") from None
+    env = make_env(recipe.env)
+    try:
+        have = list(env.unwrapped.sensor_names)
+    finally:
+        env.close()
+    if names is not None and names != have:
+        raise ConfigError(f"dagger.policy={path!r} is invalid: it reads sensor channels {names}, the recipe's "
+                          f"{recipe.task} environment has {have}")
+
+
+
 @contextlib.contextmanager
 def _lock(partial: Path):
     partial.mkdir(parents=True, exist_ok=True)
@@ -317,7 +377,10 @@ def build(recipe: RecipeConfig, *, progress: bool = True) -> Path:
     partial = staging_root(root)
     cameras = recipe.camera.active
     image_size = (recipe.camera.width, recipe.camera.height)
-    key = simulation_key(draccus.encode(recipe.env), recipe.seed, cameras, image_size)
+    if recipe.dagger.active:
+        check_dagger_policy(recipe)
+    key = simulation_key(draccus.encode(recipe.env), recipe.seed, cameras, image_size,
+                         behaviour=behaviour_key(recipe))
     with _lock(partial):
         for stale in root.parent.glob(_tmp_prefix(root) + "*"):  # left by a killed build (we hold the lock)
             shutil.rmtree(stale, ignore_errors=True)

@@ -63,6 +63,24 @@ class CameraConfig:
 
 
 @dataclass
+class DaggerConfig:
+    """DAgger (Ross et al. 2011): a policy drives the episodes and the expert labels every state it reaches."""
+
+    policy: str | None = None  # policy folder (armdata pretrain --output) that drives; None: the expert drives
+    expert_prob: float = 0.0  # chance per step that the expert's own command is executed instead (DAgger's beta)
+
+    def __post_init__(self):
+        check(self.policy is None or (isinstance(self.policy, str) and self.policy.strip() != ""), "dagger.policy",
+              self.policy, "a policy folder path, or null")
+        check(isinstance(self.expert_prob, (int, float)) and not isinstance(self.expert_prob, bool)
+              and 0.0 <= self.expert_prob <= 1.0, "dagger.expert_prob", self.expert_prob, "a probability in 0..1")
+
+    @property
+    def active(self) -> bool:
+        return self.policy is not None
+
+
+@dataclass
 class RecipeConfig:
     name: str = "grasp"  # dataset name: default root datasets/<name>/, default repo_id local/<name>
     env: EnvConfig = field(default_factory=EnvConfig)  # task, control rate, discretisation, sensor noise
@@ -73,6 +91,9 @@ class RecipeConfig:
     # `action` keeps the expert's label, so a policy sees the drift it will cause and the expert's correction;
     # `command.joint_target` holds what was executed.
     expert_noise: float = 0.0
+    # DAgger: with dagger.policy set, that policy drives, the expert only labels (`action`), and every attempt is
+    # kept whatever its outcome (the states before a failure are the ones worth labelling)
+    dagger: DaggerConfig = field(default_factory=DaggerConfig)
     max_attempts: int = 0  # expert episodes to try at most (0 = 3 x episodes + 10)
     cleaning: CleaningConfig = field(default_factory=CleaningConfig)
     camera: CameraConfig = field(default_factory=CameraConfig)
@@ -156,10 +177,26 @@ def recipe_to_dict(cfg: RecipeConfig) -> dict:
 
 
 def recipe_hash(cfg: RecipeConfig | dict) -> str:
-    """Identifies the dataset a recipe produces (fields that only affect where/how fast are left out)."""
+    """Identifies the dataset a recipe produces (fields that only affect where/how fast are left out). A DAgger
+    policy counts by its weights, not its path; without one the `dagger` block is left out (hashes of recipes
+    from before it existed stay the same)."""
     d = recipe_to_dict(cfg) if isinstance(cfg, RecipeConfig) else cfg
     d = {k: v for k, v in d.items() if k not in _NOT_HASHED}
+    dagger = d.pop("dagger", None) or {}
+    if dagger.get("policy") is not None:
+        d["dagger"] = {**dagger, "policy": policy_fingerprint(dagger["policy"])}
     return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def policy_fingerprint(folder: str | Path) -> str:
+    """sha256 prefix of a policy folder's weights and config ("missing" when it has none)."""
+    h = hashlib.sha256()
+    for name in ("config.json", "model.safetensors"):
+        p = Path(folder) / name
+        if not p.is_file():
+            return "missing"
+        h.update(p.read_bytes())
+    return h.hexdigest()[:16]
 
 
 def is_suite_file(path: str | Path) -> bool:

@@ -62,9 +62,10 @@ def simulator_fingerprint() -> str:
     return h.hexdigest()[:16]
 
 
-def simulation_key(env: dict, seed: int, cameras: tuple[str, ...], image_size: tuple[int, int]) -> str:
+def simulation_key(env: dict, seed: int, cameras: tuple[str, ...], image_size: tuple[int, int],
+                   behaviour: dict | None = None) -> str:
     d = {"env": env, "seed": seed, "cameras": list(cameras), "image_size": list(image_size),
-         "simulator": simulator_fingerprint()}
+         "simulator": simulator_fingerprint(), **({"behaviour": behaviour} if behaviour else {})}
     return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:16]
 
 

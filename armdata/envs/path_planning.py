@@ -56,6 +56,11 @@ class PathPlanningTask(ObstacleTask):
     def scene(self) -> SceneSpec:
         return SceneSpec(n_obstacles=self.cfg.n_obstacles[1], obstacle_radius=1.0, n_targets=1)
 
+    def channels(self) -> list[Channel]:
+        # where the TCP started (exact, fixed for the episode): the detours a planner draws beside the start-goal
+        # line are then a function of the current observation alone, for a policy with or without memory
+        return super().channels() + _channels("start_pos", ("x", "y", "z"), 0.5, False)
+
     def obstacle_channels(self) -> list[Channel]:
         out = []
         for k in range(self.cfg.n_obstacles[1]):
@@ -101,6 +106,7 @@ class PathPlanningTask(ObstacleTask):
         else:
             raise RuntimeError("could not place obstacles leaving start and goal free")
         self.goal = p_goal
+        self.start_pos = p_start
         self.goal_q = goal_q
         self.start_q = start
         self.obstacles = np.array(centres), np.array(radii)
@@ -157,7 +163,7 @@ class PathPlanningTask(ObstacleTask):
         obs = np.zeros((self.cfg.n_obstacles[1], 4))
         obs[: len(radii), :3] = centres
         obs[: len(radii), 3] = radii
-        return np.concatenate([self.goal, obs.ravel()])
+        return np.concatenate([self.goal, obs.ravel(), self.start_pos])
 
 
 class PathPlanningEnv(ArmEnv):

@@ -40,6 +40,24 @@ class IKSolver:
         mujoco.mju_mat2Quat(quat, d.site_xmat[self.p.tcp])
         return d.site_xpos[self.p.tcp].copy(), quat
 
+    def position_step(self, q: np.ndarray, target: np.ndarray, max_dist: float, n_joints: int = 5
+                      ) -> tuple[float, np.ndarray]:
+        """Resolved-rate control: (TCP distance to `target` at q, the damped least-squares joint step (6,) that
+        moves the TCP towards it by at most `max_dist`), with the first `n_joints` joints (5: joint 6 only spins
+        the tool about its axis)."""
+        p, d = self.p, self.data
+        d.qpos[p.qpos_idx] = q
+        mujoco.mj_kinematics(p.model, d)
+        mujoco.mj_comPos(p.model, d)
+        e = target - d.site_xpos[p.tcp]
+        dist = float(np.linalg.norm(e))
+        v = e if dist <= max_dist else e * (max_dist / dist)
+        mujoco.mj_jacSite(p.model, d, self._jacp, self._jacr, p.tcp)
+        J = self._jacp[:, p.dof_idx][:, :n_joints]
+        dq = np.zeros(len(p.dof_idx))
+        dq[:n_joints] = J.T @ np.linalg.solve(J @ J.T + self.damping**2 * np.eye(3), v)
+        return dist, dq
+
     def solve(self, pos: np.ndarray, quat: np.ndarray | None, q0: np.ndarray, iters: int = 50,
               tol_pos: float = 1e-4, tol_rot: float = 1e-3, rot_weight: float = 1.0) -> tuple[np.ndarray, bool]:
         """Joint angles reaching TCP `pos` (and `quat`, if given) from warm start q0; (q, converged)."""

@@ -1,23 +1,35 @@
-"""PathPlanning expert: a joint-space path around the (static) obstacles - straight, a detour through vias beside
-the straight TCP line, or OMPL RRTConnect - tracked at a speed that drops where it passes close to an obstacle.
+"""PathPlanning expert: a path around the (static) obstacles, preferably a Cartesian one (the TCP driven straight
+to the goal or through vias beside the start-goal line), else a joint-space one (straight, a detour, or OMPL
+RRTConnect).
 
 * Demonstrations a policy can learn: the policy sees the start, the goal position and the obstacles, so the plan
-  must be a function of those. The first goal configuration is position-only IK from the start, the fallbacks are
-  IK solutions seeded from it (the task's hidden `goal_q` only as the last resort), and detours (`detour_paths`) are fixed
-  functions of start and goal, the shortest valid one taken. (RRT's random paths to goal configurations drawn at
-  random left a Transformer-XL nothing to learn from: 0/50 closed loop after 2000 demonstrations.)
-* Margin: the obstacles are avoided by `MARGINS[0]` (the servos lag the command, and the quantised command wanders
+  must be a function of those. Vias (`detour_points`) are plain geometry of the start and goal TCP positions,
+  the shortest valid detour taken; joint-space goal configurations come from position-only IK from the start and
+  IK seeded from it (the task's hidden `goal_q` only as the last resort). (RRT's random paths to goal
+  configurations drawn at random left a Transformer-XL nothing to learn from: 0/50 closed loop after 2000
+  demonstrations.)
+* Cartesian plans (`method == "cartesian"`, tried first at every clearance in `CART_MARGINS`): resolved-rate
+  control of the TCP position (`_cart_step`: damped least squares on joints 1-5, at most `CART_STEP` per step,
+  quantised to the nearest bins, no joint above the cruise bin), heading for the next via until within
+  `VIA_REACHED`, then for the goal. Every command is a function of the current command and a visible target
+  point, and arriving is visible in the TCP position: unlike a joint-space plan, no hidden joint waypoint to
+  stop at. The expert acts by the same feedback, so it replays the checked plan exactly and answers from
+  wherever a perturbed command left the arm.
+* Margin: the obstacles are avoided by `MARGINS[0]` (the servos lag the command, and an imitator wanders
   around the plan); a start configuration closer than that keeps its own clearance nearby (`relax_near`), and if no
   plan exists the next smaller margin is tried.
 * Goal: only the TCP position counts (within the task's tolerance); joint 6 stays at its start angle (it spins the
   tool about its own axis and never moves the TCP).
-* Path, per margin: the direct joint-space line when valid, else the shortest valid detour, else RRTConnect
-  (simplified) towards the first `RRT_GOALS` valid goal configurations; `method` says which.
-* Timing: direct and detour paths are run point to point (`_ptp`): each joint heads for the next waypoint at the
-  cruise bin, on its own, and the motion this makes (not the straight segments) is what is checked. The expert
-  then acts by feedback on the waypoints, so every demonstrated command is exactly one bin per joint and a
-  function of (waypoint - command): with `expert_noise` (DART) it answers from wherever a perturbed command left
-  the arm. RRT paths are timed along the path instead, slowing near obstacles (`_timed`).
+* Joint-space fallback, per margin: the direct joint-space line when valid, else the shortest valid detour, else
+  RRTConnect (simplified) towards the first `RRT_GOALS` valid goal configurations; `method` says which.
+  Direct and detour paths are run point to point (`_ptp`): each joint heads for the next waypoint at the
+  cruise bin, on its own, and the motion this makes (not the straight segments) is what is checked; the expert
+  acts by feedback on the waypoints. RRT paths are timed along the path instead, slowing near obstacles
+  (`_timed`).
+* Replanning (`replan = True`, for DAgger labels and on-policy diagnostics): the expert answers from states its
+  own plan never visits. Every step it checks that the rest of the plan is still valid from the current command
+  (the Cartesian controller's rest, point-to-point to the remaining waypoints, or back onto the RRT path,
+  keeping `KEEP_MARGIN`); where not, it plans again from there, exactly as at reset.
 """
 
 from __future__ import annotations
@@ -32,6 +44,7 @@ from armdata.experts.planning import (
     clearance_retime,
     densify,
     detour_paths,
+    detour_points,
     episode_seed,
     goal_configs,
     plan_rrt_connect,
@@ -49,6 +62,10 @@ LONG_PLAN = 0.7  # a plan using more than this fraction of the episode is replan
 DETOUR_OFFSETS = (0.1, 0.16, 0.23, 0.3, 0.4)  # m from the start-goal TCP line
 DETOUR_DIRECTIONS = 8  # around the line
 DETOUR_GOALS = 2  # goal configurations detours are tried towards, per margin
+CART_STEP = 0.02  # m: the Cartesian controller moves the TCP at most this far per control step
+VIA_REACHED = 0.02  # m: the Cartesian controller heads for the next target once this close to a via
+CART_MARGINS = MARGINS[:3]  # Cartesian plans are preferred at any of these clearances over joint-space plans
+KEEP_MARGIN = 0.015  # m: under `replan`, the plan is kept while its rest keeps this much (or its own, if less)
 CRUISE = 0.03  # rad per control step: point-to-point motion moves joints at the largest bin not above this
 
 
@@ -63,17 +80,26 @@ class PathPlanningExpert(Expert):
         self.waypoints: np.ndarray | None = None  # ptp plans: the joint waypoints the commands head for
         self.wp = 0  # index of the waypoint being approached
         self.cruise = float(self.codec.deltas[self.codec.deltas <= CRUISE + 1e-12].max())
+        self.replan = False  # plan again from the current command when the rest of the plan is no longer valid
+        self.replans = 0  # replans since reset
+        self._k = 0  # RRT plans under `replan`: index of the plan step the command is at
+        self.targets: np.ndarray | None = None  # Cartesian plans: the TCP targets (vias, then the goal)
+        self.ti = 0  # index of the target being approached
 
     @property
     def planned(self) -> bool:
         return bool(np.isfinite(self.margin))
 
     def reset(self) -> None:
+        self.replans = 0
+        self._plan_from(self.env.command.copy())
+
+    def _plan_from(self, start: np.ndarray) -> None:
         task, p, checker = self.env.task, self.env.physics, self.checker
         centres, _ = task.obstacles
         # the radius MuJoCo collides with (the task's radius plus any SimConfig.obstacle_margin)
         radii = p.model.geom_size[p.obstacle_geoms[: len(centres)], 0].copy()
-        start = self.env.command.copy()
+        self._k = 0
         seed = episode_seed(start, task.goal, centres, radii)
         shift = GOAL_SHIFT * task.cfg.goal_tolerance
         rng = np.random.default_rng(seed)
@@ -82,9 +108,25 @@ class PathPlanningExpert(Expert):
         near, _ok = self.ik.solve(task.goal, None, start, iters=100)
         near[5] = start[5]
         seen = [near, *goal_configs(self.ik, start, near, task.goal, shift, rng, IK_SEEDS)[2:]]
-        budget = LONG_PLAN * self.env.max_steps
+        budget = LONG_PLAN * max(self.env.max_steps - self.env.step_count, 1)
         self.margin, self.plan, self.method = np.nan, np.array([start]), "none"
-        self.waypoints, self.wp = None, 1
+        self.waypoints, self.wp, self.targets, self.ti = None, 1, None, 0
+        # Cartesian first: straight, else the shortest valid detour, at the widest clearance that has one
+        p_start = self.ik.fk(start)[0]
+        cands = [np.zeros((0, 3)), *(pts for pts, _ in detour_points(p_start, task.goal, DETOUR_OFFSETS,
+                                                                     DETOUR_DIRECTIONS))]
+        simulated: dict[int, np.ndarray | None] = {}  # candidate -> its commands (margin-independent)
+        for margin in CART_MARGINS:
+            checker.set_spheres(centres, radii)
+            checker.margin = margin
+            checker.relax_near(start)
+            for i, vias in enumerate(cands):
+                if i not in simulated:
+                    simulated[i] = self._cartesian(start, np.vstack([vias, task.goal[None]]), budget)
+                if simulated[i] is not None and checker.path_valid(simulated[i]):
+                    self.margin, self.plan, self.method = margin, simulated[i], "cartesian"
+                    self.targets = np.vstack([vias, task.goal[None]])
+                    return
         for margin in (*MARGINS, 0.0):
             checker.set_spheres(centres, radii)
             checker.margin = margin
@@ -128,6 +170,38 @@ class PathPlanningExpert(Expert):
                 return
         # no plan at any margin: hold still (the episode times out and is reported failed)
 
+    def _cart_step(self, cmd: np.ndarray, ti: int, targets: np.ndarray) -> tuple[int, np.ndarray, float]:
+        """One step of the Cartesian controller from command `cmd` heading for targets[ti]: (target index, the
+        quantised joint step (6,), TCP distance to the target). Resolved-rate control of the TCP position: what
+        to do is a function of the arm's own command and a target point a policy can see or place (the goal, or
+        a via beside the start-goal line), and arriving is visible in the TCP position."""
+        last = len(targets) - 1
+        dist, dq = self.ik.position_step(cmd, targets[ti], CART_STEP)
+        while ti < last and dist < VIA_REACHED:
+            ti += 1
+            dist, dq = self.ik.position_step(cmd, targets[ti], CART_STEP)
+        n = np.abs(dq).max()
+        if n > self.cruise:  # near a singularity: slower, never a jump (the cruise bin at most, as ptp plans)
+            dq *= self.cruise / n
+        return ti, self.codec.deltas[self.codec.encode(dq, False)[:-1]], dist
+
+    def _cartesian(self, start: np.ndarray, targets: np.ndarray, budget: float, ti: int = 0) -> np.ndarray | None:
+        """The commands (T, 6) of the Cartesian controller from `start` through `targets` until the TCP is within
+        STOP_SHORT of the goal tolerance, or None when it does not get there within `budget` steps."""
+        p = self.env.physics
+        tol = STOP_SHORT * self.env.task.cfg.goal_tolerance
+        cmd = np.array(start, dtype=float)
+        out = [cmd.copy()]
+        for _ in range(int(budget)):
+            ti, step, dist = self._cart_step(cmd, ti, targets)
+            if ti == len(targets) - 1 and dist <= tol:
+                return np.array(out)
+            if not step.any():  # stuck short of the target (a joint limit, a singularity)
+                return None
+            cmd = np.clip(cmd + step, p.joint_low, p.joint_high)
+            out.append(cmd.copy())
+        return None
+
     def _ptp_valid(self, path: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
         """(per-step command targets, path) of the point-to-point motion along a joint path, or None where that
         motion (not the straight segments) is not valid."""
@@ -167,11 +241,44 @@ class PathPlanningExpert(Expert):
         end = near.index(True) + 1 if any(near) else len(dense)
         return clearance_retime(self.checker, dense[:end], self.max_step, SLOW_CLEARANCE)
 
+    def _rest_valid(self, cmd: np.ndarray) -> bool:
+        """Whether the rest of the plan, from command `cmd`, keeps KEEP_MARGIN (or the plan's own smaller margin;
+        close to an obstacle: moves away from it). Less than the plan's margin, so that a small deviation is
+        answered by the same plan: labels stay consistent and replanning (~0.5 s) stays rare."""
+        c = self.checker
+        c.anchors = c.anchors[:1]  # the plan's own start anchor, if any
+        c.margin = min(self.margin, KEEP_MARGIN)
+        c.relax_near(cmd)
+        if self.targets is not None:
+            rest = self._cartesian(cmd, self.targets, max(self.env.max_steps - self.env.step_count, 1), self.ti)
+            return rest is not None and c.path_valid(rest)
+        if self.waypoints is not None:
+            return c.path_valid(self._ptp(np.array([cmd, *self.waypoints[self.wp:]])))
+        ahead = self.plan[self._k: self._k + 2]
+        return bool(np.abs(ahead[0] - cmd).max() <= 2 * self.max_step) and c.path_valid(np.array([cmd, *ahead]))
+
     def desired(self) -> tuple[np.ndarray, bool]:
+        cmd = self.env.command
+        if self.targets is not None:  # before any replanning: the rest is checked from the target now headed for
+            self.ti = self._cart_step(cmd, self.ti, self.targets)[0]
+        if self.replan and self.planned:
+            if self.waypoints is not None:
+                while self.wp < len(self.waypoints) - 1 and not self._ptp_step(self.waypoints[self.wp], cmd).any():
+                    self.wp += 1
+            elif self.targets is None:  # RRT: the plan step nearest to the command, a little ahead of the last one
+                window = self.plan[self._k: self._k + 10]
+                self._k += int(np.argmin(np.abs(window - cmd).max(axis=1)))
+            if not self._rest_valid(cmd):
+                self.replans += 1
+                self._plan_from(cmd.copy())
+            if self.waypoints is None and self.targets is None:
+                return self.plan[min(self._k + 1, len(self.plan) - 1)], False
+        if self.targets is not None:
+            self.ti, step, _dist = self._cart_step(cmd, self.ti, self.targets)
+            return cmd + step, False
         if self.waypoints is not None:
             # feedback on the waypoints, not on time: the same commands as the checked plan when every command
             # is executed as given, and the expert's answer from wherever a perturbed command left the arm
-            cmd = self.env.command
             while self.wp < len(self.waypoints) - 1 and not self._ptp_step(self.waypoints[self.wp], cmd).any():
                 self.wp += 1
             return cmd + self._ptp_step(self.waypoints[self.wp], cmd), False

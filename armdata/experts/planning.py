@@ -305,18 +305,17 @@ def goal_configs(ik: IKSolver, start: np.ndarray, goal_q: np.ndarray, goal: np.n
     return out
 
 
-def detour_paths(ik: IKSolver, start: np.ndarray, goal: np.ndarray, offsets: tuple[float, ...], n_dirs: int,
-                 stops: tuple[tuple[float, ...], ...] = ((0.5,), (0.3, 0.7), (0.0, 0.5), (0.5, 1.0), (0.0, 1.0)),
-                 min_z: float = 0.06):
-    """Joint paths start -> via(s) -> goal whose vias put the TCP beside the straight TCP line from start to goal,
-    yielded in order of the TCP polyline's length (the shortest detour first; IK runs only for those yielded).
+DETOUR_STOPS = ((0.5,), (0.3, 0.7), (0.0, 0.5), (0.5, 1.0), (0.0, 1.0))
+
+
+def detour_points(p_start: np.ndarray, p_goal: np.ndarray, offsets: tuple[float, ...], n_dirs: int,
+                  stops: tuple[tuple[float, ...], ...] = DETOUR_STOPS, min_z: float = 0.06):
+    """Via TCP points beside the straight line from p_start to p_goal, as (vias (k, 3), fractions (k,)), in order
+    of the polyline's length (the shortest detour first).
 
     A via sits `offset` m from the line in one of `n_dirs` directions around it ("up" first), at the fractions
-    `stops` along it (0: beside the start, for leaving an obstacle the start is close to), and comes from
-    position-only IK seeded on the joint-space line. Everything here is a smooth function of the episode's start
-    and goal (the caller checks the paths against the obstacles), unlike a sampling planner's paths: demonstrations
-    a policy can imitate."""
-    p_start, p_goal = ik.fk(start)[0], ik.fk(goal)[0]
+    `stops` along it (0: beside the start, for leaving an obstacle the start is close to), no lower than min_z.
+    Plain geometry of the start and the goal: a policy sees both."""
     line = p_goal - p_start
     u = line / max(np.linalg.norm(line), 1e-9)
     up = np.array([0.0, 0.0, 1.0]) - u[2] * u
@@ -335,9 +334,19 @@ def detour_paths(ik: IKSolver, start: np.ndarray, goal: np.ndarray, offsets: tup
                     pt[2] = max(pt[2], min_z)
                 poly = [p_start, *pts, p_goal]
                 length = sum(float(np.linalg.norm(b - a)) for a, b in zip(poly[:-1], poly[1:]))
-                candidates.append((length, len(candidates), pts, fr))
+                candidates.append((length, len(candidates), np.array(pts), np.array(fr)))
     candidates.sort(key=lambda c: c[:2])
     for _length, _n, pts, fr in candidates:
+        yield pts, fr
+
+
+def detour_paths(ik: IKSolver, start: np.ndarray, goal: np.ndarray, offsets: tuple[float, ...], n_dirs: int,
+                 stops: tuple[tuple[float, ...], ...] = DETOUR_STOPS, min_z: float = 0.06):
+    """Joint paths start -> via(s) -> goal through the `detour_points` of the start and goal TCP positions, in
+    their order (IK runs only for those yielded). Each via comes from position-only IK seeded on the joint-space
+    line: everything here is a smooth function of the episode's start and goal (the caller checks the paths
+    against the obstacles), unlike a sampling planner's paths: demonstrations a policy can imitate."""
+    for pts, fr in detour_points(ik.fk(start)[0], ik.fk(goal)[0], offsets, n_dirs, stops, min_z):
         vias = []
         for pt, f in zip(pts, fr):
             q, _ok = ik.solve(pt, None, start + f * (goal - start), iters=40, tol_pos=1e-3)

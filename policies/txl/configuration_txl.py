@@ -32,7 +32,9 @@ class TXLConfig(PreTrainedConfig):
     n_heads: int = 4
     d_head: int = 32  # per head; n_heads * d_head need not equal d_model (Dai et al. keep them separate)
     d_inner: int = 512  # position-wise FFN width (formula 15)
-    mem_len: int = 256  # cached hidden states per layer (segment recurrence); receptive field n_layers * mem_len
+    # cached hidden states per layer (segment recurrence); receptive field n_layers * mem_len. 0: memoryless, every
+    # step attends to itself only (in training too), so no history can show a policy its last command
+    mem_len: int = 256
     dropout: float = 0.1  # on embeddings, attention output and FFN (paper 3.2.3: dropout against overfitting)
     dropatt: float = 0.0  # on attention probabilities
     # "residual": Transformer-XL as published (post-LayerNorm residuals).
@@ -62,9 +64,11 @@ class TXLConfig(PreTrainedConfig):
 
     def __post_init__(self):
         super().__post_init__()
-        for name in ("d_model", "n_layers", "n_heads", "d_head", "d_inner", "mem_len"):
+        for name in ("d_model", "n_layers", "n_heads", "d_head", "d_inner"):
             v = getattr(self, name)
             check(isinstance(v, int) and not isinstance(v, bool) and v >= 1, f"policy.{name}", v, "an integer >= 1")
+        check(isinstance(self.mem_len, int) and not isinstance(self.mem_len, bool) and self.mem_len >= 0,
+              "policy.mem_len", self.mem_len, "an integer >= 0 (0: no memory across segments)")
         for name in ("dropout", "dropatt"):
             v = getattr(self, name)
             check(isinstance(v, int | float) and 0 <= v < 1, f"policy.{name}", v, "a number in [0, 1)")

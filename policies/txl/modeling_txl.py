@@ -196,6 +196,8 @@ class TransformerXL(nn.Module):
         pos = torch.arange(M + T - 1, -1, -1, device=states.device, dtype=states.dtype)
         r = self.drop(self.pos_emb(pos))  # (K, d)
         allowed = torch.ones(T, M + T, dtype=torch.bool, device=states.device).tril(M)  # key j <= query i + M
+        if self.config.mem_len == 0:  # memoryless: every step decided from its own input, as the stepper does
+            allowed = allowed & torch.ones_like(allowed).triu(M)
         if memory is None:
             allowed = allowed[None]  # (1, T, K)
         else:
@@ -354,8 +356,10 @@ class TXLMemory:
         """Append the segment (per-layer inputs (B, T, d), valid (B, T)) and keep the last max_len steps, detached."""
         M = self.max_len
         with torch.no_grad():
-            new = [torch.cat([m, h], 1)[:, -M:].detach() for m, h in zip(self.hids, hids)]
-            return TXLMemory(new, torch.cat([self.valid, valid], 1)[:, -M:], M).trimmed()
+            # the last M steps; [:, T - M:] rather than [:, -M:], which would keep everything for M = 0
+            new = [(c := torch.cat([m, h], 1))[:, max(c.size(1) - M, 0):].detach() for m, h in zip(self.hids, hids)]
+            v = torch.cat([self.valid, valid], 1)
+            return TXLMemory(new, v[:, max(v.size(1) - M, 0):], M).trimmed()
 
     def trimmed(self) -> TXLMemory:
         """Drop the oldest steps that no lane may attend to."""

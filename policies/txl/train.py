@@ -65,6 +65,9 @@ class PretrainConfig:
     # training loss weight of the steps where a joint's command changes (`data.change_points`) against 1 for the
     # rest: > 1 counters the copycat shortcut ("repeat the last command"); validation loss stays unweighted
     change_weight: float = 1.0
+    # start from this policy folder's weights (fine-tuning, e.g. on DAgger data); `policy` must describe the same
+    # model. List the folder's own training datasets first, so the normalisation it learned stays the same
+    init_policy: str | None = None
     threads: int = 0  # torch CPU threads (0 = torch's default)
     keep_checkpoints: int = 2  # newest checkpoints kept (the best epoch is also kept as the output folder)
     resume: bool = False  # continue from output/checkpoints/ (the recipe must match, except epochs)
@@ -319,6 +322,28 @@ def write_report(out: Path, history: list[dict], title: str = "") -> None:
 # ================================================================================================================
 
 
+def init_weights(policy, folder: Path) -> None:
+    """Load a policy folder's weights into `policy`; ConfigError when the folder describes another model."""
+    from policies.txl.folder import load_config
+    from policies.txl.modeling_txl import TXLPolicy
+
+    try:
+        init_cfg = load_config(folder)
+    except Exception as e:  # noqa: BLE001 - a missing or malformed folder, named in the message
+        raise ConfigError(f"init_policy={str(folder)!r} is invalid: allowed a policy folder ({e})") from None
+    arch = ("d_model", "n_layers", "n_heads", "d_head", "d_inner", "gating", "action_nvec")
+    diff = [f"{k}: folder {getattr(init_cfg, k)!r}, recipe {getattr(policy.config, k)!r}" for k in arch
+            if getattr(init_cfg, k) != getattr(policy.config, k)]
+    ours, theirs = policy.config.input_features, init_cfg.input_features
+    if {k: tuple(v.shape) for k, v in ours.items()} != {k: tuple(v.shape) for k, v in theirs.items()}:
+        diff.append(f"input features: folder {theirs}, datasets {ours}")
+    if diff:
+        raise ConfigError(f"init_policy={str(folder)!r} is invalid: allowed a folder of the same model "
+                          f"({'; '.join(diff)})")
+    policy.load_state_dict(TXLPolicy.from_pretrained(folder).state_dict())
+    print(f"[pretrain] starting from the weights of {folder}", file=sys.stderr)
+
+
 def pretrain(cfg: PretrainConfig) -> list[dict]:
     """Run (or resume) pretraining as configured; returns the per-epoch history."""
     import draccus
@@ -353,6 +378,8 @@ def pretrain(cfg: PretrainConfig) -> list[dict]:
     torch.manual_seed(cfg.seed)
     policy = TXLPolicy(pcfg)
     pre, post = make_txl_pre_post_processors(pcfg, cleaning=ref.cleaning, codec=ref.codec)
+    if cfg.init_policy is not None:
+        init_weights(policy, Path(cfg.init_policy))
     optimizer = torch.optim.Adam(policy.parameters(), lr=cfg.lr)
     sched = LRSchedule(cfg.lr_schedule, cfg.lr, cfg.lr_factor, cfg.lr_patience, cfg.lr_threshold)
     history: list[dict] = []

@@ -51,6 +51,13 @@ def test_formula2_drops_channels_whose_missing_ratio_exceeds_the_threshold():
     assert stats.transform(ep).shape == (4, 2)
 
 
+def test_drop_leaves_channels_out_of_the_state_by_prefix():
+    ep = np.array([[1.0, 2.0, 3.0], [2.0, 3.0, 4.0], [3.0, 5.0, 3.0]])
+    stats, report = fit([ep], names=["joint_pos.j1", "joint_vel.j1", "goal_pos.x"], drop=["joint_vel"])
+    assert stats.names_out == ["joint_pos.j1", "goal_pos.x"] and report.dropped == ["joint_vel.j1"]
+    assert np.array_equal(stats.transform(ep), fit([ep[:, [0, 2]]])[0].transform(ep[:, [0, 2]]))
+
+
 def test_formula2_threshold_is_inclusive_and_dropping_everything_is_an_error():
     ep = np.array([[1.0, nan], [2.0, 1.0]])  # channel 1: ratio 0.5
     assert fit([ep], max_missing_ratio=0.5)[0].names_out == ["c0", "c1"]
@@ -162,7 +169,7 @@ def test_wrong_widths_are_rejected_with_the_expected_channels():
 
 
 @pytest.mark.parametrize("field,value", [("max_missing_ratio", 1.5), ("outliers", "remove"), ("iqr_k", 0),
-                                         ("sigma_k", -1.0), ("interpolate", "yes")])
+                                         ("sigma_k", -1.0), ("interpolate", "yes"), ("drop", "joint_vel")])
 def test_config_rejects_bad_values_naming_the_field(field, value):
     with pytest.raises(ConfigError, match=f"cleaning.{field}"):
         CleaningConfig(**{field: value})

@@ -8,7 +8,7 @@ import pytest
 from armdata.constants import TASKS
 from armdata.dataset import build as build_mod
 from armdata.dataset.build import main
-from armdata.dataset.recipe import load_build_plan, parse_recipe, recipe_hash
+from armdata.dataset.recipe import load_build_plan, parse_recipe, recipe_hash, recipe_to_dict
 from armdata.errors import ConfigError
 
 RECIPES = Path(__file__).resolve().parents[2] / "recipes"
@@ -46,6 +46,20 @@ def test_the_hash_ignores_where_and_how_fast_but_not_what():
     a = parse_recipe(RECIPES / "grasp.yaml")
     assert recipe_hash(a) == recipe_hash(parse_recipe(RECIPES / "grasp.yaml", ["--workers=1", "--root=elsewhere"]))
     assert recipe_hash(a) != recipe_hash(parse_recipe(RECIPES / "grasp.yaml", ["--seed=1"]))
+    # without a DAgger policy the dagger block is left out: hashes of datasets built before it existed hold
+    d = recipe_to_dict(a)
+    assert "dagger" in d and recipe_hash({k: v for k, v in d.items() if k != "dagger"}) == recipe_hash(a)
+
+
+def test_a_dagger_policy_counts_by_its_weights_not_its_path(tmp_path):
+    for name in ("p", "q"):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "config.json").write_text("{}")
+        (tmp_path / name / "model.safetensors").write_bytes(b"weights")
+    h = {n: recipe_hash(parse_recipe(RECIPES / "grasp.yaml", [f"--dagger.policy={tmp_path / n}"])) for n in "pq"}
+    assert h["p"] == h["q"] != recipe_hash(parse_recipe(RECIPES / "grasp.yaml"))
+    (tmp_path / "q" / "model.safetensors").write_bytes(b"other weights")
+    assert recipe_hash(parse_recipe(RECIPES / "grasp.yaml", [f"--dagger.policy={tmp_path / 'q'}"])) != h["p"]
 
 
 def _error(capsys, argv) -> str:
@@ -68,7 +82,7 @@ def test_unknown_keys_are_all_named_with_the_valid_ones(tmp_path, capsys, no_sim
     f.write_text("name: r\nepisodes: 2\nbogus: 1\ncleaning: {outlier: keep}\n")
     err = _error(capsys, [str(f)])
     assert "'bogus'" in err and "'cleaning.outlier'" in err and "did you mean 'outliers'" in err
-    assert "camera, cleaning, env, episodes" in err and "iqr_k" in err
+    assert "camera, cleaning, dagger, env, episodes" in err and "iqr_k" in err
 
 
 def test_unknown_task_keys_list_the_tasks_fields(tmp_path, capsys, no_simulation):
@@ -91,6 +105,7 @@ def test_unknown_command_line_options_suggest_the_closest(capsys, no_simulation)
     ("--camera.names=[top]", ["camera.names", "front", "wrist"]),
     ("--camera.width=95", ["camera.width=95", "even integer"]),
     ("--expert_noise=0.7", ["expert_noise=0.7", "0..0.5"]),
+    ("--dagger.expert_prob=1.5", ["dagger.expert_prob=1.5", "0..1"]),
     ("--env.task.type=walk", ["walk", "grasp", "delayed_reach"]),
 ])
 def test_wrong_types_and_out_of_range_values_name_field_value_and_allowed(arg, words, capsys, no_simulation):

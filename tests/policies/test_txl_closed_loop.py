@@ -42,3 +42,32 @@ def test_expert_handover_and_on_policy_agreement(armdata_dataset, trained_policy
     assert plain.agreement is None and all(e.agreement is None for e in plain.episodes)
     with pytest.raises(ValueError, match="expert_steps=-1"):
         evaluate_closed_loop(out, env_cfg, seeds, expert_steps=-1)
+
+
+def test_dagger_build_is_driven_by_the_policy_and_labelled_by_the_expert(trained_policy, tmp_path, capsys):
+    from pathlib import Path
+
+    import pyarrow.parquet as pq
+
+    from armdata.cli import main as armdata_main
+    from armdata.dataset.recipe import parse_recipe
+    from armdata.rollout import run_expert_episode
+    from policies.txl.closed_loop import TXLController
+
+    recipe, root = str(Path(__file__).resolve().parents[2] / "recipes/grasp.yaml"), tmp_path / "dagger"
+    args = ["--episodes=2", "--workers=1", "--env.task.max_seconds=1.5", "--dagger.expert_prob=0.25"]
+    assert armdata_main(["build", recipe, *args, f"--root={root}", f"--dagger.policy={trained_policy}"]) == 0
+    meta = json.loads((root / "meta/armdata.json").read_text())
+    assert meta["recipe"]["dagger"] == {"policy": str(trained_policy), "expert_prob": 0.25}
+    assert [e["attempt"] for e in meta["episodes"]] == [0, 1]  # every attempt is kept, whatever its outcome
+    assert "DAgger: policy" in (root / "README.md").read_text()
+    table = pq.read_table(sorted((root / "data").glob("**/*.parquet")), columns=["episode_index", "action"])
+    env_cfg = parse_recipe(recipe, args).env
+    for e in meta["episodes"]:
+        ref = run_expert_episode(env_cfg, e["seed"], driver=TXLController(trained_policy), expert_prob=0.25)
+        rows = np.array(table.column("episode_index").to_pylist()) == e["episode_index"]
+        assert np.array_equal(np.array(table.column("action").to_pylist())[rows], ref.action)
+    capsys.readouterr()
+    assert armdata_main(["build", recipe, *args, f"--root={tmp_path / 'x'}",
+                         f"--dagger.policy={tmp_path / 'missing'}"]) != 0
+    assert "dagger.policy=" in capsys.readouterr().err and not (tmp_path / "x").exists()

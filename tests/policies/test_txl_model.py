@@ -43,10 +43,11 @@ def test_select_action_step_by_step_matches_full_sequence_forward(gating):
     torch.testing.assert_close(p.step_logits(x[:, 0]), full[:, 0], atol=1e-5, rtol=0)
 
 
-@pytest.mark.parametrize("gating", GATINGS)
-def test_stepper_with_short_memory_matches_transformer_xl_recurrence(gating):
-    """mem_len < steps seen: the ring buffer holds exactly the memory the training forward carries."""
-    p = _policy(gating=gating, mem_len=6)
+@pytest.mark.parametrize("gating,mem_len", [(g, 6) for g in GATINGS] + [("residual", 0)])
+def test_stepper_with_short_memory_matches_transformer_xl_recurrence(gating, mem_len):
+    """mem_len < steps seen: the ring buffer holds exactly the memory the training forward carries (mem_len 0:
+    none, every step is decided from its own input alone)."""
+    p = _policy(gating=gating, mem_len=mem_len)
     x = torch.rand(2, 25, 7)
     mem = TXLMemory.empty(p.config, 2)
     stepper = TXLStepper(p.model, batch_size=2)
@@ -54,6 +55,14 @@ def test_stepper_with_short_memory_matches_transformer_xl_recurrence(gating):
         for t in range(x.size(1)):
             ref, mem = p.model(x[:, t:t + 1], mem)
             torch.testing.assert_close(stepper.step(x[:, t]), ref[:, 0], atol=1e-5, rtol=0)
+            assert mem.length <= mem_len
+    if mem_len == 0:  # no memory: a step's logits do not depend on what came before, in a segment either
+        fresh, _ = p.model(x[:, -1:], TXLMemory.empty(p.config, 2))
+        torch.testing.assert_close(stepper.step(x[:, -1]), fresh[:, 0], atol=1e-5, rtol=0)
+        with torch.no_grad():
+            seg, _ = p.model(x, TXLMemory.empty(p.config, 2))
+            alone = torch.cat([p.model(x[:, t:t + 1])[0] for t in range(x.size(1))], 1)
+        torch.testing.assert_close(seg, alone, atol=1e-5, rtol=0)
 
 
 @pytest.mark.parametrize("sdpa", [True, False])
@@ -191,7 +200,7 @@ def test_lerobot_forward_returns_loss_and_logging_dict():
 def test_bad_config_values_name_the_field():
     from armdata.errors import ConfigError
 
-    for kw, field in [({"gating": "lstm"}, "policy.gating"), ({"mem_len": 0}, "policy.mem_len"),
+    for kw, field in [({"gating": "lstm"}, "policy.gating"), ({"mem_len": -1}, "policy.mem_len"),
                       ({"dropout": 1.5}, "policy.dropout"), ({"action_nvec": [11, 1]}, "policy.action_nvec")]:
         with pytest.raises(ConfigError, match=field):
             tiny_policy_config(**kw)

@@ -220,3 +220,27 @@ def test_bad_recipe_input_is_rejected_with_the_field_named(synthetic_dataset, tm
     assert armdata_main(["pretrain", good, "--lr_schedule=cosine"]) == 2
     assert "lr_schedule='cosine'" in capsys.readouterr().err
     assert armdata_main(["pretrain", str(tmp_path / "missing.yaml")]) == 2
+
+
+def test_init_policy_starts_from_a_folders_weights_and_rejects_another_model(synthetic_dataset, tmp_path, capsys):
+    from safetensors.torch import load_file
+
+    recipe = str(ROOT / "recipes/pretrain_grasp.yaml")
+    args = [f"--dataset={synthetic_dataset}", *TINY, "--epochs=1"]
+    assert armdata_main(["pretrain", recipe, *args, f"--output={tmp_path / 'a'}"]) == 0
+    # a vanishing learning rate: the fine-tuned folder holds the initial weights, not a fresh initialisation
+    assert armdata_main(["pretrain", recipe, *args, "--lr=1e-12", "--seed=5", f"--init_policy={tmp_path / 'a'}",
+                         f"--output={tmp_path / 'b'}"]) == 0
+    assert armdata_main(["pretrain", recipe, *args, "--lr=1e-12", "--seed=5", f"--output={tmp_path / 'c'}"]) == 0
+    wa, wb, wc = (load_file(tmp_path / n / "model.safetensors") for n in "abc")
+    assert all(torch.allclose(wa[k], wb[k], atol=1e-6) for k in wa)
+    assert not all(torch.allclose(wa[k], wc[k], atol=1e-6) for k in wa)
+    capsys.readouterr()
+    bigger = [a for a in args if not a.startswith("--policy.d_model")] + ["--policy.d_model=48"]
+    assert armdata_main(["pretrain", recipe, *bigger, f"--init_policy={tmp_path / 'a'}",
+                         f"--output={tmp_path / 'd'}"]) == 1
+    err = capsys.readouterr().err
+    assert "init_policy=" in err and "d_model: folder 32, recipe 48" in err
+    assert armdata_main(["pretrain", recipe, *args, f"--init_policy={tmp_path / 'none'}",
+                         f"--output={tmp_path / 'e'}"]) == 1
+    assert "init_policy=" in capsys.readouterr().err

@@ -81,3 +81,44 @@ def test_camera_frames_are_recorded():
     cfg = EnvConfig(task=task_config("grasp", max_seconds=0.5))
     ep = run_expert_episode(cfg, 0, cameras=("front", "wrist"), image_size=(32, 24))
     assert ep.images["front"].shape == (ep.length, 24, 32, 3) and ep.images["wrist"].dtype == np.uint8
+
+
+class _Scripted:
+    """A stand-in DAgger driver: holds still for `hold` steps, then pushes joint 2 one bin up; counts calls."""
+
+    def __init__(self, hold: int = 4):
+        self.hold, self.calls, self.resets = hold, 0, 0
+
+    def reset(self):
+        self.resets += 1
+        self.calls = 0
+
+    def __call__(self, obs):
+        self.calls += 1
+        a = np.full(7, 5, dtype=np.int64)
+        a[-1] = 0
+        if self.calls > self.hold:
+            a[1] = 6
+        return a
+
+
+def test_dagger_driver_executes_and_the_expert_labels():
+    from armdata.actions import CommandCodec
+
+    cfg = EnvConfig(task=task_config("grasp", max_seconds=2.0))
+    codec = CommandCodec(cfg.actions)
+    drv = _Scripted()
+    ep = run_expert_episode(cfg, 3, driver=drv, expert_prob=0.0)
+    assert drv.resets == 1 and drv.calls == ep.length  # the driver saw every observation
+    prev = np.vstack([ep.qpos[:1, :6], ep.joint_target[:-1, :6]])
+    ran = np.rint((ep.joint_target[:, :6] - prev) / codec.deltas[6]).astype(int)
+    assert (ran[:4] == 0).all() and (ran[4:, 1] == 1).all()  # what ran is the driver's
+    assert (ep.action[:, :6] != 5).any()  # the labels are the expert's (it would not hold still)
+    assert not ep.success
+    # the expert's command runs on about expert_prob of the steps, from its own stream: reproducible
+    half = run_expert_episode(cfg, 3, driver=_Scripted(), expert_prob=0.5)
+    again = run_expert_episode(cfg, 3, driver=_Scripted(), expert_prob=0.5)
+    assert half.qpos.tobytes() == again.qpos.tobytes() and half.action.tobytes() == again.action.tobytes()
+    step = half.joint_target[:, :6] - np.vstack([half.qpos[:1, :6], half.joint_target[:-1, :6]])
+    expert_ran = np.abs(step - codec.deltas[half.action[:, :6]]).max(axis=1) < 1e-5
+    assert 0.2 < expert_ran.mean() < 0.8

@@ -8,6 +8,7 @@ import pytest
 from armdata.config import EnvConfig, task_config
 from armdata.envs import make_env
 from armdata.experts import make_expert
+from armdata.experts import path_planning as pp
 from armdata.experts.ik import IKSolver
 from armdata.experts.planning import (
     ArmGeometry,
@@ -158,18 +159,19 @@ def test_detours_are_ordered_by_tcp_length_and_join_start_to_goal():
     assert lengths[0] < lengths[-1]
 
 
-def test_point_to_point_plans_step_one_bin_per_joint_and_are_replayed_exactly():
-    env = make_env(EnvConfig(task=task_config("path_planning")))
-    expert = make_expert(env)
+def _replays_exactly(env, expert, seeds, methods):
+    """For each seed whose plan is made by one of `methods`: every planned step is one bin per joint, and acting
+    by feedback reproduces the checked plan command for command. Returns the seeds checked."""
     deltas = env.codec.deltas
-    checked = 0
-    for seed in range(6):
+    checked = []
+    for seed in seeds:
         env.reset(seed=seed)
         expert.reset()
-        if expert.waypoints is None:  # RRT fallback: timed along its path
+        if expert.method not in methods:
             continue
         steps = np.diff(expert.plan, axis=0)
         assert np.all(np.min(np.abs(steps[..., None] - deltas), axis=-1) < 1e-12), seed
+        assert np.abs(steps).max() <= expert.cruise + 1e-12, seed
         commands = [env.command.copy()]
         while True:
             _, _, terminated, truncated, info = env.step(expert.act())
@@ -179,8 +181,33 @@ def test_point_to_point_plans_step_one_bin_per_joint_and_are_replayed_exactly():
         assert info["is_success"], seed
         n = min(len(commands), len(expert.plan))
         assert np.array_equal(np.array(commands[:n]), expert.plan[:n]), seed  # feedback == the checked plan
-        checked += 1
-    assert checked >= 3
+        checked.append(seed)
+    return checked
+
+
+def test_cartesian_plans_step_in_bins_pass_their_vias_and_are_replayed_exactly():
+    env = make_env(EnvConfig(task=task_config("path_planning")))
+    expert = make_expert(env)
+    assert len(_replays_exactly(env, expert, range(6), ("cartesian",))) >= 4  # the preferred kind of plan
+    ik = IKSolver(env.physics)
+    for seed in range(6):
+        env.reset(seed=seed)
+        expert.reset()
+        if expert.method != "cartesian":
+            continue
+        tcp = np.array([ik.fk(q)[0] for q in expert.plan])
+        k = 0
+        for via in expert.targets[:-1]:  # each via is passed, in order, within VIA_REACHED (plus one step)
+            near = np.flatnonzero(np.linalg.norm(tcp[k:] - via, axis=1) < pp.VIA_REACHED + pp.CART_STEP)
+            assert len(near), (seed, via)
+            k += int(near[0])
+        assert np.linalg.norm(tcp[-1] - env.task.goal) <= pp.STOP_SHORT * env.task.cfg.goal_tolerance + 1e-9
+
+
+def test_point_to_point_plans_step_one_bin_per_joint_and_are_replayed_exactly(monkeypatch):
+    monkeypatch.setattr(pp, "CART_MARGINS", ())  # the joint-space fallback for every episode
+    env = make_env(EnvConfig(task=task_config("path_planning")))
+    assert len(_replays_exactly(env, make_expert(env), range(6), ("direct", "detour"))) >= 3
 
 
 def test_path_planning_expert_recovers_from_perturbed_commands():
@@ -198,7 +225,7 @@ def test_path_planning_plan_depends_only_on_what_the_policy_observes():
     for seed in range(10):
         env.reset(seed=seed)
         expert.reset()
-        if expert.method not in ("direct", "detour"):  # a sampling planner's fallback may use the hidden goal
+        if expert.method not in ("cartesian", "direct", "detour"):  # RRT's fallback may use the hidden goal
             continue
         plan = expert.plan.copy()
         env.task.goal_q = env.task.goal_q + np.array([0.0, 0.0, 0.0, 0.3, -0.3, 0.5])
@@ -232,3 +259,55 @@ def test_dynamic_start_and_goal_clear_the_obstacles_at_all_times():
             for t in np.arange(0.0, 15.0, 0.01):
                 d = geo.distance(task.obstacle_positions(t)[None], C[0][:, None], R[0][:, None]) - r
                 assert d.min() > 0.0, (seed, t)
+
+
+def test_replanning_keeps_a_valid_plan_and_replans_from_where_a_driver_left_the_arm():
+    cfg = EnvConfig(task=task_config("path_planning"))
+    # the expert driving itself: replanning never triggers and the episode is the plain one
+    env = make_env(cfg)
+    for seed in (0, 1):
+        plain = run_expert_episode(cfg, seed)
+        expert = make_expert(env)
+        expert.replan = True
+        env.reset(seed=seed)
+        expert.reset()
+        actions = []
+        while True:
+            actions.append(expert.act())
+            _, _, terminated, truncated, info = env.step(actions[-1])
+            if terminated or truncated:
+                break
+        assert np.array_equal(np.array(actions), plain.action) and expert.replans == 0
+    # pushed off its plan (joint 2 up for 10 steps, then joint 1 for 10), the replanning expert still arrives
+    arrived = []
+    for seed in range(4):
+        env.reset(seed=seed)
+        expert = make_expert(env)
+        expert.replan = True
+        expert.reset()
+        for k in range(20):
+            a = env.codec.hold()
+            a[1 if k < 10 else 0] = 8
+            _, _, terminated, _, info = env.step(a)
+            if terminated:
+                break
+        else:
+            while True:
+                _, _, terminated, truncated, info = env.step(expert.act())
+                assert not info["contacts"]["obstacle"], (seed, env.step_count)
+                if terminated or truncated:
+                    break
+            arrived.append(info["is_success"])
+    assert len(arrived) >= 2 and all(arrived), arrived
+
+
+def test_path_planning_observes_where_the_tcp_started():
+    env = make_env(EnvConfig(task=task_config("path_planning")))
+    env.reset(seed=4)
+    idx = [env.sensor_names.index(f"start_pos.{c}") for c in "xyz"]
+    start = env.physics.data.site_xpos[env.physics.tcp].copy()
+    np.testing.assert_allclose(env.clean_observation()[idx], start, atol=1e-9)
+    for _ in range(5):
+        obs, *_ = env.step(env.codec.encode(np.full(6, 0.03), False))
+    assert np.linalg.norm(env.physics.data.site_xpos[env.physics.tcp] - start) > 0.01
+    np.testing.assert_allclose(obs[idx], start, atol=1e-6)  # exact task information, constant in the episode
