@@ -50,6 +50,7 @@ USAGE = """usage: armdata build RECIPE [--field=value ...]
 Build the LeRobot v3 dataset(s) a recipe describes (recipes/*.yaml). Any recipe field can be overridden:
   --episodes=4 --root=out/grasp --workers=2 --seed=1 --keep_failed=true --overwrite=true
   --env.task.delay_s=60 --env.sensors.noise_std=0.02 --cleaning.outliers=drop --camera.enabled=true
+  --expert_noise=0.1 (DART)   --dagger.policy=out/policy --dagger.expert_prob=0.3 (DAgger: the policy drives)
 The default output is datasets/<name>/. An interrupted build resumes when rerun with the same command."""
 
 
