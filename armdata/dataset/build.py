@@ -334,18 +334,17 @@ def check_dagger_policy(recipe: RecipeConfig) -> None:
 
     path = recipe.dagger.policy
     try:
-        names = TXLController(path).sensor_names
+        ctrl = TXLController(path)
     except Exception as e:  # noqa: BLE001 - reported as a recipe error, with the loader's reason
         raise ConfigError(f"dagger.policy={path!r} is invalid: allowed a policy folder written by "
                           f"`armdata pretrain` ({type(e).__name__}: {e})") from None
     env = make_env(recipe.env)
     try:
-        have = list(env.unwrapped.sensor_names)
+        ctrl.check_channels(env.unwrapped.sensor_names)
+    except ValueError as e:
+        raise ConfigError(f"dagger.policy={path!r} is invalid for the recipe's {recipe.task} environment: {e}") from None
     finally:
         env.close()
-    if names is not None and names != have:
-        raise ConfigError(f"dagger.policy={path!r} is invalid: it reads sensor channels {names}, the recipe's "
-                          f"{recipe.task} environment has {have}")
 
 
 

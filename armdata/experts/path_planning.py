@@ -257,30 +257,31 @@ class PathPlanningExpert(Expert):
         ahead = self.plan[self._k: self._k + 2]
         return bool(np.abs(ahead[0] - cmd).max() <= 2 * self.max_step) and c.path_valid(np.array([cmd, *ahead]))
 
-    def desired(self) -> tuple[np.ndarray, bool]:
-        cmd = self.env.command
-        if self.targets is not None:  # before any replanning: the rest is checked from the target now headed for
-            self.ti = self._cart_step(cmd, self.ti, self.targets)[0]
-        if self.replan and self.planned:
-            if self.waypoints is not None:
-                while self.wp < len(self.waypoints) - 1 and not self._ptp_step(self.waypoints[self.wp], cmd).any():
-                    self.wp += 1
-            elif self.targets is None:  # RRT: the plan step nearest to the command, a little ahead of the last one
-                window = self.plan[self._k: self._k + 10]
-                self._k += int(np.argmin(np.abs(window - cmd).max(axis=1)))
-            if not self._rest_valid(cmd):
-                self.replans += 1
-                self._plan_from(cmd.copy())
-            if self.waypoints is None and self.targets is None:
-                return self.plan[min(self._k + 1, len(self.plan) - 1)], False
+    def _advance(self, cmd: np.ndarray) -> np.ndarray | None:
+        """Move on to the target, waypoint or (under `replan`) RRT plan step that command `cmd` has reached;
+        returns the feedback step from there (None for a plan followed step by step)."""
         if self.targets is not None:
             self.ti, step, _dist = self._cart_step(cmd, self.ti, self.targets)
-            return cmd + step, False
+            return step
         if self.waypoints is not None:
-            # feedback on the waypoints, not on time: the same commands as the checked plan when every command
-            # is executed as given, and the expert's answer from wherever a perturbed command left the arm
             while self.wp < len(self.waypoints) - 1 and not self._ptp_step(self.waypoints[self.wp], cmd).any():
                 self.wp += 1
-            return cmd + self._ptp_step(self.waypoints[self.wp], cmd), False
-        k = min(self.env.step_count + 1, len(self.plan) - 1)
-        return self.plan[k], False
+            return self._ptp_step(self.waypoints[self.wp], cmd)
+        if self.replan:  # RRT: the plan step nearest to the command, a little ahead of the last one
+            window = self.plan[self._k: self._k + 10]
+            self._k += int(np.argmin(np.abs(window - cmd).max(axis=1)))
+        return None
+
+    def desired(self) -> tuple[np.ndarray, bool]:
+        # feedback on the targets or waypoints, not on time: the same commands as the checked plan when every
+        # command is executed as given, and the expert's answer from wherever a perturbed command left the arm
+        cmd = self.env.command
+        step = self._advance(cmd)
+        if self.replan and self.planned and not self._rest_valid(cmd):
+            self.replans += 1
+            self._plan_from(cmd.copy())
+            step = self._advance(cmd)
+        if step is not None:
+            return cmd + step, False
+        k = self._k + 1 if self.replan else self.env.step_count + 1
+        return self.plan[min(k, len(self.plan) - 1)], False

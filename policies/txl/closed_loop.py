@@ -42,6 +42,12 @@ class TXLController:
         stats = clean[0].stats if clean else None
         self.sensor_names = list(stats.names_in) if stats is not None else None
 
+    def check_channels(self, names: list[str]) -> None:
+        """ValueError unless an environment's sensor channels `names` are the ones the policy was trained on."""
+        if self.sensor_names is not None and list(names) != self.sensor_names:
+            raise ValueError(f"the policy was trained on sensor channels {self.sensor_names}, the environment has "
+                             f"{list(names)}")
+
     def reset(self) -> None:
         self.policy.reset()
         self.pre.reset()
@@ -169,9 +175,7 @@ def evaluate_closed_loop(policy_dir: str | Path, env_config=None, seeds: list[in
         from armdata.experts import make_expert
 
         expert = make_expert(env)
-    if ctrl.sensor_names is not None and list(env.unwrapped.sensor_names) != ctrl.sensor_names:
-        raise ValueError(f"the policy was trained on sensor channels {ctrl.sensor_names}, the environment has "
-                         f"{list(env.unwrapped.sensor_names)}")
+    ctrl.check_channels(env.unwrapped.sensor_names)
     res = ClosedLoopResult(task=env_config.task.name)
     times: list[float] = []
     t_start = time.perf_counter()
