@@ -91,7 +91,8 @@ def run_expert_episode(env_cfg: EnvConfig, seed: int, cameras: tuple[str, ...] =
             action = expert.act()
             executed = action
             if driver is not None:
-                driven = driver(obs)  # every step: the driver's memory must hold every observation
+                # every step: the driver's memory must hold every observation (and frames, if it sees cameras)
+                driven = driver(obs, driver.render(env)) if getattr(driver, "cameras", None) else driver(obs)
                 if mix_rng.random() >= expert_prob:
                     executed = np.asarray(driven, dtype=np.int64)
             if expert_noise > 0.0 and executed is action:

@@ -20,6 +20,9 @@ state width of the DelayedReach environment. Prints two tables:
       residual adds folded into addmm (`TXLStepper`, what `select_action` uses);
    f. e with the attention as one scaled_dot_product_attention call, the positional scores as its additive mask
       (`TXLStepper(sdpa=True)`; kept as an option, it measured slower here).
+3. Camera input (`policy.cameras`, `--camera-px` square frames): one `select_action` with the frame's CNN features
+   next to the state-only policy, both at the end of the episode, and what rendering that frame with MuJoCo
+   (`render_camera`, offscreen EGL) costs on top.
 """
 
 from __future__ import annotations
@@ -31,7 +34,7 @@ import time
 import numpy as np
 import torch
 
-from armdata.constants import ACTION, OBS_STATE
+from armdata.constants import ACTION, OBS_IMAGES, OBS_STATE
 from policies.txl import TXLConfig, TXLPolicy
 from policies.txl.modeling_txl import TransformerXL, TXLMemory, TXLStepper
 
@@ -46,14 +49,64 @@ def _state_dim() -> int:
         return 40
 
 
-def make_policy(state_dim: int, mem_len: int) -> TXLPolicy:
+def make_policy(state_dim: int, mem_len: int, camera_px: int = 0) -> TXLPolicy:
     from lerobot.configs.types import FeatureType, PolicyFeature
 
     torch.manual_seed(0)
-    cfg = TXLConfig(mem_len=mem_len, action_nvec=[11] * 6 + [2],
-                    input_features={OBS_STATE: PolicyFeature(type=FeatureType.STATE, shape=(state_dim,))},
-                    output_features={ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(7,))})
+    feats = {OBS_STATE: PolicyFeature(type=FeatureType.STATE, shape=(state_dim,))}
+    if camera_px:
+        feats[f"{OBS_IMAGES}.front"] = PolicyFeature(type=FeatureType.VISUAL, shape=(3, camera_px, camera_px))
+    cfg = TXLConfig(mem_len=mem_len, action_nvec=[11] * 6 + [2], cameras=["front"] if camera_px else [],
+                    input_features=feats, output_features={ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(7,))})
     return TXLPolicy(cfg).eval()
+
+
+def camera_table(state_only: TXLPolicy, xs: torch.Tensor, px: int, tail: int) -> None:
+    """Table 3: the last `tail` decisions of an episode with and without a px x px camera frame, and rendering."""
+    D, T = xs.size(-1), xs.size(1)
+    cam = make_policy(D, state_only.config.mem_len, px)
+    frames = torch.rand(T, 1, 3, px, px, generator=torch.Generator().manual_seed(2))
+    times: dict[str, list[float]] = {"state only": [], "state + camera": []}
+    for _ in range(2):  # interleaved episodes, the first a warm-up
+        for name, policy in (("state only", state_only), ("state + camera", cam)):
+            policy.reset()
+            ts = []
+            for t in range(T):
+                batch = {OBS_STATE: xs[:, t]}
+                if policy is cam:
+                    batch[f"{OBS_IMAGES}.front"] = frames[t]
+                t0 = time.perf_counter()
+                policy.select_action(batch)
+                ts.append(time.perf_counter() - t0)
+            times[name] = ts[T - tail:]
+    render = []
+    try:
+        from armdata.config import EnvConfig, task_config
+        from armdata.envs import make_env
+
+        env = make_env(EnvConfig(task=task_config("delayed_reach")))
+        env.reset(seed=0)
+        for _ in range(tail + 10):
+            t0 = time.perf_counter()
+            env.render_camera("front", px, px)
+            render.append(time.perf_counter() - t0)
+        render = render[10:]
+        env.close()
+    except Exception as e:  # noqa: BLE001 - no offscreen GL here: the policy rows still stand
+        print(f"(rendering not measured: {type(e).__name__}: {e}; set MUJOCO_GL=egl)")
+    n_cnn = sum(p.numel() for p in cam.model.encoder.parameters())
+    print(f"\nTable 3 - camera input ({px} x {px} px front camera, CNN of {n_cnn / 1e3:.0f}k parameters -> "
+          f"{cam.config.image_dim} features); ms per decision over the last {tail} steps")
+    print(f"{'variant':<40} | {'median':>7} {'p99':>7} | {'vs state only':>13}")
+    print("-" * 74)
+    base = _stats(times["state only"])[0]
+    rows = [("select_action, state only", times["state only"]), ("select_action, state + camera",
+                                                                  times["state + camera"])]
+    if render:
+        rows.append((f"render_camera({px} px), MuJoCo offscreen", render))
+    for name, ts in rows:
+        med, p99 = _stats(ts)
+        print(f"{name:<40} | {med:>7.3f} {p99:>7.3f} | {med / base:>12.2f}x")
 
 
 def _stats(ts) -> tuple[float, float]:
@@ -181,6 +234,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--mem-len", type=int, default=TXLConfig.mem_len)
     ap.add_argument("--episodes", type=int, default=3, help="timed episodes of select_action (after one warm-up)")
     ap.add_argument("--reps", type=int, default=20, help="repetitions of each full recompute")
+    ap.add_argument("--camera-px", type=int, default=96, help="camera frame size of table 3 (0: skip it)")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     D = _state_dim()
@@ -263,6 +317,8 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{name:<48} | {med:>7.3f} {p99:>7.3f} | {base / med:>5.0f}x | "
                   + (f"{prev / med:>10.2f}x" if prev else f"{'':>11}"))
             prev = med
+    if args.camera_px:  # (outside inference mode: the camera policy's weights are built here)
+        camera_table(policy, xs, args.camera_px, tail)
     return 0
 
 

@@ -3,8 +3,9 @@ to the goal or through vias beside the start-goal line), else a joint-space one 
 RRTConnect).
 
 * Demonstrations a policy can learn: the policy sees the start, the goal position and the obstacles, so the plan
-  must be a function of those. Vias (`detour_points`) are plain geometry of the start and goal TCP positions,
-  the shortest valid detour taken; joint-space goal configurations come from position-only IK from the start and
+  must be a function of those. Vias (`detour_points`) are plain geometry of the start and goal TCP positions:
+  Cartesian plans take the first valid one going over the obstacles (`CART_UP_FIRST`), then beside, then under,
+  the shortest first within each; joint-space detours the shortest valid one; joint-space goal configurations come from position-only IK from the start and
   IK seeded from it (the task's hidden `goal_q` only as the last resort). (RRT's random paths to goal
   configurations drawn at random left a Transformer-XL nothing to learn from: 0/50 closed loop after 2000
   demonstrations.)
@@ -65,6 +66,9 @@ DETOUR_GOALS = 2  # goal configurations detours are tried towards, per margin
 CART_STEP = 0.02  # m: the Cartesian controller moves the TCP at most this far per control step
 VIA_REACHED = 0.02  # m: the Cartesian controller heads for the next target once this close to a via
 CART_MARGINS = MARGINS[:3]  # Cartesian plans are preferred at any of these clearances over joint-space plans
+# Cartesian vias over the obstacles before beside them (then the shortest): one way round in most episodes, where
+# the shortest detour alone splits them among 8 directions, a choice a policy must learn from the obstacles
+CART_UP_FIRST = True
 KEEP_MARGIN = 0.015  # m: under `replan`, the plan is kept while its rest keeps this much (or its own, if less)
 CRUISE = 0.03  # rad per control step: point-to-point motion moves joints at the largest bin not above this
 
@@ -114,7 +118,7 @@ class PathPlanningExpert(Expert):
         # Cartesian first: straight, else the shortest valid detour, at the widest clearance that has one
         p_start = self.ik.fk(start)[0]
         cands = [np.zeros((0, 3)), *(pts for pts, _ in detour_points(p_start, task.goal, DETOUR_OFFSETS,
-                                                                     DETOUR_DIRECTIONS))]
+                                                                     DETOUR_DIRECTIONS, up_first=CART_UP_FIRST))]
         simulated: dict[int, np.ndarray | None] = {}  # candidate -> its commands (margin-independent)
         for margin in CART_MARGINS:
             checker.set_spheres(centres, radii)

@@ -309,9 +309,10 @@ DETOUR_STOPS = ((0.5,), (0.3, 0.7), (0.0, 0.5), (0.5, 1.0), (0.0, 1.0))
 
 
 def detour_points(p_start: np.ndarray, p_goal: np.ndarray, offsets: tuple[float, ...], n_dirs: int,
-                  stops: tuple[tuple[float, ...], ...] = DETOUR_STOPS, min_z: float = 0.06):
+                  stops: tuple[tuple[float, ...], ...] = DETOUR_STOPS, min_z: float = 0.06, up_first: bool = False):
     """Via TCP points beside the straight line from p_start to p_goal, as (vias (k, 3), fractions (k,)), in order
-    of the polyline's length (the shortest detour first).
+    of the polyline's length (the shortest detour first); `up_first`: in order of the direction's angle from "up"
+    first (over the obstacles before beside them, beside before under), then of length.
 
     A via sits `offset` m from the line in one of `n_dirs` directions around it ("up" first), at the fractions
     `stops` along it (0: beside the start, for leaving an obstacle the start is close to), no lower than min_z.
@@ -334,9 +335,10 @@ def detour_points(p_start: np.ndarray, p_goal: np.ndarray, offsets: tuple[float,
                     pt[2] = max(pt[2], min_z)
                 poly = [p_start, *pts, p_goal]
                 length = sum(float(np.linalg.norm(b - a)) for a, b in zip(poly[:-1], poly[1:]))
-                candidates.append((length, len(candidates), np.array(pts), np.array(fr)))
-    candidates.sort(key=lambda c: c[:2])
-    for _length, _n, pts, fr in candidates:
+                tier = min(k, n_dirs - k) if up_first else 0  # steps of 360/n_dirs degrees away from "up"
+                candidates.append((tier, length, len(candidates), np.array(pts), np.array(fr)))
+    candidates.sort(key=lambda c: c[:3])
+    for _tier, _length, _n, pts, fr in candidates:
         yield pts, fr
 
 

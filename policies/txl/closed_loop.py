@@ -31,7 +31,8 @@ HELD_OUT_SEED = 1_000_000
 
 
 class TXLController:
-    """raw sensor vector (D_raw,) -> command (A,) int64, through the folder's preprocessor, policy, postprocessor."""
+    """raw sensor vector (D_raw,) (and, for a policy with cameras, their frames) -> command (A,) int64, through the
+    folder's preprocessor, policy, postprocessor."""
 
     def __init__(self, policy_dir: str | Path, device: str = "cpu"):
         from policies.txl.folder import load_policy_folder
@@ -41,6 +42,9 @@ class TXLController:
         clean = [s for s in self.pre.steps if isinstance(s, CleanSensorsProcessorStep)]
         stats = clean[0].stats if clean else None
         self.sensor_names = list(stats.names_in) if stats is not None else None
+        cfg = self.policy.config
+        self.cameras: list[str] = list(cfg.cameras)  # render these every step and pass them to __call__
+        self.image_size = (cfg.image_shape[2], cfg.image_shape[1]) if cfg.cameras else None  # (width, height)
 
     def check_channels(self, names: list[str]) -> None:
         """ValueError unless an environment's sensor channels `names` are the ones the policy was trained on."""
@@ -52,10 +56,25 @@ class TXLController:
         self.policy.reset()
         self.pre.reset()
 
-    def __call__(self, raw: np.ndarray) -> np.ndarray:
+    def render(self, env) -> dict[str, np.ndarray] | None:
+        """The frames this policy sees, rendered from `env` now (None for a state-only policy)."""
+        if not self.cameras:
+            return None
+        return {c: env.unwrapped.render_camera(c, *self.image_size) for c in self.cameras}
+
+    def __call__(self, raw: np.ndarray, frames: dict[str, np.ndarray] | None = None) -> np.ndarray:
+        """`frames`: camera -> (h, w, 3) uint8 image (`render`), for a policy with cameras."""
         import torch
 
-        batch = self.pre({OBS_SENSORS: torch.as_tensor(np.asarray(raw, dtype=np.float32))})
+        obs = {OBS_SENSORS: torch.as_tensor(np.asarray(raw, dtype=np.float32))}
+        if self.cameras:
+            missing = [c for c in self.cameras if frames is None or c not in frames]
+            if missing:
+                raise ValueError(f"this policy sees cameras {self.cameras}: pass their frames (missing {missing})")
+            for key, c in zip(self.policy.config.image_keys, self.cameras):
+                # LeRobot's image convention: float (3, h, w) in [0, 1]
+                obs[key] = torch.from_numpy(np.ascontiguousarray(frames[c].transpose(2, 0, 1))).float() / 255.0
+        batch = self.pre(obs)
         action = self.post(self.policy.select_action(batch))
         return action[0].numpy()
 
@@ -194,7 +213,7 @@ def evaluate_closed_loop(policy_dir: str | Path, env_config=None, seeds: list[in
             same = []
             while not (terminated or truncated):
                 t0 = time.perf_counter()
-                action = ctrl(obs)
+                action = ctrl(obs, ctrl.render(env))  # (rendering counts: it is part of the decision)
                 times.append(time.perf_counter() - t0)
                 if expert is not None:
                     answer = expert.act()  # (feedback experts read the env's current command: ask every step)

@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 from lerobot.configs import NormalizationMode, PreTrainedConfig
 from lerobot.optim import AdamConfig
 
-from armdata.constants import ACTION, OBS_STATE
+from armdata.constants import ACTION, OBS_IMAGES, OBS_STATE
 from armdata.errors import ConfigError, check, check_choice
 
 GATINGS = ("residual", "gru")
@@ -42,6 +42,12 @@ class TXLConfig(PreTrainedConfig):
     #        GRU-type gate in place of each residual connection.
     gating: str = "residual"
     gate_bias: float = 2.0  # GTrXL's b_g: z starts near 0, so each layer starts close to the identity
+
+    # --- camera input (optional) -----------------------------------------------------------------------------------
+    # dataset cameras whose frames the policy sees, e.g. [front]: each frame passes a small CNN (`ImageEncoder`)
+    # and its `image_dim` features join the state vector before the input projection. [] = state only
+    cameras: list[str] = field(default_factory=list)
+    image_dim: int = 32  # features per camera frame
 
     # --- inputs and outputs (filled from the dataset by `armdata pretrain`, or by lerobot's make_policy) -------------
     # Classes per action dimension: K command bins per joint, then 2 for the gripper (CommandCodec.nvec).
@@ -76,6 +82,11 @@ class TXLConfig(PreTrainedConfig):
         check(isinstance(self.gate_bias, int | float), "policy.gate_bias", self.gate_bias, "a number (GTrXL: 2)")
         check(isinstance(self.action_nvec, list) and all(isinstance(k, int) and k >= 2 for k in self.action_nvec),
               "policy.action_nvec", self.action_nvec, "a list of class counts >= 2 (e.g. [11]*6 + [2])")
+        check(isinstance(self.cameras, list) and all(isinstance(c, str) and c for c in self.cameras)
+              and len(set(self.cameras)) == len(self.cameras), "policy.cameras", self.cameras,
+              "a list of distinct camera names of the dataset (e.g. [front]), or []")
+        check(isinstance(self.image_dim, int) and not isinstance(self.image_dim, bool) and self.image_dim >= 1,
+              "policy.image_dim", self.image_dim, "an integer >= 1")
         check(self.optimizer_lr > 0, "policy.optimizer_lr", self.optimizer_lr, "> 0")
         if self.n_obs_steps != 1:
             raise ConfigError(f"policy.n_obs_steps={self.n_obs_steps!r} is invalid: allowed 1 (the policy keeps "
@@ -92,6 +103,18 @@ class TXLConfig(PreTrainedConfig):
         return int(ft.shape[0])
 
     @property
+    def image_keys(self) -> list[str]:
+        """The observation keys of `cameras` (observation.images.<camera>)."""
+        return [f"{OBS_IMAGES}.{c}" for c in self.cameras]
+
+    @property
+    def image_shape(self) -> tuple[int, int, int] | None:
+        """(3, H, W) of the camera frames (all cameras share it), from `input_features`; None without cameras."""
+        if not self.cameras:
+            return None
+        return tuple(int(n) for n in self.input_features[self.image_keys[0]].shape)
+
+    @property
     def receptive_field(self) -> int:
         """Steps of history one decision can depend on: mem_len per layer, plus the current step."""
         return self.n_layers * self.mem_len + 1
@@ -105,6 +128,15 @@ class TXLConfig(PreTrainedConfig):
             problems.append(f"input_features lacks {OBS_STATE!r} (has {sorted(ins)})")
         elif len(ins[OBS_STATE].shape) != 1:
             problems.append(f"input_features[{OBS_STATE!r}] must be 1-D, got shape {tuple(ins[OBS_STATE].shape)}")
+        shapes = set()
+        for key in self.image_keys:
+            if key not in ins:
+                problems.append(f"input_features lacks {key!r} (policy.cameras {self.cameras}; has {sorted(ins)})")
+            else:
+                shapes.add(tuple(ins[key].shape))
+        if any(len(s) != 3 or s[0] != 3 for s in shapes) or len(shapes) > 1:
+            problems.append(f"camera features {self.image_keys} must all have one shape (3, H, W), got "
+                            f"{sorted(shapes)}")
         if ACTION not in outs:
             problems.append(f"output_features lacks {ACTION!r} (has {sorted(outs)})")
         if not self.action_nvec:

@@ -5,6 +5,9 @@ pyarrow): LeRobot's per-item `delta_timestamps` path is pure Python per item (~3
 for long contexts. The batcher then walks several episodes in parallel lanes, segment after segment in time order,
 so the model's memory can be carried from one segment to the next (true Transformer-XL training, not independent
 random windows).
+
+Camera frames (policies with `policy.cameras`) are decoded once per video file with PyAV and kept per episode as
+uint8 (T, N, 3, h, w): 27 KiB per 96 px frame and camera, so 10^5 frames take ~2.7 GB of memory.
 """
 
 from __future__ import annotations
@@ -18,7 +21,7 @@ import pyarrow.parquet as pq
 
 from armdata.actions import CommandCodec
 from armdata.cleaning import CleaningStats
-from armdata.constants import ACTION, ARMDATA_META, OBS_SENSORS, OBS_STATE
+from armdata.constants import ACTION, ARMDATA_META, OBS_IMAGES, OBS_SENSORS, OBS_STATE
 
 
 class DatasetError(ValueError):
@@ -36,6 +39,12 @@ class DatasetMeta:
     codec: CommandCodec
     cleaning: CleaningStats | None
     armdata: dict  # the whole meta/armdata.json (recipe, provenance, ...)
+    info: dict  # the whole meta/info.json
+    image_shapes: dict[str, tuple[int, int, int]]  # camera -> (3, h, w) of its video
+
+    @property
+    def cameras(self) -> list[str]:
+        return list(self.image_shapes)
 
     @property
     def nvec(self) -> list[int]:
@@ -76,8 +85,14 @@ def read_armdata_meta(root: Path) -> DatasetMeta:
     if cleaning is not None and "stats" in cleaning:  # {"config", "stats", "report"} as `armdata build` writes it
         cleaning = cleaning["stats"]
     cleaning = CleaningStats.from_dict(cleaning) if cleaning else None
+    image_shapes = {}
+    for key, ft in feats.items():
+        if key.startswith(OBS_IMAGES + ".") and ft.get("dtype") in ("video", "image"):
+            dims = dict(zip(ft.get("names") or ["height", "width", "channels"], ft["shape"]))
+            image_shapes[key.removeprefix(OBS_IMAGES + ".")] = (int(dims["channels"]), int(dims["height"]),
+                                                                 int(dims["width"]))
     return DatasetMeta(root=root, fps=int(info["fps"]), state_names=list(state_names), n_actions=n_actions,
-                       codec=codec, cleaning=cleaning, armdata=meta)
+                       codec=codec, cleaning=cleaning, armdata=meta, info=info, image_shapes=image_shapes)
 
 
 @dataclass
@@ -86,6 +101,7 @@ class Episode:
     actions: np.ndarray  # (T, A) int64
     dataset: int  # index of its dataset in the list given to pretraining
     index: int  # episode_index within its dataset
+    images: np.ndarray | None = None  # (T, N, 3, h, w) uint8: the policy's cameras, in policy.cameras order
 
     def __len__(self) -> int:
         return len(self.states)
@@ -97,9 +113,11 @@ def _fixed_list(col, dtype) -> np.ndarray:
     return np.asarray(col.values.to_numpy(zero_copy_only=False), dtype=dtype).reshape(-1, width)
 
 
-def load_episodes(meta: DatasetMeta, dataset_id: int = 0, reference: CleaningStats | None = None) -> list[Episode]:
+def load_episodes(meta: DatasetMeta, dataset_id: int = 0, reference: CleaningStats | None = None,
+                  cameras: list[str] | tuple[str, ...] = ()) -> list[Episode]:
     """Every episode of a dataset, in episode order. With `reference` cleaning statistics that differ from the
-    dataset's own, the state is recomputed from the raw sensors with the reference transform."""
+    dataset's own, the state is recomputed from the raw sensors with the reference transform. `cameras`: also
+    decode those cameras' frames into `Episode.images`."""
     files = sorted((meta.root / "data").glob("**/*.parquet"))
     if not files:
         raise DatasetError(f"dataset {meta.root}: no parquet files under data/")
@@ -133,14 +151,64 @@ def load_episodes(meta: DatasetMeta, dataset_id: int = 0, reference: CleaningSta
                                f"[0, {nvec.tolist()})")
         if not np.isfinite(e.states).all():
             raise DatasetError(f"dataset {meta.root}: episode {e.index} has non-finite {OBS_STATE} values")
+    if cameras:
+        missing = [c for c in cameras if c not in meta.image_shapes]
+        if missing:
+            raise DatasetError(f"dataset {meta.root} has no camera {missing} (its cameras: {meta.cameras or 'none'}; "
+                               "build it with --camera.enabled=true --camera.names=[...])")
+        per_cam = [episode_frames(meta, c, {e.index: len(e) for e in episodes}) for c in cameras]
+        for e in episodes:
+            e.images = np.ascontiguousarray(np.stack([f[e.index] for f in per_cam], axis=1).transpose(0, 1, 4, 2, 3))
     return episodes
 
 
-def load_datasets(roots: list[str | Path]) -> tuple[DatasetMeta, list[list[Episode]]]:
+def episode_frames(meta: DatasetMeta, camera: str, lengths: dict[int, int]) -> dict[int, np.ndarray]:
+    """episode_index -> (T, h, w, 3) uint8 frames of one camera. Each video file (episodes back to back) is decoded
+    once, in order; an episode's frames are those at from_timestamp + i / fps."""
+    import av
+
+    key = f"{OBS_IMAGES}.{camera}"
+    cols = ["episode_index", f"videos/{key}/chunk_index", f"videos/{key}/file_index", f"videos/{key}/from_timestamp"]
+    files = sorted((meta.root / "meta" / "episodes").glob("**/*.parquet"))
+    try:
+        rows = pq.read_table(files, columns=cols).to_pylist() if files else []
+    except Exception as e:  # pyarrow raises several types; the message names the column
+        raise DatasetError(f"dataset {meta.root}: cannot read {cols} from meta/episodes: {e}") from e
+    by_file: dict[tuple[int, int], list[tuple[int, float]]] = {}
+    for r in rows:
+        if r["episode_index"] in lengths:
+            by_file.setdefault((r[cols[1]], r[cols[2]]), []).append((r["episode_index"], r[cols[3]]))
+    out: dict[int, np.ndarray] = {}
+    fps = meta.fps
+    for (chunk, file), eps in sorted(by_file.items()):
+        path = meta.root / meta.info["video_path"].format(video_key=key, chunk_index=chunk, file_index=file)
+        frames: dict[int, np.ndarray] = {}  # frame number in the file (round(t * fps)) -> image
+        with av.open(str(path)) as container:
+            stream = container.streams.video[0]
+            stream.thread_type = "AUTO"
+            for f in container.decode(stream):
+                if f.pts is not None:
+                    frames[round(float(f.pts * stream.time_base) * fps)] = f.to_ndarray(format="rgb24")
+        for ep, t0 in eps:
+            first, T = round(t0 * fps), lengths[ep]
+            clip = [frames.get(first + i) for i in range(T)]
+            if any(c is None for c in clip):
+                raise DatasetError(f"dataset {meta.root}: {path.name} lacks frames of episode {ep} "
+                                   f"({sum(c is not None for c in clip)} of {T} from t={t0:.3f} s)")
+            out[ep] = np.stack(clip)
+    missing = sorted(set(lengths) - set(out))
+    if missing:
+        raise DatasetError(f"dataset {meta.root}: meta/episodes has no {key} video for episodes {missing[:8]}")
+    return out
+
+
+def load_datasets(roots: list[str | Path], cameras: list[str] | tuple[str, ...] = ()
+                  ) -> tuple[DatasetMeta, list[list[Episode]]]:
     """Load several datasets for one policy. The first is the reference: its cleaning statistics and command
     codec go into the policy folder. The others must have the same state channels and codec; if their cleaning
     statistics differ, their states are recomputed from the raw sensors with the reference transform, so that
-    every training state is what the policy's preprocessor will produce live."""
+    every training state is what the policy's preprocessor will produce live. `cameras`: every dataset must have
+    them, at one frame size; their frames are loaded too."""
     if not roots:
         raise DatasetError("no dataset given: pass --dataset=PATH (several: --dataset=A --dataset=B)")
     metas = [read_armdata_meta(Path(r)) for r in roots]
@@ -154,7 +222,11 @@ def load_datasets(roots: list[str | Path]) -> tuple[DatasetMeta, list[list[Episo
                                f"({ref.state_names} vs {m.state_names})")
         if ref.cleaning is not None and m.cleaning is not None and m.cleaning.names_in != ref.cleaning.names_in:
             raise DatasetError(f"datasets {ref.root} and {m.root} have different raw sensor channels")
-    return ref, [load_episodes(m, i, ref.cleaning) for i, m in enumerate(metas)]
+    shapes = {(str(m.root), c): m.image_shapes.get(c) for m in metas for c in cameras}
+    if len({s for s in shapes.values() if s is not None}) > 1:
+        raise DatasetError(f"camera frames differ in size across datasets {roots}: {shapes} (one policy takes one "
+                           "frame size)")
+    return ref, [load_episodes(m, i, ref.cleaning, cameras) for i, m in enumerate(metas)]
 
 
 def split_episodes(per_dataset: list[list[Episode]], val_fraction: float,
@@ -181,6 +253,7 @@ class SegmentBatch:
     valid: np.ndarray  # (B, S) bool: real steps (a lane's episode ends mid-segment: the rest is padding)
     reset: np.ndarray  # (B,) bool: the lane starts a new episode (or has run dry): clear its memory first
     changes: np.ndarray | None = None  # (B, S, A) bool: the command differs from the episode's previous one
+    images: np.ndarray | None = None  # (B, S, N, 3, h, w) uint8, when the episodes have camera frames
 
     @property
     def n_valid(self) -> int:
@@ -227,6 +300,8 @@ def iterate_segments(episodes: list[Episode], n_lanes: int, seg_len: int, order:
         valid = np.zeros((B, seg_len), dtype=bool)
         reset = np.zeros(B, dtype=bool)
         changes = np.zeros((B, seg_len, A), dtype=bool) if with_changes else None
+        im0 = episodes[0].images
+        images = None if im0 is None else np.zeros((B, seg_len, *im0.shape[1:]), dtype=np.uint8)
         live = False
         for b in range(B):
             if current[b] < len(lanes[b]) and cursor[b] >= len(episodes[lanes[b][current[b]]]):
@@ -241,6 +316,8 @@ def iterate_segments(episodes: list[Episode], n_lanes: int, seg_len: int, order:
             n = min(seg_len, len(e) - t)
             states[b, :n] = e.states[t:t + n]
             actions[b, :n] = e.actions[t:t + n]
+            if images is not None:
+                images[b, :n] = e.images[t:t + n]
             if changes is not None:
                 changes[b, :n] = change_points(e.actions[max(t - 1, 0):t + n])[-n:]  # (one step of context)
             valid[b, :n] = True
@@ -248,4 +325,4 @@ def iterate_segments(episodes: list[Episode], n_lanes: int, seg_len: int, order:
             live = True
         if not live:
             return
-        yield SegmentBatch(states, actions, valid, reset, changes)
+        yield SegmentBatch(states, actions, valid, reset, changes, images)

@@ -9,14 +9,16 @@ are commented where they happen.
 
 Read top to bottom:
   TXLPolicy         LeRobot wrapper: reset / select_action / forward -> (loss, info), hub-style loading
-  TransformerXL     the core nn.Module: forward(states, memory) -> (logits, memory)
+  TransformerXL     the core nn.Module: forward(states, memory, images) -> (logits, memory)
+  ImageEncoder      optional: camera frame -> features, joined to the state before the input projection
   TXLLayer, RelMultiHeadAttention, PositionwiseFF, GRUGate, SinusoidalEmbedding   its layers
   TXLMemory         per-layer stop-gradient memory of the training forward, with per-lane validity
   TXLStepper        one-step inference with cached keys/values in preallocated ring buffers
   txl_cross_entropy, argmax_commands, rel_shift   pure helpers
 
 Shapes: B lanes (episodes in parallel), T steps in the segment, M memory steps, K = M + T keys, D state width,
-d = d_model, H heads of width dh, C = sum(action_nvec) logits, A = len(action_nvec) action dimensions.
+d = d_model, H heads of width dh, C = sum(action_nvec) logits, A = len(action_nvec) action dimensions,
+N cameras with frames of 3 x h x w (uint8, or float in [0, 1] as LeRobot passes images).
 """
 
 from __future__ import annotations
@@ -75,8 +77,19 @@ class TXLPolicy(PreTrainedPolicy):
 
     @torch.no_grad()
     def select_action(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
-        """One decision per lane: batch[OBS_STATE] (B, D) -> command bins (B, A) int64 (argmax per head)."""
-        return argmax_commands(self.step_logits(batch[OBS_STATE]), self.config.action_nvec)
+        """One decision per lane: batch[OBS_STATE] (B, D) (and each camera's batch[observation.images.<cam>]
+        (B, 3, h, w)) -> command bins (B, A) int64 (argmax per head)."""
+        return argmax_commands(self.step_logits(batch[OBS_STATE], self.images_of(batch)), self.config.action_nvec)
+
+    def images_of(self, batch: dict[str, Tensor]) -> Tensor | None:
+        """The cameras' frames of a batch stacked on a camera axis: (..., 3, h, w) each -> (..., N, 3, h, w)."""
+        if not self.config.cameras:
+            return None
+        missing = [k for k in self.config.image_keys if k not in batch]
+        if missing:
+            raise KeyError(f"this policy sees cameras {self.config.cameras}: the batch lacks {missing} "
+                           f"(keys: {sorted(batch)})")
+        return torch.stack([batch[k] for k in self.config.image_keys], dim=-4)
 
     @torch.no_grad()
     def predict_action_chunk(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
@@ -88,34 +101,38 @@ class TXLPolicy(PreTrainedPolicy):
 
         batch[OBS_STATE] (B, T, D) or (B, D); batch[ACTION] (B, T, A) or (B, A); optional "action_is_pad" (B, T).
         """
-        states, actions = batch[OBS_STATE], batch[ACTION]
+        states, actions, images = batch[OBS_STATE], batch[ACTION], self.images_of(batch)
         if states.dim() == 2:
             states, actions = states[:, None], actions[:, None]
+            images = None if images is None else images[:, None]
         valid = ~batch["action_is_pad"] if "action_is_pad" in batch else None
         if valid is not None and valid.dim() == 1:
             valid = valid[:, None]
-        logits, _ = self.model(states)
+        logits, _ = self.model(states, images=images)
         loss, per_head = txl_cross_entropy(logits, actions, self.config.action_nvec, valid)
         return loss, {"ce": loss.item(), **{f"ce_{i}": v for i, v in enumerate(per_head.tolist())}}
 
     # --- Transformer-XL training and inference -----------------------------------------------------------------
-    def forward_segment(self, states: Tensor, actions: Tensor, valid: Tensor,
-                        memory: TXLMemory | None, weight: Tensor | None = None) -> tuple[Tensor, Tensor, TXLMemory]:
+    def forward_segment(self, states: Tensor, actions: Tensor, valid: Tensor, memory: TXLMemory | None,
+                        weight: Tensor | None = None, images: Tensor | None = None
+                        ) -> tuple[Tensor, Tensor, TXLMemory]:
         """One training segment with recurrence: (loss, per-head CE (A,), memory for the next segment).
 
         states (B, T, D) float; actions (B, T, A) int64; valid (B, T) bool (False = padding after an episode end);
         memory from the previous segment (lanes reset by the caller at episode starts), or None for a fresh one;
-        weight (B, T, A) per-step, per-head loss weights (see `txl_cross_entropy`).
+        weight (B, T, A) per-step, per-head loss weights (see `txl_cross_entropy`); images (B, T, N, 3, h, w) when
+        the policy has cameras.
         """
         if memory is None:
             memory = TXLMemory.empty(self.config, states.size(0), states.device, states.dtype)
-        logits, memory = self.model(states, memory, valid)
+        logits, memory = self.model(states, memory, valid, images)
         loss, per_head = txl_cross_entropy(logits, actions, self.config.action_nvec, valid, weight)
         return loss, per_head, memory
 
     @torch.no_grad()
-    def step_logits(self, states: Tensor) -> Tensor:
-        """One step with the cached memory: states (B, D) -> logits (B, C). Lanes = rows of `states`."""
+    def step_logits(self, states: Tensor, images: Tensor | None = None) -> Tensor:
+        """One step with the cached memory: states (B, D) (and images (B, N, 3, h, w)) -> logits (B, C). Lanes =
+        rows of `states`."""
         if states.dim() != 2:
             raise ValueError(f"select_action takes one observation per lane, {OBS_STATE} of shape (B, D); "
                              f"got {tuple(states.shape)}")
@@ -123,7 +140,7 @@ class TXLPolicy(PreTrainedPolicy):
             self._stepper = TXLStepper(self.model, batch_size=states.size(0))
             self._stepper_version = self._weights_version()
         with torch.inference_mode():
-            return self._stepper.step(states)
+            return self._stepper.step(states, images)
 
     def _weights_version(self) -> tuple:
         # Tensor._version counts in-place writes (optimizer steps, load_state_dict): a cheap "weights changed" test.
@@ -169,7 +186,9 @@ class TransformerXL(nn.Module):
         super().__init__()
         self.config = config
         d, H, dh = config.d_model, config.n_heads, config.d_head
-        self.inp = nn.Linear(config.state_dim, d)  # continuous state -> d (no sqrt(d) scale: not a lookup table)
+        self.encoder = ImageEncoder(config.image_dim) if config.cameras else None
+        n_in = config.state_dim + len(config.cameras) * config.image_dim
+        self.inp = nn.Linear(n_in, d)  # [state, image features] -> d (no sqrt(d) scale: not a lookup table)
         self.pos_emb = SinusoidalEmbedding(d)
         # u and v of Dai et al. 3.3, shared by all layers as in the reference implementation (r_w_bias, r_r_bias)
         self.u = nn.Parameter(torch.randn(H, dh) * 0.02)
@@ -180,9 +199,24 @@ class TransformerXL(nn.Module):
         self.out_norm = nn.LayerNorm(d) if config.gating == "gru" else nn.Identity()
         self.head = nn.Linear(d, sum(config.action_nvec))  # all factorised heads in one matmul, split by nvec
 
-    def forward(self, states: Tensor, memory: TXLMemory | None = None,
-                valid: Tensor | None = None) -> tuple[Tensor, TXLMemory | None]:
-        """states (B, T, D) -> logits (B, T, C) and the next segment's memory (None when memory is None).
+    def inputs(self, states: Tensor, images: Tensor | None = None) -> Tensor:
+        """The input vector of each step: states (..., D) and images (..., N, 3, h, w) -> (..., D + N * image_dim)."""
+        if self.encoder is None:
+            return states
+        if images is None:
+            raise ValueError(f"this model sees cameras {self.config.cameras}: pass their images (..., N, 3, h, w)")
+        n = len(self.config.cameras)
+        if tuple(images.shape[-4:]) != (n, *self.config.image_shape):
+            raise ValueError(f"images have shape {tuple(images.shape)}; expected (..., {n}, "
+                             f"{', '.join(map(str, self.config.image_shape))}) for cameras {self.config.cameras}")
+        lead = images.shape[:-3]  # (..., N)
+        feats = self.encoder(images.reshape(-1, *images.shape[-3:])).view(*lead[:-1], n * self.config.image_dim)
+        return torch.cat([states, feats.to(states.dtype)], dim=-1)
+
+    def forward(self, states: Tensor, memory: TXLMemory | None = None, valid: Tensor | None = None,
+                images: Tensor | None = None) -> tuple[Tensor, TXLMemory | None]:
+        """states (B, T, D) (and images (B, T, N, 3, h, w) with cameras) -> logits (B, T, C) and the next segment's
+        memory (None when memory is None).
 
         Without memory this is a plain causal forward over the T steps (the full-sequence reference for tests and
         the full-recompute baseline). `valid` (B, T) marks real steps; padded ones never enter the memory as keys.
@@ -191,7 +225,7 @@ class TransformerXL(nn.Module):
         if memory is not None:
             memory = memory.trimmed()  # after lane resets, the oldest steps may be invisible to every lane
         M = 0 if memory is None else memory.length
-        h = self.drop(self.inp(states))  # (B, T, d)
+        h = self.drop(self.inp(self.inputs(states, images)))  # (B, T, d)
         # relative distances of the K = M + T keys, oldest first: K-1, ..., 0 (rel_shift aligns them per query)
         pos = torch.arange(M + T - 1, -1, -1, device=states.device, dtype=states.dtype)
         r = self.drop(self.pos_emb(pos))  # (K, d)
@@ -213,6 +247,27 @@ class TransformerXL(nn.Module):
         if valid is None:
             valid = torch.ones(B, T, dtype=torch.bool, device=states.device)
         return logits, memory.update(hids, valid)
+
+
+class ImageEncoder(nn.Module):
+    """A camera frame -> `dim` features: three strided convolutions (no batch norm: a decision must not depend on
+    the batch), a 4 x 4 average pool that keeps where things are, one linear map. Small on purpose: it runs once per
+    decision on one CPU thread."""
+
+    def __init__(self, dim: int, width: int = 32):
+        super().__init__()
+        self.conv = nn.Sequential(
+            nn.Conv2d(3, width // 2, 5, stride=2, padding=2), nn.ReLU(),  # (w/2, h/2, w/2)
+            nn.Conv2d(width // 2, width, 3, stride=2, padding=1), nn.ReLU(),  # (w, h/4, w/4)
+            nn.Conv2d(width, width, 3, stride=2, padding=1), nn.ReLU(),  # (w, h/8, w/8)
+            nn.AdaptiveAvgPool2d(4),  # (w, 4, 4)
+        )
+        self.out = nn.Linear(width * 16, dim)
+
+    def forward(self, frames: Tensor) -> Tensor:
+        """frames (F, 3, h, w), uint8 or float in [0, 1] -> (F, dim)."""
+        x = frames.float() / 255.0 if frames.dtype == torch.uint8 else frames.float()
+        return self.out(self.conv((x - 0.5) * 4.0).flatten(1))  # centred, roughly unit scale
 
 
 class TXLLayer(nn.Module):
@@ -411,6 +466,7 @@ class TXLStepper:
         p = next(model.parameters())
         dev, dt = p.device, p.dtype
         s = 1.0 / math.sqrt(dh)
+        self.inputs = model.inputs  # [state, image features]: the encoder runs once per step, as in training
         with torch.no_grad():
             self.w_inp, self.b_inp = model.inp.weight.t().contiguous(), model.inp.bias.clone()
             dist = torch.arange(W - 1, -1, -1, device=dev, dtype=dt)  # window position w has distance W-1-w
@@ -449,14 +505,15 @@ class TXLStepper:
     def reset(self) -> None:
         self.t = 0  # stale buffer entries stay finite and are masked until overwritten
 
-    def step(self, x: Tensor) -> Tensor:
-        """x (B, D) -> logits (B, C) of this step; appends the step to every layer's key/value buffer."""
+    def step(self, x: Tensor, images: Tensor | None = None) -> Tensor:
+        """x (B, D) (and images (B, N, 3, h, w) with cameras) -> logits (B, C) of this step; appends the step to
+        every layer's key/value buffer."""
         B, H, dh, W, d = self.batch_size, self.H, self.dh, self.W, self.d
         HD = H * dh
         s = self.t % W
         n = self.t + 1  # steps in the window, once >= W the window is full and unmasked
         mask = self._ramp[n:n + W] if n < W else None
-        h = torch.addmm(self.b_inp, x, self.w_inp)  # (B, d)
+        h = torch.addmm(self.b_inp, self.inputs(x, images), self.w_inp)  # (B, d)
         for L in self.layers:
             hin = F.layer_norm(h, (d,), *L["n1"]) if self.gru else h
             proj = torch.addmm(L["b_in"], hin, L["w_in"])  # (B, 4HD) = [(q+u)s | (q+v)s | per head (k | v)]

@@ -188,7 +188,8 @@ def run_epoch(policy, episodes, *, lanes: int, seg_len: int, optimizer=None, gra
                 valid = torch.from_numpy(batch.valid)
                 weight = None if not weighted else torch.from_numpy(
                     np.where(batch.changes, np.float32(change_weight), np.float32(1.0)))
-                loss, per_head, memory = policy.forward_segment(states, actions, valid, memory, weight)
+                images = None if batch.images is None else torch.from_numpy(batch.images)
+                loss, per_head, memory = policy.forward_segment(states, actions, valid, memory, weight, images)
                 if not torch.isfinite(loss):
                     lr = optimizer.param_groups[0]["lr"] if train else None
                     raise TrainingDivergedError(
@@ -331,7 +332,7 @@ def init_weights(policy, folder: Path) -> None:
         init_cfg = load_config(folder)
     except Exception as e:  # noqa: BLE001 - a missing or malformed folder, named in the message
         raise ConfigError(f"init_policy={str(folder)!r} is invalid: allowed a policy folder ({e})") from None
-    arch = ("d_model", "n_layers", "n_heads", "d_head", "d_inner", "gating", "action_nvec")
+    arch = ("d_model", "n_layers", "n_heads", "d_head", "d_inner", "gating", "action_nvec", "cameras", "image_dim")
     diff = [f"{k}: folder {getattr(init_cfg, k)!r}, recipe {getattr(policy.config, k)!r}" for k in arch
             if getattr(init_cfg, k) != getattr(policy.config, k)]
     ours, theirs = policy.config.input_features, init_cfg.input_features
@@ -353,21 +354,28 @@ def pretrain(cfg: PretrainConfig) -> list[dict]:
     from lerobot.utils.random_utils import load_rng_state
 
     from armdata.constants import ACTION, OBS_STATE
-    from policies.txl.data import load_datasets, split_episodes
+    from policies.txl.data import load_datasets, read_armdata_meta, split_episodes
     from policies.txl.modeling_txl import TXLPolicy
     from policies.txl.processor_txl import make_txl_pre_post_processors
 
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     out = Path(cfg.output)
-    ref, per_ds = load_datasets(cfg.dataset)
+    pcfg = cfg.policy
+    cams = read_armdata_meta(Path(cfg.dataset[0])).cameras
+    bad = [c for c in pcfg.cameras if c not in cams]
+    if bad:
+        raise ConfigError(f"policy.cameras={pcfg.cameras!r} is invalid: allowed cameras of the dataset "
+                          f"{cfg.dataset[0]} ({cams or 'it has none: build it with --camera.enabled=true'})")
+    ref, per_ds = load_datasets(cfg.dataset, pcfg.cameras)
     train_eps, val_eps = split_episodes(per_ds, cfg.val_fraction, cfg.seed)
     if not train_eps:
         raise ConfigError(f"dataset={cfg.dataset!r} is invalid: allowed datasets with at least one training "
                           "episode after the validation split")
 
-    pcfg = cfg.policy
-    pcfg.input_features = {OBS_STATE: PolicyFeature(type=FeatureType.STATE, shape=(len(ref.state_names),))}
+    pcfg.input_features = {OBS_STATE: PolicyFeature(type=FeatureType.STATE, shape=(len(ref.state_names),)),
+                           **{k: PolicyFeature(type=FeatureType.VISUAL, shape=ref.image_shapes[c])
+                              for k, c in zip(pcfg.image_keys, pcfg.cameras)}}
     pcfg.output_features = {ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(ref.n_actions,))}
     if pcfg.action_nvec and pcfg.action_nvec != ref.nvec:
         raise ConfigError(f"policy.action_nvec={pcfg.action_nvec!r} is invalid: allowed the dataset's command "

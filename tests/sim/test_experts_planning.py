@@ -17,6 +17,7 @@ from armdata.experts.planning import (
     ValidityChecker,
     clearance_retime,
     detour_paths,
+    detour_points,
     plan_rrt_connect,
 )
 from armdata.rollout import run_expert_episode
@@ -157,6 +158,29 @@ def test_detours_are_ordered_by_tcp_length_and_join_start_to_goal():
     # ordered by the polyline through the via *targets*; IK lands within 2 cm of each
     assert np.all(np.diff(lengths) > -4 * 0.02 - 1e-9)
     assert lengths[0] < lengths[-1]
+
+
+def test_up_first_detours_go_over_before_beside_and_under():
+    p_start, p_goal = np.array([0.4, -0.3, 0.2]), np.array([0.5, 0.3, 0.3])
+    u = (p_goal - p_start) / np.linalg.norm(p_goal - p_start)
+    up = np.array([0.0, 0.0, 1.0]) - u[2] * u
+    up /= np.linalg.norm(up)
+
+    def tier_and_length(pts, fr):  # angle of the first via from "up", in steps of 45 degrees
+        off = pts[0] - (p_start + fr[0] * (p_goal - p_start))
+        poly = [p_start, *pts, p_goal]
+        return (round(np.degrees(np.arccos(np.clip(off @ up / np.linalg.norm(off), -1, 1))) / 45),
+                sum(np.linalg.norm(b - a) for a, b in zip(poly[:-1], poly[1:])))
+
+    plain = [tier_and_length(*c) for c in detour_points(p_start, p_goal, (0.1, 0.2), 8)]
+    ordered = [tier_and_length(*c) for c in detour_points(p_start, p_goal, (0.1, 0.2), 8, up_first=True)]
+    assert len(ordered) == len(plain) == 2 * 8 * 5
+    assert [t for t, _ in ordered] == sorted(t for t, _ in plain)  # same candidates, by tier: 0 (up) ... 4 (under)
+    assert ordered[0][0] == 0 and ordered[-1][0] == 4
+    for tier in range(5):  # within a tier, the shortest first
+        assert np.all(np.diff([n for t, n in ordered if t == tier]) > -1e-12)
+    assert np.all(np.diff([n for _, n in plain]) > -1e-12)  # without up_first: by length alone
+    assert len({t for t, _ in plain[:8]}) > 1
 
 
 def _replays_exactly(env, expert, seeds, methods):
