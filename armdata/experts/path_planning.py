@@ -5,8 +5,9 @@ RRTConnect).
 * Demonstrations a policy can learn: the policy sees the start, the goal position and the obstacles, so the plan
   must be a function of those. Vias (`detour_points`) are plain geometry of the start and goal TCP positions:
   Cartesian plans take the first valid one going over the obstacles (`CART_UP_FIRST`), then beside, then under,
-  the shortest first within each; joint-space detours the shortest valid one; joint-space goal configurations come from position-only IK from the start and
-  IK seeded from it (the task's hidden `goal_q` only as the last resort). (RRT's random paths to goal
+  the shortest first within each; joint-space detours take the shortest valid one. Joint-space goal
+  configurations come from position-only IK from the start and IK seeded from it (the task's hidden `goal_q`
+  only as the last resort). (RRT's random paths to goal
   configurations drawn at random left a Transformer-XL nothing to learn from: 0/50 closed loop after 2000
   demonstrations.)
 * Cartesian plans (`method == "cartesian"`, tried first at every clearance in `CART_MARGINS`): resolved-rate
@@ -115,7 +116,8 @@ class PathPlanningExpert(Expert):
         budget = LONG_PLAN * max(self.env.max_steps - self.env.step_count, 1)
         self.margin, self.plan, self.method = np.nan, np.array([start]), "none"
         self.waypoints, self.wp, self.targets, self.ti = None, 1, None, 0
-        # Cartesian first: straight, else the shortest valid detour, at the widest clearance that has one
+        # Cartesian first: straight, else the first valid detour (over the obstacles first with CART_UP_FIRST),
+        # at the widest clearance that has one
         p_start = self.ik.fk(start)[0]
         cands = [np.zeros((0, 3)), *(pts for pts, _ in detour_points(p_start, task.goal, DETOUR_OFFSETS,
                                                                      DETOUR_DIRECTIONS, up_first=CART_UP_FIRST))]

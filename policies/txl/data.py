@@ -118,6 +118,7 @@ def load_episodes(meta: DatasetMeta, dataset_id: int = 0, reference: CleaningSta
     """Every episode of a dataset, in episode order. With `reference` cleaning statistics that differ from the
     dataset's own, the state is recomputed from the raw sensors with the reference transform. `cameras`: also
     decode those cameras' frames into `Episode.images`."""
+    check_cameras(meta, cameras)
     files = sorted((meta.root / "data").glob("**/*.parquet"))
     if not files:
         raise DatasetError(f"dataset {meta.root}: no parquet files under data/")
@@ -152,14 +153,17 @@ def load_episodes(meta: DatasetMeta, dataset_id: int = 0, reference: CleaningSta
         if not np.isfinite(e.states).all():
             raise DatasetError(f"dataset {meta.root}: episode {e.index} has non-finite {OBS_STATE} values")
     if cameras:
-        missing = [c for c in cameras if c not in meta.image_shapes]
-        if missing:
-            raise DatasetError(f"dataset {meta.root} has no camera {missing} (its cameras: {meta.cameras or 'none'}; "
-                               "build it with --camera.enabled=true --camera.names=[...])")
         per_cam = [episode_frames(meta, c, {e.index: len(e) for e in episodes}) for c in cameras]
         for e in episodes:
             e.images = np.ascontiguousarray(np.stack([f[e.index] for f in per_cam], axis=1).transpose(0, 1, 4, 2, 3))
     return episodes
+
+
+def check_cameras(meta: DatasetMeta, cameras: list[str] | tuple[str, ...]) -> None:
+    """DatasetError unless the dataset has every camera a policy is to see (`policy.cameras`)."""
+    if any(c not in meta.image_shapes for c in cameras):
+        raise DatasetError(f"policy.cameras={list(cameras)!r} is invalid: allowed cameras of the dataset {meta.root} "
+                           f"({meta.cameras or 'it has none: build it with --camera.enabled=true'})")
 
 
 def episode_frames(meta: DatasetMeta, camera: str, lengths: dict[int, int]) -> dict[int, np.ndarray]:
@@ -222,6 +226,8 @@ def load_datasets(roots: list[str | Path], cameras: list[str] | tuple[str, ...] 
                                f"({ref.state_names} vs {m.state_names})")
         if ref.cleaning is not None and m.cleaning is not None and m.cleaning.names_in != ref.cleaning.names_in:
             raise DatasetError(f"datasets {ref.root} and {m.root} have different raw sensor channels")
+    for m in metas:  # every dataset before any is loaded
+        check_cameras(m, cameras)
     shapes = {(str(m.root), c): m.image_shapes.get(c) for m in metas for c in cameras}
     if len({s for s in shapes.values() if s is not None}) > 1:
         raise DatasetError(f"camera frames differ in size across datasets {roots}: {shapes} (one policy takes one "

@@ -354,7 +354,7 @@ def pretrain(cfg: PretrainConfig) -> list[dict]:
     from lerobot.utils.random_utils import load_rng_state
 
     from armdata.constants import ACTION, OBS_STATE
-    from policies.txl.data import load_datasets, read_armdata_meta, split_episodes
+    from policies.txl.data import load_datasets, split_episodes
     from policies.txl.modeling_txl import TXLPolicy
     from policies.txl.processor_txl import make_txl_pre_post_processors
 
@@ -362,11 +362,6 @@ def pretrain(cfg: PretrainConfig) -> list[dict]:
         torch.set_num_threads(cfg.threads)
     out = Path(cfg.output)
     pcfg = cfg.policy
-    cams = read_armdata_meta(Path(cfg.dataset[0])).cameras
-    bad = [c for c in pcfg.cameras if c not in cams]
-    if bad:
-        raise ConfigError(f"policy.cameras={pcfg.cameras!r} is invalid: allowed cameras of the dataset "
-                          f"{cfg.dataset[0]} ({cams or 'it has none: build it with --camera.enabled=true'})")
     ref, per_ds = load_datasets(cfg.dataset, pcfg.cameras)
     train_eps, val_eps = split_episodes(per_ds, cfg.val_fraction, cfg.seed)
     if not train_eps:
