@@ -12,10 +12,11 @@ RRTConnect).
   demonstrations.)
 * Cartesian plans (`method == "cartesian"`, tried first at every clearance in `CART_MARGINS`): resolved-rate
   control of the TCP position (`_cart_step`: damped least squares on joints 1-5, at most `CART_STEP` per step,
-  quantised to the nearest bins, no joint above the cruise bin), heading for the next via until within
-  `VIA_REACHED`, then for the goal. Every command is a function of the current command and a visible target
-  point, and arriving is visible in the TCP position: unlike a joint-space plan, no hidden joint waypoint to
-  stop at. The expert acts by the same feedback, so it replays the checked plan exactly and answers from
+  quantised to the nearest bins, no joint above the cruise bin) along the path start -> vias -> goal, heading for
+  the pure-pursuit point `CART_LOOKAHEAD` ahead of the TCP's nearest point on it (`CART_PURSUIT`; else for each
+  via in turn until within `VIA_REACHED`). Every command is a function of the current command and visible
+  points: unlike a joint-space plan, no hidden joint waypoint to stop at, and with pursuit no hidden "which via
+  is next" either. The expert acts by the same feedback, so it replays the checked plan exactly and answers from
   wherever a perturbed command left the arm.
 * Margin: the obstacles are avoided by `MARGINS[0]` (the servos lag the command, and an imitator wanders
   around the plan); a start configuration closer than that keeps its own clearance nearby (`relax_near`), and if no
@@ -42,6 +43,7 @@ from armdata.envs.path_planning import PathPlanningEnv
 from armdata.experts.base import Expert
 from armdata.experts.ik import IKSolver
 from armdata.experts.planning import (
+    Pursuit,
     ValidityChecker,
     clearance_retime,
     densify,
@@ -70,6 +72,11 @@ CART_MARGINS = MARGINS[:3]  # Cartesian plans are preferred at any of these clea
 # Cartesian vias over the obstacles before beside them (then the shortest): one way round in most episodes, where
 # the shortest detour alone splits them among 8 directions, a choice a policy must learn from the obstacles
 CART_UP_FIRST = True
+# pure pursuit (`Pursuit`): the TCP heads for the point CART_LOOKAHEAD m along the path (start, vias, goal)
+# beyond its own nearest point, so each command is a function of where the arm is and the path, never of which via
+# has been passed (a progress index a memoryless policy cannot see); False: for each via in turn until VIA_REACHED
+CART_PURSUIT = True
+CART_LOOKAHEAD = 0.06  # m
 KEEP_MARGIN = 0.015  # m: under `replan`, the plan is kept while its rest keeps this much (or its own, if less)
 CRUISE = 0.03  # rad per control step: point-to-point motion moves joints at the largest bin not above this
 
@@ -90,6 +97,8 @@ class PathPlanningExpert(Expert):
         self._k = 0  # RRT plans under `replan`: index of the plan step the command is at
         self.targets: np.ndarray | None = None  # Cartesian plans: the TCP targets (vias, then the goal)
         self.ti = 0  # index of the target being approached
+        self.origin = np.zeros(3)  # Cartesian plans: the TCP position the path starts from
+        self.pursuit: Pursuit | None = None  # Cartesian plans with CART_PURSUIT: the path origin -> targets
 
     @property
     def planned(self) -> bool:
@@ -115,7 +124,7 @@ class PathPlanningExpert(Expert):
         seen = [near, *goal_configs(self.ik, start, near, task.goal, shift, rng, IK_SEEDS)[2:]]
         budget = LONG_PLAN * max(self.env.max_steps - self.env.step_count, 1)
         self.margin, self.plan, self.method = np.nan, np.array([start]), "none"
-        self.waypoints, self.wp, self.targets, self.ti = None, 1, None, 0
+        self.waypoints, self.wp, self.targets, self.ti, self.pursuit = None, 1, None, 0, None
         # Cartesian first: straight, else the first valid detour (over the obstacles first with CART_UP_FIRST),
         # at the widest clearance that has one
         p_start = self.ik.fk(start)[0]
@@ -131,7 +140,8 @@ class PathPlanningExpert(Expert):
                     simulated[i] = self._cartesian(start, np.vstack([vias, task.goal[None]]), budget)
                 if simulated[i] is not None and checker.path_valid(simulated[i]):
                     self.margin, self.plan, self.method = margin, simulated[i], "cartesian"
-                    self.targets = np.vstack([vias, task.goal[None]])
+                    self.targets, self.origin = np.vstack([vias, task.goal[None]]), p_start
+                    self.pursuit = self._pursuit(self.targets, p_start)
                     return
         for margin in (*MARGINS, 0.0):
             checker.set_spheres(centres, radii)
@@ -176,30 +186,43 @@ class PathPlanningExpert(Expert):
                 return
         # no plan at any margin: hold still (the episode times out and is reported failed)
 
-    def _cart_step(self, cmd: np.ndarray, ti: int, targets: np.ndarray) -> tuple[int, np.ndarray, float]:
-        """One step of the Cartesian controller from command `cmd` heading for targets[ti]: (target index, the
-        quantised joint step (6,), TCP distance to the target). Resolved-rate control of the TCP position: what
-        to do is a function of the arm's own command and a target point a policy can see or place (the goal, or
-        a via beside the start-goal line), and arriving is visible in the TCP position."""
+    @staticmethod
+    def _pursuit(targets: np.ndarray, origin: np.ndarray) -> Pursuit | None:
+        return Pursuit(np.vstack([origin[None], targets]), CART_LOOKAHEAD) if CART_PURSUIT else None
+
+    def _cart_step(self, cmd: np.ndarray, ti: int, targets: np.ndarray, pursuit: Pursuit | None
+                   ) -> tuple[int, np.ndarray, float]:
+        """One step of the Cartesian controller from command `cmd` along the path to `targets`: (index of the
+        target being approached, the quantised joint step (6,), TCP distance to the point headed for).
+        Resolved-rate control of the TCP position: what to do is a function of the arm's own command and points
+        a policy can see or place (the goal, vias beside the start-goal line). With a `pursuit` path the point
+        headed for is its pure-pursuit point (`ti` is ignored), else targets[ti] until within VIA_REACHED."""
         last = len(targets) - 1
-        dist, dq = self.ik.position_step(cmd, targets[ti], CART_STEP)
-        while ti < last and dist < VIA_REACHED:
-            ti += 1
+        if pursuit is not None:
+            point, ti = pursuit.point(self.ik.fk(cmd)[0])
+            dist, dq = self.ik.position_step(cmd, point, CART_STEP)
+        else:
             dist, dq = self.ik.position_step(cmd, targets[ti], CART_STEP)
+            while ti < last and dist < VIA_REACHED:
+                ti += 1
+                dist, dq = self.ik.position_step(cmd, targets[ti], CART_STEP)
         n = np.abs(dq).max()
         if n > self.cruise:  # near a singularity: slower, never a jump (the cruise bin at most, as ptp plans)
             dq *= self.cruise / n
         return ti, self.codec.deltas[self.codec.encode(dq, False)[:-1]], dist
 
-    def _cartesian(self, start: np.ndarray, targets: np.ndarray, budget: float, ti: int = 0) -> np.ndarray | None:
-        """The commands (T, 6) of the Cartesian controller from `start` through `targets` until the TCP is within
-        STOP_SHORT of the goal tolerance, or None when it does not get there within `budget` steps."""
+    def _cartesian(self, start: np.ndarray, targets: np.ndarray, budget: float, ti: int = 0,
+                   origin: np.ndarray | None = None) -> np.ndarray | None:
+        """The commands (T, 6) of the Cartesian controller from `start` along the path `origin` (default: the TCP
+        at `start`) -> `targets` until the TCP is within STOP_SHORT of the goal tolerance, or None when it does not
+        get there within `budget` steps."""
         p = self.env.physics
+        pursuit = self._pursuit(targets, self.ik.fk(start)[0] if origin is None else origin)
         tol = STOP_SHORT * self.env.task.cfg.goal_tolerance
         cmd = np.array(start, dtype=float)
         out = [cmd.copy()]
         for _ in range(int(budget)):
-            ti, step, dist = self._cart_step(cmd, ti, targets)
+            ti, step, dist = self._cart_step(cmd, ti, targets, pursuit)
             if ti == len(targets) - 1 and dist <= tol:
                 return np.array(out)
             if not step.any():  # stuck short of the target (a joint limit, a singularity)
@@ -256,7 +279,8 @@ class PathPlanningExpert(Expert):
         c.margin = min(self.margin, KEEP_MARGIN)
         c.relax_near(cmd)
         if self.targets is not None:
-            rest = self._cartesian(cmd, self.targets, max(self.env.max_steps - self.env.step_count, 1), self.ti)
+            rest = self._cartesian(cmd, self.targets, max(self.env.max_steps - self.env.step_count, 1), self.ti,
+                                   self.origin)
             return rest is not None and c.path_valid(rest)
         if self.waypoints is not None:
             return c.path_valid(self._ptp(np.array([cmd, *self.waypoints[self.wp:]])))
@@ -267,7 +291,7 @@ class PathPlanningExpert(Expert):
         """Move on to the target, waypoint or (under `replan`) RRT plan step that command `cmd` has reached;
         returns the feedback step from there (None for a plan followed step by step)."""
         if self.targets is not None:
-            self.ti, step, _dist = self._cart_step(cmd, self.ti, self.targets)
+            self.ti, step, _dist = self._cart_step(cmd, self.ti, self.targets, self.pursuit)
             return step
         if self.waypoints is not None:
             while self.wp < len(self.waypoints) - 1 and not self._ptp_step(self.waypoints[self.wp], cmd).any():

@@ -16,6 +16,7 @@ RRTConnect, and a space-time (path-velocity) planner for obstacles moving along 
 
 from __future__ import annotations
 
+import math
 import zlib
 
 import mujoco
@@ -340,6 +341,44 @@ def detour_points(p_start: np.ndarray, p_goal: np.ndarray, offsets: tuple[float,
     candidates.sort(key=lambda c: c[:3])
     for _tier, _length, _n, pts, fr in candidates:
         yield pts, fr
+
+
+class Pursuit:
+    """Pure pursuit along a polyline `poly` (k, 3): `point(x)` is (the point `lookahead` m along it beyond the point
+    of it nearest to x, or its end; the index of the segment that point lies on). A function of x and the path
+    alone: no progress index that a follower would have to remember. Plain float arithmetic: called once per
+    simulated control step (a few segments, where numpy's per-call overhead would dominate)."""
+
+    def __init__(self, poly: np.ndarray, lookahead: float):
+        self.poly = np.asarray(poly, dtype=float)
+        self.lookahead = float(lookahead)
+        self._segs, arc = [], 0.0  # (start, direction, squared length, length, arc length at the start)
+        for a, b in zip(self.poly[:-1].tolist(), self.poly[1:].tolist()):
+            d = (b[0] - a[0], b[1] - a[1], b[2] - a[2])
+            n2 = d[0] * d[0] + d[1] * d[1] + d[2] * d[2]
+            self._segs.append((a, d, max(n2, 1e-18), math.sqrt(n2), arc))
+            arc += math.sqrt(n2)
+        self.length = arc
+
+    def point(self, x: np.ndarray) -> tuple[np.ndarray, int]:
+        x0, x1, x2 = (float(v) for v in x)
+        best, s = math.inf, 0.0
+        for a, d, n2, n, arc in self._segs:
+            e0, e1, e2 = x0 - a[0], x1 - a[1], x2 - a[2]
+            t = min(max((e0 * d[0] + e1 * d[1] + e2 * d[2]) / n2, 0.0), 1.0)
+            r0, r1, r2 = e0 - t * d[0], e1 - t * d[1], e2 - t * d[2]
+            dist2 = r0 * r0 + r1 * r1 + r2 * r2
+            if dist2 < best:
+                best, s = dist2, arc + t * n
+        s += self.lookahead
+        last = len(self._segs) - 1
+        if s >= self.length:
+            return self.poly[-1].copy(), last
+        for j, (a, d, _n2, n, arc) in enumerate(self._segs):
+            if s < arc + n or j == last:
+                f = (s - arc) / max(n, 1e-18)
+                return np.array([a[0] + f * d[0], a[1] + f * d[1], a[2] + f * d[2]]), j
+        raise AssertionError("unreachable")
 
 
 def detour_paths(ik: IKSolver, start: np.ndarray, goal: np.ndarray, offsets: tuple[float, ...], n_dirs: int,

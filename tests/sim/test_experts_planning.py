@@ -12,6 +12,7 @@ from armdata.experts import path_planning as pp
 from armdata.experts.ik import IKSolver
 from armdata.experts.planning import (
     ArmGeometry,
+    Pursuit,
     SegmentObstacles,
     SpaceTimePlanner,
     ValidityChecker,
@@ -183,6 +184,24 @@ def test_up_first_detours_go_over_before_beside_and_under():
     assert len({t for t, _ in plain[:8]}) > 1
 
 
+def test_pursuit_runs_lookahead_along_the_path_from_the_nearest_point():
+    poly = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [1.0, 1.0, 0.0]])  # an L, 2 m long
+    point, seg = Pursuit(poly, 0.1).point(np.array([0.3, 0.2, 0.0]))  # nearest (0.3, 0, 0): 0.1 m on
+    np.testing.assert_allclose(point, [0.4, 0.0, 0.0])
+    assert seg == 0
+    point, seg = Pursuit(poly, 0.2).point(np.array([0.95, -0.1, 0.0]))  # round the corner onto segment 1
+    np.testing.assert_allclose(point, [1.0, 0.15, 0.0])
+    assert seg == 1
+    point, seg = Pursuit(poly, 0.1).point(np.array([1.2, 0.95, 0.0]))  # past the end: the end itself
+    np.testing.assert_allclose(point, [1.0, 1.0, 0.0])
+    assert seg == 1
+    # no progress index: the same position gives the same point whatever came before
+    path = Pursuit(poly, 0.3)
+    a = path.point(np.array([0.5, 0.1, 0.0]))[0]
+    path.point(np.array([1.0, 0.9, 0.0]))
+    np.testing.assert_array_equal(a, path.point(np.array([0.5, 0.1, 0.0]))[0])
+
+
 def _replays_exactly(env, expert, seeds, methods):
     """For each seed whose plan is made by one of `methods`: every planned step is one bin per joint, and acting
     by feedback reproduces the checked plan command for command. Returns the seeds checked."""
@@ -210,6 +229,7 @@ def _replays_exactly(env, expert, seeds, methods):
 
 
 def test_cartesian_plans_step_in_bins_pass_their_vias_and_are_replayed_exactly():
+    assert pp.CART_PURSUIT
     env = make_env(EnvConfig(task=task_config("path_planning")))
     expert = make_expert(env)
     assert len(_replays_exactly(env, expert, range(6), ("cartesian",))) >= 4  # the preferred kind of plan
@@ -226,6 +246,12 @@ def test_cartesian_plans_step_in_bins_pass_their_vias_and_are_replayed_exactly()
             assert len(near), (seed, via)
             k += int(near[0])
         assert np.linalg.norm(tcp[-1] - env.task.goal) <= pp.STOP_SHORT * env.task.cfg.goal_tolerance + 1e-9
+        # pure pursuit: each planned step is a function of the command and the path, whatever the progress index
+        last = len(expert.targets) - 1
+        for k in range(len(expert.plan) - 1):
+            for ti in (0, last):
+                step = expert._cart_step(expert.plan[k], ti, expert.targets, expert.pursuit)[1]
+                np.testing.assert_allclose(expert.plan[k] + step, expert.plan[k + 1], atol=1e-12)
 
 
 def test_point_to_point_plans_step_one_bin_per_joint_and_are_replayed_exactly(monkeypatch):
