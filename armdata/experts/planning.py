@@ -12,6 +12,8 @@ RRTConnect, and a space-time (path-velocity) planner for obstacles moving along 
 * `SpaceTimePlanner`: path-velocity decomposition. Along a fixed joint path it searches (control step, path
   index) for the earliest arrival, moving forward, waiting or backing up, checking each state against the
   obstacles over a time window around it (the substeps the command is active for, plus the servo lag).
+* `detour_points` / `Pursuit`: candidate vias beside the straight TCP line, and pure pursuit along a TCP path
+  (where to head from a position, without a progress index), for the Cartesian plans.
 """
 
 from __future__ import annotations
