@@ -45,17 +45,26 @@ class IKSolver:
         """Resolved-rate control: (TCP distance to `target` at q, the damped least-squares joint step (6,) that
         moves the TCP towards it by at most `max_dist`), with the first `n_joints` joints (5: joint 6 only spins
         the tool about its axis)."""
+        return self.dls_step(*self.tcp_jacobian(q, n_joints), target, max_dist)
+
+    def tcp_jacobian(self, q: np.ndarray, n_joints: int = 5) -> tuple[np.ndarray, np.ndarray]:
+        """(TCP position (3,), its position Jacobian (3, n_joints) in the first n_joints joints) at q: one
+        kinematics pass, for a caller that picks the target from where the TCP is (then `dls_step`)."""
         p, d = self.p, self.data
         d.qpos[p.qpos_idx] = q
         mujoco.mj_kinematics(p.model, d)
         mujoco.mj_comPos(p.model, d)
-        e = target - d.site_xpos[p.tcp]
+        mujoco.mj_jacSite(p.model, d, self._jacp, self._jacr, p.tcp)
+        return d.site_xpos[p.tcp].copy(), self._jacp[:, p.dof_idx][:, :n_joints]
+
+    def dls_step(self, tcp: np.ndarray, J: np.ndarray, target: np.ndarray, max_dist: float
+                 ) -> tuple[float, np.ndarray]:
+        """`position_step` from the TCP position and Jacobian of `tcp_jacobian`."""
+        e = target - tcp
         dist = float(np.linalg.norm(e))
         v = e if dist <= max_dist else e * (max_dist / dist)
-        mujoco.mj_jacSite(p.model, d, self._jacp, self._jacr, p.tcp)
-        J = self._jacp[:, p.dof_idx][:, :n_joints]
-        dq = np.zeros(len(p.dof_idx))
-        dq[:n_joints] = J.T @ np.linalg.solve(J @ J.T + self.damping**2 * np.eye(3), v)
+        dq = np.zeros(len(self.p.dof_idx))
+        dq[:J.shape[1]] = J.T @ np.linalg.solve(J @ J.T + self.damping**2 * np.eye(3), v)
         return dist, dq
 
     def solve(self, pos: np.ndarray, quat: np.ndarray | None, q0: np.ndarray, iters: int = 50,

@@ -97,8 +97,7 @@ class PathPlanningExpert(Expert):
         self._k = 0  # RRT plans under `replan`: index of the plan step the command is at
         self.targets: np.ndarray | None = None  # Cartesian plans: the TCP targets (vias, then the goal)
         self.ti = 0  # index of the target being approached
-        self.origin = np.zeros(3)  # Cartesian plans: the TCP position the path starts from
-        self.pursuit: Pursuit | None = None  # Cartesian plans with CART_PURSUIT: the path origin -> targets
+        self.pursuit: Pursuit | None = None  # Cartesian plans with CART_PURSUIT: the path from the start TCP
 
     @property
     def planned(self) -> bool:
@@ -140,7 +139,7 @@ class PathPlanningExpert(Expert):
                     simulated[i] = self._cartesian(start, np.vstack([vias, task.goal[None]]), budget)
                 if simulated[i] is not None and checker.path_valid(simulated[i]):
                     self.margin, self.plan, self.method = margin, simulated[i], "cartesian"
-                    self.targets, self.origin = np.vstack([vias, task.goal[None]]), p_start
+                    self.targets = np.vstack([vias, task.goal[None]])
                     self.pursuit = self._pursuit(self.targets, p_start)
                     return
         for margin in (*MARGINS, 0.0):
@@ -198,9 +197,10 @@ class PathPlanningExpert(Expert):
         a policy can see or place (the goal, vias beside the start-goal line). With a `pursuit` path the point
         headed for is its pure-pursuit point (`ti` is ignored), else targets[ti] until within VIA_REACHED."""
         last = len(targets) - 1
-        if pursuit is not None:
-            point, ti = pursuit.point(self.ik.fk(cmd)[0])
-            dist, dq = self.ik.position_step(cmd, point, CART_STEP)
+        if pursuit is not None:  # the point depends on where the TCP is: one kinematics pass for both
+            tcp, J = self.ik.tcp_jacobian(cmd)
+            point, ti = pursuit.point(tcp)
+            dist, dq = self.ik.dls_step(tcp, J, point, CART_STEP)
         else:
             dist, dq = self.ik.position_step(cmd, targets[ti], CART_STEP)
             while ti < last and dist < VIA_REACHED:
@@ -212,12 +212,13 @@ class PathPlanningExpert(Expert):
         return ti, self.codec.deltas[self.codec.encode(dq, False)[:-1]], dist
 
     def _cartesian(self, start: np.ndarray, targets: np.ndarray, budget: float, ti: int = 0,
-                   origin: np.ndarray | None = None) -> np.ndarray | None:
-        """The commands (T, 6) of the Cartesian controller from `start` along the path `origin` (default: the TCP
-        at `start`) -> `targets` until the TCP is within STOP_SHORT of the goal tolerance, or None when it does not
-        get there within `budget` steps."""
+                   pursuit: Pursuit | None = None) -> np.ndarray | None:
+        """The commands (T, 6) of the Cartesian controller from `start` through `targets` (along `pursuit`'s path;
+        by default, with CART_PURSUIT, the one from the TCP at `start`) until the TCP is within STOP_SHORT of the
+        goal tolerance, or None when it does not get there within `budget` steps."""
         p = self.env.physics
-        pursuit = self._pursuit(targets, self.ik.fk(start)[0] if origin is None else origin)
+        if pursuit is None and CART_PURSUIT:
+            pursuit = self._pursuit(targets, self.ik.fk(start)[0])
         tol = STOP_SHORT * self.env.task.cfg.goal_tolerance
         cmd = np.array(start, dtype=float)
         out = [cmd.copy()]
@@ -280,7 +281,7 @@ class PathPlanningExpert(Expert):
         c.relax_near(cmd)
         if self.targets is not None:
             rest = self._cartesian(cmd, self.targets, max(self.env.max_steps - self.env.step_count, 1), self.ti,
-                                   self.origin)
+                                   self.pursuit)
             return rest is not None and c.path_valid(rest)
         if self.waypoints is not None:
             return c.path_valid(self._ptp(np.array([cmd, *self.waypoints[self.wp:]])))
