@@ -1,6 +1,15 @@
-"""PathPlanning expert: a path around the (static) obstacles, preferably a Cartesian one (the TCP driven straight
-to the goal or through vias beside the start-goal line), else a joint-space one (straight, a detour, or OMPL
-RRTConnect).
+"""PathPlanning expert: optionally a reactive field first, else a path around the (static) obstacles, preferably a
+Cartesian one (the TCP driven straight to the goal or through vias beside the start-goal line), else a joint-space
+one (straight, a detour, or OMPL RRTConnect).
+
+* The field (`method == "field"`, with `FIELD_FIRST`, off by default; `armdata.experts.field`): the TCP's
+  attractor to the goal, modulated around the obstacles, plus repulsion of every arm geom from obstacles, table
+  and the arm itself, one damped-least-squares step per control step. No plan, no choice among candidate paths:
+  each command is a continuous function of the command, the goal and the obstacles. It is simulated from the start
+  and kept when it reaches the goal keeping `FIELD_MARGIN` (93 % of scenes); it stalls where the arm is wedged
+  between obstacles, and those scenes are planned as below. Under `replan` a field episode is never replanned:
+  the field's answer is the label of every state. (Built to be easier to imitate than a choice among paths, it
+  was not: see FIELD_FIRST.)
 
 * Demonstrations a policy can learn: the policy sees the start, the goal position and the obstacles, so the plan
   must be a function of those. Vias (`detour_points`) are plain geometry of the start and goal TCP positions:
@@ -41,6 +50,7 @@ import numpy as np
 
 from armdata.envs.path_planning import PathPlanningEnv
 from armdata.experts.base import Expert
+from armdata.experts.field import ObstacleField
 from armdata.experts.ik import IKSolver
 from armdata.experts.planning import (
     Pursuit,
@@ -77,6 +87,13 @@ CART_UP_FIRST = True
 # has been passed (a progress index a memoryless policy cannot see); False: for each via in turn until VIA_REACHED
 CART_PURSUIT = True
 CART_LOOKAHEAD = 0.06  # m
+# the reactive field first (`ObstacleField`): every command a continuous function of the command, the goal and the
+# obstacles, simulated from the start and kept when it reaches the goal keeping FIELD_MARGIN; else a plan as below.
+# Off by default: a memoryless policy imitated it worse than the plans (3/100 against 24/100 at 6000 episodes; the
+# field's paths pass within 1 cm of obstacles where the plans keep 6 cm first, and its labels generalise no better)
+FIELD_FIRST = False
+FIELD_MARGIN = 0.01  # m
+FIELD_BUDGET = 0.9  # of the steps left: slower than LONG_PLAN's share, a field path is still preferred
 KEEP_MARGIN = 0.015  # m: under `replan`, the plan is kept while its rest keeps this much (or its own, if less)
 CRUISE = 0.03  # rad per control step: point-to-point motion moves joints at the largest bin not above this
 
@@ -98,6 +115,7 @@ class PathPlanningExpert(Expert):
         self.targets: np.ndarray | None = None  # Cartesian plans: the TCP targets (vias, then the goal)
         self.ti = 0  # index of the target being approached
         self.pursuit: Pursuit | None = None  # Cartesian plans with CART_PURSUIT: the path from the start TCP
+        self.field = ObstacleField(env.physics)
 
     @property
     def planned(self) -> bool:
@@ -108,11 +126,15 @@ class PathPlanningExpert(Expert):
         self._plan_from(self.env.command.copy())
 
     def _plan_from(self, start: np.ndarray) -> None:
-        task, p, checker = self.env.task, self.env.physics, self.checker
-        centres, _ = task.obstacles
-        # the radius MuJoCo collides with (the task's radius plus any SimConfig.obstacle_margin)
-        radii = p.model.geom_size[p.obstacle_geoms[: len(centres)], 0].copy()
+        task, checker = self.env.task, self.checker
+        centres, radii = self._obstacles()
         self._k = 0
+        self.margin, self.plan, self.method = np.nan, np.array([start]), "none"
+        self.waypoints, self.wp, self.targets, self.ti, self.pursuit = None, 1, None, 0, None
+        self.field.set_obstacles(centres)
+        if FIELD_FIRST and (cmds := self._field_plan(start)) is not None:
+            self.margin, self.plan, self.method = FIELD_MARGIN, cmds, "field"
+            return
         seed = episode_seed(start, task.goal, centres, radii)
         shift = GOAL_SHIFT * task.cfg.goal_tolerance
         rng = np.random.default_rng(seed)
@@ -122,8 +144,6 @@ class PathPlanningExpert(Expert):
         near[5] = start[5]
         seen = [near, *goal_configs(self.ik, start, near, task.goal, shift, rng, IK_SEEDS)[2:]]
         budget = LONG_PLAN * max(self.env.max_steps - self.env.step_count, 1)
-        self.margin, self.plan, self.method = np.nan, np.array([start]), "none"
-        self.waypoints, self.wp, self.targets, self.ti, self.pursuit = None, 1, None, 0, None
         # Cartesian first: straight, else the first valid detour (over the obstacles first with CART_UP_FIRST),
         # at the widest clearance that has one
         p_start = self.ik.fk(start)[0]
@@ -185,6 +205,55 @@ class PathPlanningExpert(Expert):
                 return
         # no plan at any margin: hold still (the episode times out and is reported failed)
 
+    def _obstacles(self) -> tuple[np.ndarray, np.ndarray]:
+        """The obstacles' centres (n, 3) and the radii MuJoCo collides with (the task's radius plus any
+        SimConfig.obstacle_margin)."""
+        p = self.env.physics
+        centres = self.env.task.obstacles[0]
+        return centres, p.model.geom_size[p.obstacle_geoms[: len(centres)], 0].copy()
+
+    def _field_plan(self, start: np.ndarray) -> np.ndarray | None:
+        """The field's commands from `start` when they reach the goal in FIELD_BUDGET of the steps left and keep
+        FIELD_MARGIN from the obstacles (or the start's own clearance near it), else None."""
+        self.checker.set_spheres(*self._obstacles())
+        self.checker.margin = FIELD_MARGIN
+        self.checker.relax_near(start)
+        cmds = self._field_path(start, FIELD_BUDGET * max(self.env.max_steps - self.env.step_count, 1))
+        return cmds if cmds is not None and self.checker.path_valid(cmds) else None
+
+    def _field_step(self, cmd: np.ndarray) -> tuple[np.ndarray, float]:
+        """(the field's quantised joint step (6,) from command `cmd`, TCP distance to the goal)."""
+        dq5, dist = self.field.step(cmd, self.env.task.goal)
+        dq = np.zeros(6)
+        dq[:5] = dq5
+        n = np.abs(dq).max()
+        if n > self.cruise:  # the cruise bin at most, as every other plan
+            dq *= self.cruise / n
+        return self.codec.deltas[self.codec.encode(dq, False)[:-1]], dist
+
+    def _field_path(self, start: np.ndarray, budget: float) -> np.ndarray | None:
+        """The commands (T, 6) the field gives from `start` until the TCP is within STOP_SHORT of the goal
+        tolerance, or None when it stalls or does not get there within `budget` steps."""
+        return self._feedback_path(start, budget, self._field_step)
+
+    def _feedback_path(self, start: np.ndarray, budget: float, step_fn) -> np.ndarray | None:
+        """The commands (T, 6) of feedback `step_fn(cmd) -> (quantised step (6,), TCP distance to the goal, or inf
+        while heading for a via)` from `start` until that distance is within STOP_SHORT of the goal tolerance, or
+        None when a step is zero first (stuck: a joint limit, a singularity, a stall) or `budget` steps pass."""
+        p = self.env.physics
+        tol = STOP_SHORT * self.env.task.cfg.goal_tolerance
+        cmd = np.array(start, dtype=float)
+        out = [cmd.copy()]
+        for _ in range(int(budget)):
+            step, dist = step_fn(cmd)
+            if dist <= tol:
+                return np.array(out)
+            if not step.any():
+                return None
+            cmd = np.clip(cmd + step, p.joint_low, p.joint_high)
+            out.append(cmd.copy())
+        return None
+
     @staticmethod
     def _pursuit(targets: np.ndarray, origin: np.ndarray) -> Pursuit | None:
         return Pursuit(np.vstack([origin[None], targets]), CART_LOOKAHEAD) if CART_PURSUIT else None
@@ -216,21 +285,16 @@ class PathPlanningExpert(Expert):
         """The commands (T, 6) of the Cartesian controller from `start` through `targets` (along `pursuit`'s path;
         by default, with CART_PURSUIT, the one from the TCP at `start`) until the TCP is within STOP_SHORT of the
         goal tolerance, or None when it does not get there within `budget` steps."""
-        p = self.env.physics
         if pursuit is None and CART_PURSUIT:
             pursuit = self._pursuit(targets, self.ik.fk(start)[0])
-        tol = STOP_SHORT * self.env.task.cfg.goal_tolerance
-        cmd = np.array(start, dtype=float)
-        out = [cmd.copy()]
-        for _ in range(int(budget)):
-            ti, step, dist = self._cart_step(cmd, ti, targets, pursuit)
-            if ti == len(targets) - 1 and dist <= tol:
-                return np.array(out)
-            if not step.any():  # stuck short of the target (a joint limit, a singularity)
-                return None
-            cmd = np.clip(cmd + step, p.joint_low, p.joint_high)
-            out.append(cmd.copy())
-        return None
+        last = len(targets) - 1
+
+        def step(cmd: np.ndarray) -> tuple[np.ndarray, float]:
+            nonlocal ti
+            ti, dq, dist = self._cart_step(cmd, ti, targets, pursuit)
+            return dq, dist if ti == last else np.inf
+
+        return self._feedback_path(start, budget, step)
 
     def _ptp_valid(self, path: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
         """(per-step command targets, path) of the point-to-point motion along a joint path, or None where that
@@ -275,6 +339,8 @@ class PathPlanningExpert(Expert):
         """Whether the rest of the plan, from command `cmd`, keeps KEEP_MARGIN (or the plan's own smaller margin;
         close to an obstacle: moves away from it). Less than the plan's margin, so that a small deviation is
         answered by the same plan: labels stay consistent and replanning (~0.5 s) stays rare."""
+        if self.method == "field":  # the field answers every state: its labels stay one function of the state
+            return True
         c = self.checker
         c.anchors = c.anchors[:1]  # the plan's own start anchor, if any
         c.margin = min(self.margin, KEEP_MARGIN)
@@ -291,6 +357,8 @@ class PathPlanningExpert(Expert):
     def _advance(self, cmd: np.ndarray) -> np.ndarray | None:
         """Move on to the target, waypoint or (under `replan`) RRT plan step that command `cmd` has reached;
         returns the feedback step from there (None for a plan followed step by step)."""
+        if self.method == "field":
+            return self._field_step(cmd)[0]
         if self.targets is not None:
             self.ti, step, _dist = self._cart_step(cmd, self.ti, self.targets, self.pursuit)
             return step
