@@ -8,8 +8,8 @@ the obstacles alone, with no plan and no progress kept between steps.
   (`up`), so that symmetric scenes do not stall.
 * Whole arm: every arm geom within `influence` m of an obstacle or the table, and every pair of arm parts (or
   arm and base) MuJoCo would collide within `self_influence` m, adds a soft row asking their nearest points to
-  move apart along the normal, harder the closer they are; one damped-least-squares solve of the TCP row and these rows
-  over joints 1-5 gives the joint step (joint 6 only spins the tool).
+  move apart along the normal, harder the closer they are; one damped-least-squares solve of the TCP row and
+  these rows over joints 1-5 gives the joint step (joint 6 only spins the tool).
 
 Why it exists: a memoryless policy imitates a function of what it observes, and a planner that picks one of many
 candidate paths per scene is a discontinuous function of the obstacles. This field is continuous in the command and
@@ -43,7 +43,7 @@ class FieldParams:
     up: float = 1.5  # preference for the way over an obstacle met head on
 
 
-def modulate(x: np.ndarray, v: np.ndarray, centres: np.ndarray, radii: np.ndarray, up: float = 1.0
+def modulate(x: np.ndarray, v: np.ndarray, centres: np.ndarray, radii: np.ndarray, up: float = 1.5
              ) -> np.ndarray:
     """The velocity v (3,) at point x (3,) modulated around spheres (n, 3), (n,) (x outside them), its length
     kept. Khansari-Zadeh & Billard 2012: per sphere k, M_k = E diag(1 - w_k / G_k, 1 + w_k / G_k, same) E^T in its
@@ -59,17 +59,13 @@ def modulate(x: np.ndarray, v: np.ndarray, centres: np.ndarray, radii: np.ndarra
     out = np.array(v, dtype=float)
     for k in range(len(radii)):
         others = np.arange(len(radii)) != k
-        w = float(np.prod(g1[others] / (g1[k] + g1[others])))
+        inv = float(np.prod(g1[others] / (g1[k] + g1[others]))) / gamma[k]  # w_k / G_k
         n = diff[k] / dist[k]
-        a = _UP if abs(n[2]) < 0.9 else np.array([1.0, 0.0, 0.0])
-        e1 = np.cross(n, a)
-        e1 /= np.linalg.norm(e1)
-        E = np.stack([n, e1, np.cross(n, e1)], axis=1)  # (3, 3): normal, two tangents
-        inv = w / gamma[k]
         vn = float(out @ n)
-        lam = np.array([1.0 - inv if vn < 0 else 1.0, 1.0 + inv, 1.0 + inv])
+        lam_n, lam_t = (1.0 - inv if vn < 0 else 1.0), 1.0 + inv
         norm = float(np.linalg.norm(out))
-        new = E @ (lam * (E.T @ out))
+        # both tangents share one eigenvalue: E diag(lam_n, lam_t, lam_t) E^T = lam_t I + (lam_n - lam_t) n n^T
+        new = lam_t * out + (lam_n - lam_t) * vn * n
         head_on = -vn / (norm + 1e-12)  # 1: heading straight for the centre
         t_up = _UP - n[2] * n  # the tangent towards +z
         if head_on > 0 and np.linalg.norm(t_up) > 1e-6:
