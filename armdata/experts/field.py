@@ -26,6 +26,7 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
+from armdata.experts.ik import IKSolver
 from armdata.sim.physics import ArmPhysics
 
 _UP = np.array([0.0, 0.0, 1.0])
@@ -81,7 +82,10 @@ class ObstacleField:
     def __init__(self, physics: ArmPhysics, params: FieldParams | None = None, n_joints: int = 5):
         self.p = physics
         self.params = params or FieldParams()
-        self.data = mujoco.MjData(physics.model)  # scratch: never touches the episode's data
+        self.ik = IKSolver(physics)  # the TCP's kinematics; its scratch data also holds the obstacles placed here
+        self.data = self.ik.data
+        self.data.qpos[physics.finger_qpos: physics.finger_qpos + 2] = physics.finger_open
+        self.n_joints = n_joints
         self.arm_geoms = np.flatnonzero(physics.is_arm_geom)
         self.table = physics.model.geom("table").id
         self.self_pairs = self._self_pairs(physics.model)
@@ -122,14 +126,9 @@ class ObstacleField:
 
     def step(self, q: np.ndarray, goal: np.ndarray) -> tuple[np.ndarray, float]:
         """(joint step (n_joints,) from configuration q towards TCP goal `goal`, TCP distance to it)."""
-        p, m, d, cfg = self.p, self.p.model, self.data, self.params
-        d.qpos[p.qpos_idx] = q
-        d.qpos[p.finger_qpos: p.finger_qpos + 2] = p.finger_open
-        mujoco.mj_kinematics(m, d)
-        mujoco.mj_comPos(m, d)
-        mujoco.mj_jacSite(m, d, self._jac, None, p.tcp)
-        rows = [self._jac[:, self.cols].copy()]  # the TCP's Jacobian (3, J)
-        tcp = d.site_xpos[p.tcp].copy()
+        m, d, cfg = self.p.model, self.data, self.params
+        tcp, J = self.ik.tcp_jacobian(q, self.n_joints)  # leaves d at q, as the distances below need
+        rows = [J]  # the TCP's Jacobian (3, J)
         v = goal - tcp
         dist = float(np.linalg.norm(v))
         v = v * min(1.0, cfg.step / max(dist, 1e-12))

@@ -131,7 +131,6 @@ class PathPlanningExpert(Expert):
         self._k = 0
         self.margin, self.plan, self.method = np.nan, np.array([start]), "none"
         self.waypoints, self.wp, self.targets, self.ti, self.pursuit = None, 1, None, 0, None
-        self.field.set_obstacles(centres)
         if FIELD_FIRST and (cmds := self._field_plan(start)) is not None:
             self.margin, self.plan, self.method = FIELD_MARGIN, cmds, "field"
             return
@@ -215,7 +214,9 @@ class PathPlanningExpert(Expert):
     def _field_plan(self, start: np.ndarray) -> np.ndarray | None:
         """The field's commands from `start` when they reach the goal in FIELD_BUDGET of the steps left and keep
         FIELD_MARGIN from the obstacles (or the start's own clearance near it), else None."""
-        self.checker.set_spheres(*self._obstacles())
+        centres, radii = self._obstacles()
+        self.field.set_obstacles(centres)
+        self.checker.set_spheres(centres, radii)
         self.checker.margin = FIELD_MARGIN
         self.checker.relax_near(start)
         cmds = self._field_path(start, FIELD_BUDGET * max(self.env.max_steps - self.env.step_count, 1))
@@ -226,10 +227,15 @@ class PathPlanningExpert(Expert):
         dq5, dist = self.field.step(cmd, self.env.task.goal)
         dq = np.zeros(6)
         dq[:5] = dq5
+        return self._quantised(dq), dist
+
+    def _quantised(self, dq: np.ndarray) -> np.ndarray:
+        """A resolved-rate joint step (6,) as the bins nearest to it, scaled first so that no joint exceeds the
+        cruise bin (near a singularity: slower, never a jump, as point-to-point plans)."""
         n = np.abs(dq).max()
-        if n > self.cruise:  # the cruise bin at most, as every other plan
-            dq *= self.cruise / n
-        return self.codec.deltas[self.codec.encode(dq, False)[:-1]], dist
+        if n > self.cruise:
+            dq = dq * (self.cruise / n)
+        return self.codec.deltas[self.codec.encode(dq, False)[:-1]]
 
     def _field_path(self, start: np.ndarray, budget: float) -> np.ndarray | None:
         """The commands (T, 6) the field gives from `start` until the TCP is within STOP_SHORT of the goal
@@ -275,10 +281,7 @@ class PathPlanningExpert(Expert):
             while ti < last and dist < VIA_REACHED:
                 ti += 1
                 dist, dq = self.ik.position_step(cmd, targets[ti], CART_STEP)
-        n = np.abs(dq).max()
-        if n > self.cruise:  # near a singularity: slower, never a jump (the cruise bin at most, as ptp plans)
-            dq *= self.cruise / n
-        return ti, self.codec.deltas[self.codec.encode(dq, False)[:-1]], dist
+        return ti, self._quantised(dq), dist
 
     def _cartesian(self, start: np.ndarray, targets: np.ndarray, budget: float, ti: int = 0,
                    pursuit: Pursuit | None = None) -> np.ndarray | None:
