@@ -27,3 +27,5 @@ policy:
   cameras: []                 # dataset cameras whose frames the policy sees, e.g. [front] (datasets built with
                               # --camera.enabled=true); each passes a small CNN into image_dim features
   image_dim: 32
+  set_inputs: []              # numbered channel groups pooled by one shared encoder, e.g. [obstacle] (DeepSets)
+  set_dim: 64

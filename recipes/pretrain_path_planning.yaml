@@ -27,3 +27,5 @@ policy:
   cameras: []                 # dataset cameras whose frames the policy sees, e.g. [front] (datasets built with
                               # --camera.enabled=true); each passes a small CNN into image_dim features
   image_dim: 32
+  set_inputs: [obstacle]      # obstacle slots pooled by one shared encoder (DeepSets): 38 -> 55 / 200 closed loop
+  set_dim: 64

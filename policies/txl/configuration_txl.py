@@ -12,6 +12,7 @@ reach at 10 Hz = 990 steps).
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass, field
 
 from lerobot.configs import NormalizationMode, PreTrainedConfig
@@ -48,6 +49,17 @@ class TXLConfig(PreTrainedConfig):
     # and its `image_dim` features join the state vector before the input projection. [] = state only
     cameras: list[str] = field(default_factory=list)
     image_dim: int = 32  # features per camera frame
+
+    # --- unordered inputs (optional) ------------------------------------------------------------------------------
+    # numbered state-channel groups that form a set, by name prefix: [obstacle] makes obstacle0.*, obstacle1.*, ...
+    # the elements of one set. Each element, with the rest of the state as context, passes one shared encoder and
+    # the results are pooled (mean and max; DeepSets, Zaheer et al. 2017), so what is learnt about an obstacle in one
+    # slot holds in every slot. The pooled 2 * set_dim features join the input vector. [] = none
+    set_inputs: list[str] = field(default_factory=list)
+    set_dim: int = 64  # features per element
+    # state indices of each element (one row per element), filled from the dataset's channel names by
+    # `armdata pretrain` (`set_index_from_names`)
+    set_index: list[list[int]] = field(default_factory=list)
 
     # --- inputs and outputs (filled from the dataset by `armdata pretrain`, or by lerobot's make_policy) -------------
     # Classes per action dimension: K command bins per joint, then 2 for the gripper (CommandCodec.nvec).
@@ -87,6 +99,14 @@ class TXLConfig(PreTrainedConfig):
               "a list of distinct camera names of the dataset (e.g. [front]), or []")
         check(isinstance(self.image_dim, int) and not isinstance(self.image_dim, bool) and self.image_dim >= 1,
               "policy.image_dim", self.image_dim, "an integer >= 1")
+        check(isinstance(self.set_inputs, list) and all(isinstance(p, str) and p for p in self.set_inputs),
+              "policy.set_inputs", self.set_inputs, "a list of state-channel prefixes (e.g. [obstacle]), or []")
+        check(isinstance(self.set_dim, int) and not isinstance(self.set_dim, bool) and self.set_dim >= 1,
+              "policy.set_dim", self.set_dim, "an integer >= 1")
+        check(isinstance(self.set_index, list) and all(
+            isinstance(r, list) and r and all(isinstance(i, int) and i >= 0 for i in r) for r in self.set_index)
+              and len({len(r) for r in self.set_index}) <= 1, "policy.set_index", self.set_index,
+              "rows of state indices, one per set element, all of one length (filled by armdata pretrain)")
         check(self.optimizer_lr > 0, "policy.optimizer_lr", self.optimizer_lr, "> 0")
         if self.n_obs_steps != 1:
             raise ConfigError(f"policy.n_obs_steps={self.n_obs_steps!r} is invalid: allowed 1 (the policy keeps "
@@ -115,6 +135,12 @@ class TXLConfig(PreTrainedConfig):
         return tuple(int(n) for n in self.input_features[self.image_keys[0]].shape)
 
     @property
+    def set_context_index(self) -> list[int]:
+        """State indices outside every set element: the context each element is encoded with."""
+        inside = {i for row in self.set_index for i in row}
+        return [i for i in range(self.state_dim) if i not in inside]
+
+    @property
     def receptive_field(self) -> int:
         """Steps of history one decision can depend on: mem_len per layer, plus the current step."""
         return self.n_layers * self.mem_len + 1
@@ -137,6 +163,15 @@ class TXLConfig(PreTrainedConfig):
         if any(len(s) != 3 or s[0] != 3 for s in shapes) or len(shapes) > 1:
             problems.append(f"camera features {self.image_keys} must all have one shape (3, H, W), got "
                             f"{sorted(shapes)}")
+        if self.set_inputs and not self.set_index:
+            problems.append(f"set_index is empty for set_inputs {self.set_inputs}: armdata pretrain fills it from "
+                            "the dataset's state names (set_index_from_names)")
+        if not self.set_inputs and self.set_index:
+            problems.append(f"set_index {self.set_index} is given without set_inputs")
+        if OBS_STATE in ins and len(ins[OBS_STATE].shape) == 1:
+            bad = sorted(i for row in self.set_index for i in row if i >= ins[OBS_STATE].shape[0])
+            if bad:
+                problems.append(f"set_index holds {bad}, beyond the state's {ins[OBS_STATE].shape[0]} channels")
         if ACTION not in outs:
             problems.append(f"output_features lacks {ACTION!r} (has {sorted(outs)})")
         if not self.action_nvec:
@@ -165,3 +200,26 @@ class TXLConfig(PreTrainedConfig):
     @property
     def reward_delta_indices(self) -> None:
         return None
+
+
+def set_index_from_names(prefixes: list[str], names: list[str]) -> list[list[int]]:
+    """The state indices of each element of the sets named by `prefixes`: channels `<prefix><k>.<field>`, one row
+    per (prefix, k) in that order, fields in channel order; every row must have the same fields."""
+    rows, fields = [], set()
+    for prefix in prefixes:
+        groups: dict[int, list[int]] = {}
+        for i, name in enumerate(names):
+            m = re.fullmatch(rf"{re.escape(prefix)}(\d+)\.(.+)", name)
+            if m:
+                groups.setdefault(int(m.group(1)), []).append(i)
+        if not groups:
+            numbered = sorted({m.group(1) for n in names if (m := re.fullmatch(r"(.*?)\d+\..+", n))})
+            raise ConfigError(f"policy.set_inputs entry {prefix!r} is invalid: allowed a prefix of numbered state "
+                              f"channels ({numbered or 'this dataset has none'})")
+        for k in sorted(groups):
+            rows.append(groups[k])
+            fields.add(tuple(names[i].split(".", 1)[1] for i in groups[k]))
+    if len(fields) > 1:
+        raise ConfigError(f"policy.set_inputs={prefixes!r} is invalid: allowed sets whose elements all have the "
+                          f"same fields (got {sorted(fields)})")
+    return rows

@@ -11,6 +11,7 @@ Read top to bottom:
   TXLPolicy         LeRobot wrapper: reset / select_action / forward -> (loss, info), hub-style loading
   TransformerXL     the core nn.Module: forward(states, memory, images) -> (logits, memory)
   ImageEncoder      optional: camera frame -> features, joined to the state before the input projection
+  SetEncoder        optional: the state's sets (e.g. obstacle slots) -> pooled features, joined likewise
   TXLLayer, RelMultiHeadAttention, PositionwiseFF, GRUGate, SinusoidalEmbedding   its layers
   TXLMemory         per-layer stop-gradient memory of the training forward, with per-lane validity
   TXLStepper        one-step inference with cached keys/values in preallocated ring buffers
@@ -187,8 +188,10 @@ class TransformerXL(nn.Module):
         self.config = config
         d, H, dh = config.d_model, config.n_heads, config.d_head
         self.encoder = ImageEncoder(config.image_dim) if config.cameras else None
-        n_in = config.state_dim + len(config.cameras) * config.image_dim
-        self.inp = nn.Linear(n_in, d)  # [state, image features] -> d (no sqrt(d) scale: not a lookup table)
+        self.sets = SetEncoder(config) if config.set_inputs else None
+        n_in = (config.state_dim + len(config.cameras) * config.image_dim
+                + (2 * config.set_dim if config.set_inputs else 0))
+        self.inp = nn.Linear(n_in, d)  # [state, image, set features] -> d (no sqrt(d) scale: not a lookup table)
         self.pos_emb = SinusoidalEmbedding(d)
         # u and v of Dai et al. 3.3, shared by all layers as in the reference implementation (r_w_bias, r_r_bias)
         self.u = nn.Parameter(torch.randn(H, dh) * 0.02)
@@ -200,18 +203,22 @@ class TransformerXL(nn.Module):
         self.head = nn.Linear(d, sum(config.action_nvec))  # all factorised heads in one matmul, split by nvec
 
     def inputs(self, states: Tensor, images: Tensor | None = None) -> Tensor:
-        """The input vector of each step: states (..., D) and images (..., N, 3, h, w) -> (..., D + N * image_dim)."""
-        if self.encoder is None:
-            return states
-        if images is None:
-            raise ValueError(f"this model sees cameras {self.config.cameras}: pass their images (..., N, 3, h, w)")
-        n = len(self.config.cameras)
-        if tuple(images.shape[-4:]) != (n, *self.config.image_shape):
-            raise ValueError(f"images have shape {tuple(images.shape)}; expected (..., {n}, "
-                             f"{', '.join(map(str, self.config.image_shape))}) for cameras {self.config.cameras}")
-        lead = images.shape[:-3]  # (..., N)
-        feats = self.encoder(images.reshape(-1, *images.shape[-3:])).view(*lead[:-1], n * self.config.image_dim)
-        return torch.cat([states, feats.to(states.dtype)], dim=-1)
+        """The input vector of each step: states (..., D) and images (..., N, 3, h, w) -> (..., D [+ N * image_dim]
+        [+ 2 * set_dim])."""
+        parts = [states]
+        if self.encoder is not None:
+            if images is None:
+                raise ValueError(f"this model sees cameras {self.config.cameras}: pass their images (..., N, 3, h, w)")
+            n = len(self.config.cameras)
+            if tuple(images.shape[-4:]) != (n, *self.config.image_shape):
+                raise ValueError(f"images have shape {tuple(images.shape)}; expected (..., {n}, "
+                                 f"{', '.join(map(str, self.config.image_shape))}) for cameras {self.config.cameras}")
+            lead = images.shape[:-3]  # (..., N)
+            feats = self.encoder(images.reshape(-1, *images.shape[-3:])).view(*lead[:-1], n * self.config.image_dim)
+            parts.append(feats.to(states.dtype))
+        if self.sets is not None:
+            parts.append(self.sets(states))
+        return parts[0] if len(parts) == 1 else torch.cat(parts, dim=-1)
 
     def forward(self, states: Tensor, memory: TXLMemory | None = None, valid: Tensor | None = None,
                 images: Tensor | None = None) -> tuple[Tensor, TXLMemory | None]:
@@ -268,6 +275,28 @@ class ImageEncoder(nn.Module):
         """frames (F, 3, h, w), uint8 or float in [0, 1] -> (F, dim)."""
         x = frames.float() / 255.0 if frames.dtype == torch.uint8 else frames.float()
         return self.out(self.conv((x - 0.5) * 4.0).flatten(1))  # centred, roughly unit scale
+
+
+class SetEncoder(nn.Module):
+    """The elements of the state's sets (config.set_index rows, e.g. one obstacle's x, y, z, r) -> 2 * set_dim
+    pooled features, the same whatever slot an element is in (DeepSets, Zaheer et al. 2017): each element with the
+    context (the state outside the sets) passes one shared two-layer MLP, then mean and max over elements."""
+
+    def __init__(self, config: TXLConfig):
+        super().__init__()
+        self.register_buffer("index", torch.tensor(config.set_index), persistent=False)  # (N, E)
+        self.register_buffer("context", torch.tensor(config.set_context_index), persistent=False)  # (Dc,)
+        n = config.set_dim
+        self.elem = nn.Linear(self.index.shape[1], n)
+        self.ctx = nn.Linear(len(config.set_context_index), n, bias=False)  # once per step, not per element
+        self.out = nn.Linear(n, n)
+
+    def forward(self, states: Tensor) -> Tensor:
+        """states (..., D) -> (..., 2 * set_dim)."""
+        elems = states[..., self.index]  # (..., N, E)
+        h = F.relu(self.elem(elems) + self.ctx(states[..., self.context]).unsqueeze(-2))  # (..., N, n)
+        h = F.relu(self.out(h))
+        return torch.cat([h.mean(-2), h.amax(-2)], dim=-1)
 
 
 class TXLLayer(nn.Module):
@@ -466,7 +495,7 @@ class TXLStepper:
         p = next(model.parameters())
         dev, dt = p.device, p.dtype
         s = 1.0 / math.sqrt(dh)
-        self.inputs = model.inputs  # [state, image features]: the encoder runs once per step, as in training
+        self.inputs = model.inputs  # [state, image, set features]: the encoders run once per step, as in training
         with torch.no_grad():
             self.w_inp, self.b_inp = model.inp.weight.t().contiguous(), model.inp.bias.clone()
             dist = torch.arange(W - 1, -1, -1, device=dev, dtype=dt)  # window position w has distance W-1-w

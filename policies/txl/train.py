@@ -332,7 +332,8 @@ def init_weights(policy, folder: Path) -> None:
         init_cfg = load_config(folder)
     except Exception as e:  # noqa: BLE001 - a missing or malformed folder, named in the message
         raise ConfigError(f"init_policy={str(folder)!r} is invalid: allowed a policy folder ({e})") from None
-    arch = ("d_model", "n_layers", "n_heads", "d_head", "d_inner", "gating", "action_nvec", "cameras", "image_dim")
+    arch = ("d_model", "n_layers", "n_heads", "d_head", "d_inner", "gating", "action_nvec", "cameras", "image_dim",
+            "set_inputs", "set_dim", "set_index")
     diff = [f"{k}: folder {getattr(init_cfg, k)!r}, recipe {getattr(policy.config, k)!r}" for k in arch
             if getattr(init_cfg, k) != getattr(policy.config, k)]
     ours, theirs = policy.config.input_features, init_cfg.input_features
@@ -354,6 +355,7 @@ def pretrain(cfg: PretrainConfig) -> list[dict]:
     from lerobot.utils.random_utils import load_rng_state
 
     from armdata.constants import ACTION, OBS_STATE
+    from policies.txl.configuration_txl import set_index_from_names
     from policies.txl.data import load_datasets, split_episodes
     from policies.txl.modeling_txl import TXLPolicy
     from policies.txl.processor_txl import make_txl_pre_post_processors
@@ -376,6 +378,11 @@ def pretrain(cfg: PretrainConfig) -> list[dict]:
         raise ConfigError(f"policy.action_nvec={pcfg.action_nvec!r} is invalid: allowed the dataset's command "
                           f"classes {ref.nvec} (or leave it empty)")
     pcfg.action_nvec = ref.nvec
+    index = set_index_from_names(pcfg.set_inputs, ref.state_names)
+    if pcfg.set_index and pcfg.set_index != index:
+        raise ConfigError(f"policy.set_index={pcfg.set_index!r} is invalid: allowed the dataset's {index} for "
+                          f"set_inputs {pcfg.set_inputs} (or leave it empty)")
+    pcfg.set_index = index
     pcfg.validate_features()
 
     torch.manual_seed(cfg.seed)
@@ -423,8 +430,9 @@ def pretrain(cfg: PretrainConfig) -> list[dict]:
     print(f"[pretrain] {len(train_eps)} train / {len(val_eps)} val episodes "
           f"({sum(map(len, train_eps))} / {sum(map(len, val_eps))} steps) from {len(cfg.dataset)} dataset(s); "
           f"TXL {pcfg.n_layers}x{pcfg.d_model}, mem_len {pcfg.mem_len} (receptive field {pcfg.receptive_field} "
-          f"steps), {n_params / 1e3:.0f}k parameters; lanes {cfg.lanes} x segment {cfg.segment_len}",
-          file=sys.stderr)
+          f"steps), {n_params / 1e3:.0f}k parameters; lanes {cfg.lanes} x segment {cfg.segment_len}"
+          + (f"; sets {pcfg.set_inputs}: {len(pcfg.set_index)} elements of {len(pcfg.set_index[0])} channels"
+             if pcfg.set_index else ""), file=sys.stderr)
 
     for epoch in range(start, cfg.epochs):
         for g in optimizer.param_groups:
