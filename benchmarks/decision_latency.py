@@ -109,6 +109,46 @@ def camera_table(state_only: TXLPolicy, xs: torch.Tensor, px: int, tail: int) ->
         print(f"{name:<40} | {med:>7.3f} {p99:>7.3f} | {med / base:>12.2f}x")
 
 
+def set_table(episodes: int, steps: int = 150) -> None:
+    """Table 4: PathPlanning's state with and without the set encoder over its obstacle slots (policy.set_inputs),
+    interleaved 150-step episodes (PathPlanning's longest)."""
+    from lerobot.configs.types import FeatureType, PolicyFeature
+
+    from armdata.config import EnvConfig, task_config
+    from armdata.envs import make_env
+    from policies.txl.configuration_txl import set_index_from_names
+
+    names = make_env(EnvConfig(task=task_config("path_planning"))).sensor_names
+    policies = {}
+    for label, sets in (("flat state", []), ("state + set encoder", ["obstacle"])):
+        torch.manual_seed(0)
+        cfg = TXLConfig(action_nvec=[11] * 6 + [2], set_inputs=sets, set_index=set_index_from_names(sets, names),
+                        input_features={OBS_STATE: PolicyFeature(type=FeatureType.STATE, shape=(len(names),))},
+                        output_features={ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(7,))})
+        policies[label] = TXLPolicy(cfg).eval()
+    xs = torch.rand(1, steps, len(names), generator=torch.Generator().manual_seed(3))
+    times: dict[str, list[float]] = {k: [] for k in policies}
+    for ep in range(episodes + 1):  # interleaved, the first a warm-up
+        for label, policy in policies.items():
+            policy.reset()
+            ts = []
+            for t in range(steps):
+                t0 = time.perf_counter()
+                policy.select_action({OBS_STATE: xs[:, t]})
+                ts.append(time.perf_counter() - t0)
+            if ep:
+                times[label] += ts
+    n_set = len(policies["state + set encoder"].config.set_index)
+    print(f"\nTable 4 - set encoder (PathPlanning state of {len(names)} channels, {n_set} obstacle slots of 4, "
+          f"set_dim {TXLConfig.set_dim}); ms per decision over {episodes} episodes of {steps} steps")
+    print(f"{'variant':<40} | {'median':>7} {'p99':>7} | {'vs flat':>8}")
+    print("-" * 69)
+    base = _stats(times["flat state"])[0]
+    for label, ts in times.items():
+        med, p99 = _stats(ts)
+        print(f"select_action, {label:<25} | {med:>7.3f} {p99:>7.3f} | {med / base:>7.2f}x")
+
+
 def _stats(ts) -> tuple[float, float]:
     a = np.asarray(ts) * 1e3
     return float(np.median(a)), float(np.percentile(a, 99))
@@ -235,8 +275,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--episodes", type=int, default=3, help="timed episodes of select_action (after one warm-up)")
     ap.add_argument("--reps", type=int, default=20, help="repetitions of each full recompute")
     ap.add_argument("--camera-px", type=int, default=96, help="camera frame size of table 3 (0: skip it)")
+    ap.add_argument("--set-episodes", type=int, default=20, help="PathPlanning episodes of table 4 (0: skip it)")
+    ap.add_argument("--only-sets", action="store_true", help="run table 4 alone")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
+    if args.only_sets:
+        set_table(args.set_episodes)
+        return 0
     D = _state_dim()
     policy = make_policy(D, args.mem_len)
     cfg = policy.config
@@ -319,6 +364,8 @@ def main(argv: list[str] | None = None) -> int:
             prev = med
     if args.camera_px:  # (outside inference mode: the camera policy's weights are built here)
         camera_table(policy, xs, args.camera_px, tail)
+    if args.set_episodes:  # (outside inference mode, as the camera table)
+        set_table(args.set_episodes)
     return 0
 
 
