@@ -3,7 +3,7 @@
     python benchmarks/decision_latency.py [--steps 990] [--threads 1] [--mem-len 256]
 
 Default policy size (TXLConfig defaults), random weights (the cost does not depend on their values), one CPU thread,
-state width of the DelayedReach environment. Prints two tables:
+state width of the DelayedReach environment. Prints four tables:
 
 1. Per context length (steps seen in the episode, up to DelayedReach's longest episode, 990): median and p99 ms
    of one `select_action` (one step, cached keys/values) next to recomputing the full context each step with the
@@ -23,6 +23,8 @@ state width of the DelayedReach environment. Prints two tables:
 3. Camera input (`policy.cameras`, `--camera-px` square frames): one `select_action` with the frame's CNN features
    next to the state-only policy, both at the end of the episode, and what rendering that frame with MuJoCo
    (`render_camera`, offscreen EGL) costs on top.
+4. Set encoder (`policy.set_inputs=[obstacle]`, `--set-episodes`; `--only-sets` runs this table alone): one
+   `select_action` on PathPlanning's state with and without it.
 """
 
 from __future__ import annotations
@@ -49,16 +51,34 @@ def _state_dim() -> int:
         return 40
 
 
-def make_policy(state_dim: int, mem_len: int, camera_px: int = 0) -> TXLPolicy:
+def make_policy(state_dim: int, mem_len: int, camera_px: int = 0, sets: list[str] | None = None,
+                names: list[str] | None = None) -> TXLPolicy:
+    """The default-size policy on random weights (seed 0); `sets` (with the state's channel `names`) adds the set
+    encoder over those channel groups."""
     from lerobot.configs.types import FeatureType, PolicyFeature
+
+    from policies.txl.configuration_txl import set_index_from_names
 
     torch.manual_seed(0)
     feats = {OBS_STATE: PolicyFeature(type=FeatureType.STATE, shape=(state_dim,))}
     if camera_px:
         feats[f"{OBS_IMAGES}.front"] = PolicyFeature(type=FeatureType.VISUAL, shape=(3, camera_px, camera_px))
+    sets = sets or []
     cfg = TXLConfig(mem_len=mem_len, action_nvec=[11] * 6 + [2], cameras=["front"] if camera_px else [],
+                    set_inputs=sets, set_index=set_index_from_names(sets, names or []),
                     input_features=feats, output_features={ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(7,))})
     return TXLPolicy(cfg).eval()
+
+
+def time_decisions(policy: TXLPolicy, batches: list[dict]) -> list[float]:
+    """Seconds of each `select_action` over one episode of observation batches, from a reset."""
+    policy.reset()
+    ts = []
+    for batch in batches:
+        t0 = time.perf_counter()
+        policy.select_action(batch)
+        ts.append(time.perf_counter() - t0)
+    return ts
 
 
 def camera_table(state_only: TXLPolicy, xs: torch.Tensor, px: int, tail: int) -> None:
@@ -66,19 +86,12 @@ def camera_table(state_only: TXLPolicy, xs: torch.Tensor, px: int, tail: int) ->
     D, T = xs.size(-1), xs.size(1)
     cam = make_policy(D, state_only.config.mem_len, px)
     frames = torch.rand(T, 1, 3, px, px, generator=torch.Generator().manual_seed(2))
-    times: dict[str, list[float]] = {"state only": [], "state + camera": []}
+    episodes = {"state only": (state_only, [{OBS_STATE: xs[:, t]} for t in range(T)]),
+                "state + camera": (cam, [{OBS_STATE: xs[:, t], f"{OBS_IMAGES}.front": frames[t]} for t in range(T)])}
+    times: dict[str, list[float]] = {}
     for _ in range(2):  # interleaved episodes, the first a warm-up
-        for name, policy in (("state only", state_only), ("state + camera", cam)):
-            policy.reset()
-            ts = []
-            for t in range(T):
-                batch = {OBS_STATE: xs[:, t]}
-                if policy is cam:
-                    batch[f"{OBS_IMAGES}.front"] = frames[t]
-                t0 = time.perf_counter()
-                policy.select_action(batch)
-                ts.append(time.perf_counter() - t0)
-            times[name] = ts[T - tail:]
+        for name, (policy, batches) in episodes.items():
+            times[name] = time_decisions(policy, batches)[T - tail:]
     render = []
     try:
         from armdata.config import EnvConfig, task_config
@@ -112,30 +125,18 @@ def camera_table(state_only: TXLPolicy, xs: torch.Tensor, px: int, tail: int) ->
 def set_table(episodes: int, steps: int = 150) -> None:
     """Table 4: PathPlanning's state with and without the set encoder over its obstacle slots (policy.set_inputs),
     interleaved 150-step episodes (PathPlanning's longest)."""
-    from lerobot.configs.types import FeatureType, PolicyFeature
-
     from armdata.config import EnvConfig, task_config
     from armdata.envs import make_env
-    from policies.txl.configuration_txl import set_index_from_names
 
     names = make_env(EnvConfig(task=task_config("path_planning"))).sensor_names
-    policies = {}
-    for label, sets in (("flat state", []), ("state + set encoder", ["obstacle"])):
-        torch.manual_seed(0)
-        cfg = TXLConfig(action_nvec=[11] * 6 + [2], set_inputs=sets, set_index=set_index_from_names(sets, names),
-                        input_features={OBS_STATE: PolicyFeature(type=FeatureType.STATE, shape=(len(names),))},
-                        output_features={ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(7,))})
-        policies[label] = TXLPolicy(cfg).eval()
+    policies = {label: make_policy(len(names), TXLConfig.mem_len, sets=sets, names=names)
+                for label, sets in (("flat state", []), ("state + set encoder", ["obstacle"]))}
     xs = torch.rand(1, steps, len(names), generator=torch.Generator().manual_seed(3))
+    batches = [{OBS_STATE: xs[:, t]} for t in range(steps)]
     times: dict[str, list[float]] = {k: [] for k in policies}
     for ep in range(episodes + 1):  # interleaved, the first a warm-up
         for label, policy in policies.items():
-            policy.reset()
-            ts = []
-            for t in range(steps):
-                t0 = time.perf_counter()
-                policy.select_action({OBS_STATE: xs[:, t]})
-                ts.append(time.perf_counter() - t0)
+            ts = time_decisions(policy, batches)
             if ep:
                 times[label] += ts
     n_set = len(policies["state + set encoder"].config.set_index)
@@ -295,15 +296,10 @@ def main(argv: list[str] | None = None) -> int:
 
     with torch.inference_mode():
         # --- table 1: select_action vs full recompute per context length ---------------------------------------
+        batches = [{OBS_STATE: xs[:, t]} for t in range(T)]
         per_step = []  # (episodes, T) seconds
         for ep in range(args.episodes + 1):
-            policy.reset()
-            ts = []
-            for t in range(T):
-                batch = {OBS_STATE: xs[:, t]}
-                t0 = time.perf_counter()
-                policy.select_action(batch)
-                ts.append(time.perf_counter() - t0)
+            ts = time_decisions(policy, batches)
             if ep > 0:  # the first episode warms up allocator and caches
                 per_step.append(ts)
         per_step = np.asarray(per_step)
