@@ -24,7 +24,8 @@ state width of the DelayedReach environment. Prints four tables:
    next to the state-only policy, both at the end of the episode, and what rendering that frame with MuJoCo
    (`render_camera`, offscreen EGL) costs on top.
 4. Set encoder (`policy.set_inputs=[obstacle]`, `--set-episodes`; `--only-sets` runs this table alone): one
-   `select_action` on PathPlanning's state with and without it.
+   `select_action` on PathPlanning's state with and without it, and with it and the arm geometry
+   (`policy.kinematics`: forward kinematics of the joint targets, per-obstacle link clearances).
 """
 
 from __future__ import annotations
@@ -52,9 +53,10 @@ def _state_dim() -> int:
 
 
 def make_policy(state_dim: int, mem_len: int, camera_px: int = 0, sets: list[str] | None = None,
-                names: list[str] | None = None) -> TXLPolicy:
+                names: list[str] | None = None, kinematics: bool = False) -> TXLPolicy:
     """The default-size policy on random weights (seed 0); `sets` (with the state's channel `names`) adds the set
-    encoder over those channel groups."""
+    encoder over those channel groups, `kinematics` the arm geometry of the joint targets (unit state ranges: the
+    cost does not depend on them)."""
     from lerobot.configs.types import FeatureType, PolicyFeature
 
     from policies.txl.configuration_txl import set_index_from_names
@@ -63,10 +65,13 @@ def make_policy(state_dim: int, mem_len: int, camera_px: int = 0, sets: list[str
     feats = {OBS_STATE: PolicyFeature(type=FeatureType.STATE, shape=(state_dim,))}
     if camera_px:
         feats[f"{OBS_IMAGES}.front"] = PolicyFeature(type=FeatureType.VISUAL, shape=(3, camera_px, camera_px))
-    sets = sets or []
+    sets, names = sets or [], names or []
+    index = set_index_from_names(sets, names)
+    kin = dict(kinematics=True, kin_arm="spherical_wrist", state_range=[[0.0, 1.0]] * state_dim,
+               kin_joint_index=[names.index(f"joint_cmd.j{k}") for k in range(1, 7)],
+               set_fields=[names[i].split(".", 1)[1] for i in index[0]] if index else []) if kinematics else {}
     cfg = TXLConfig(mem_len=mem_len, action_nvec=[11] * 6 + [2], cameras=["front"] if camera_px else [],
-                    set_inputs=sets, set_index=set_index_from_names(sets, names or []),
-                    input_features=feats, output_features={ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(7,))})
+                    set_inputs=sets, set_index=index, **kin, input_features=feats, output_features={ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(7,))})
     return TXLPolicy(cfg).eval()
 
 
@@ -129,8 +134,9 @@ def set_table(episodes: int, steps: int = 150) -> None:
     from armdata.envs import make_env
 
     names = make_env(EnvConfig(task=task_config("path_planning"))).sensor_names
-    policies = {label: make_policy(len(names), TXLConfig.mem_len, sets=sets, names=names)
-                for label, sets in (("flat state", []), ("state + set encoder", ["obstacle"]))}
+    policies = {label: make_policy(len(names), TXLConfig.mem_len, sets=sets, names=names, kinematics=kin)
+                for label, sets, kin in (("flat state", [], False), ("state + set encoder", ["obstacle"], False),
+                                         ("+ arm geometry", ["obstacle"], True))}
     xs = torch.rand(1, steps, len(names), generator=torch.Generator().manual_seed(3))
     batches = [{OBS_STATE: xs[:, t]} for t in range(steps)]
     times: dict[str, list[float]] = {k: [] for k in policies}
@@ -140,7 +146,7 @@ def set_table(episodes: int, steps: int = 150) -> None:
             if ep:
                 times[label] += ts
     n_set = len(policies["state + set encoder"].config.set_index)
-    print(f"\nTable 4 - set encoder (PathPlanning state of {len(names)} channels, {n_set} obstacle slots of 4, "
+    print(f"\nTable 4 - set encoder and arm geometry (PathPlanning state of {len(names)} channels, {n_set} obstacle slots of 4, "
           f"set_dim {TXLConfig.set_dim}); ms per decision over {episodes} episodes of {steps} steps")
     print(f"{'variant':<40} | {'median':>7} {'p99':>7} | {'vs flat':>8}")
     print("-" * 69)

@@ -20,6 +20,7 @@ from lerobot.optim import AdamConfig
 
 from armdata.constants import ACTION, OBS_IMAGES, OBS_STATE
 from armdata.errors import ConfigError, check, check_choice
+from armdata.sim.dh import TABLES
 
 GATINGS = ("residual", "gru")
 
@@ -60,6 +61,19 @@ class TXLConfig(PreTrainedConfig):
     # state indices of each element (one row per element), filled from the dataset's channel names by
     # `armdata pretrain` (`set_index_from_names`)
     set_index: list[list[int]] = field(default_factory=list)
+    set_fields: list[str] = field(default_factory=list)  # the fields of one element (e.g. [x, y, z, r]), filled likewise
+
+    # --- arm geometry (optional) ----------------------------------------------------------------------------------
+    # True: the D-H forward kinematics (paper Table 2) of the joint-target channels joint_cmd.j1..j6 gives the
+    # positions in metres of the frame origins {1..6} and of the TCP, which join the input vector; and each set
+    # element with a centre (fields x, y, z; radius r where it has one) is encoded with its offset from, and its
+    # clearance to, every link segment. An MLP would otherwise have to learn the arm's kinematics from the scenes
+    kinematics: bool = False
+    # filled by `armdata pretrain`: the dataset's D-H table (armdata.sim.dh.TABLES), the state indices of
+    # joint_cmd.j1..j6, and every state channel's [min, max] of formula 5 (to read metres back from [0, 1])
+    kin_arm: str = ""
+    kin_joint_index: list[int] = field(default_factory=list)
+    state_range: list[list[float]] = field(default_factory=list)
 
     # --- inputs and outputs (filled from the dataset by `armdata pretrain`, or by lerobot's make_policy) -------------
     # Classes per action dimension: K command bins per joint, then 2 for the gripper (CommandCodec.nvec).
@@ -107,6 +121,19 @@ class TXLConfig(PreTrainedConfig):
             isinstance(r, list) and r and all(isinstance(i, int) and i >= 0 for i in r) for r in self.set_index)
               and len({len(r) for r in self.set_index}) <= 1, "policy.set_index", self.set_index,
               "rows of state indices, one per set element, all of one length (filled by armdata pretrain)")
+        check(isinstance(self.set_fields, list) and all(isinstance(f, str) and f for f in self.set_fields),
+              "policy.set_fields", self.set_fields, "a list of field names (filled by armdata pretrain)")
+        check(isinstance(self.kinematics, bool), "policy.kinematics", self.kinematics, "true or false")
+        if self.kin_arm:
+            check_choice("policy.kin_arm", self.kin_arm, tuple(TABLES))
+        check(isinstance(self.kin_joint_index, list) and all(isinstance(i, int) and i >= 0
+                                                             for i in self.kin_joint_index),
+              "policy.kin_joint_index", self.kin_joint_index, "state indices of joint_cmd.j1..j6 (filled by "
+              "armdata pretrain)")
+        check(isinstance(self.state_range, list) and all(
+            isinstance(r, list) and len(r) == 2 and all(isinstance(x, int | float) for x in r) and r[0] <= r[1]
+            for r in self.state_range), "policy.state_range", self.state_range,
+              "[min, max] per state channel (filled by armdata pretrain)")
         check(self.optimizer_lr > 0, "policy.optimizer_lr", self.optimizer_lr, "> 0")
         if self.n_obs_steps != 1:
             raise ConfigError(f"policy.n_obs_steps={self.n_obs_steps!r} is invalid: allowed 1 (the policy keeps "
@@ -172,6 +199,18 @@ class TXLConfig(PreTrainedConfig):
             bad = sorted(i for row in self.set_index for i in row if i >= ins[OBS_STATE].shape[0])
             if bad:
                 problems.append(f"set_index holds {bad}, beyond the state's {ins[OBS_STATE].shape[0]} channels")
+        if self.kinematics:
+            if not self.kin_arm:
+                problems.append(f"kin_arm is empty: allowed one of {sorted(TABLES)} (armdata pretrain fills it)")
+            if len(self.kin_joint_index) != 6:
+                problems.append(f"kin_joint_index {self.kin_joint_index} must hold the 6 state indices of "
+                                "joint_cmd.j1..j6 (armdata pretrain fills it)")
+            if OBS_STATE in ins and len(self.state_range) != ins[OBS_STATE].shape[0]:
+                problems.append(f"state_range has {len(self.state_range)} rows, the state "
+                                f"{ins[OBS_STATE].shape[0]} channels (armdata pretrain fills it)")
+            if self.set_inputs and not {"x", "y", "z"} <= set(self.set_fields):
+                problems.append(f"kinematics needs set elements with a centre (fields x, y, z); set_fields are "
+                                f"{self.set_fields}")
         if ACTION not in outs:
             problems.append(f"output_features lacks {ACTION!r} (has {sorted(outs)})")
         if not self.action_nvec:

@@ -12,6 +12,8 @@ Read top to bottom:
   TransformerXL     the core nn.Module: forward(states, memory, images) -> (logits, memory)
   ImageEncoder      optional: camera frame -> features, joined to the state before the input projection
   SetEncoder        optional: the state's sets (e.g. obstacle slots) -> pooled features, joined likewise
+  ArmKinematics     optional: joint targets -> D-H frame origins and TCP in metres, joined likewise and given to
+                    the SetEncoder for each element's offset and clearance to every link
   TXLLayer, RelMultiHeadAttention, PositionwiseFF, GRUGate, SinusoidalEmbedding   its layers
   TXLMemory         per-layer stop-gradient memory of the training forward, with per-lane validity
   TXLStepper        one-step inference with cached keys/values in preallocated ring buffers
@@ -188,10 +190,12 @@ class TransformerXL(nn.Module):
         self.config = config
         d, H, dh = config.d_model, config.n_heads, config.d_head
         self.encoder = ImageEncoder(config.image_dim) if config.cameras else None
+        self.kin = ArmKinematics(config) if config.kinematics else None
         self.sets = SetEncoder(config) if config.set_inputs else None
         n_in = (config.state_dim + len(config.cameras) * config.image_dim
+                + (3 * ArmKinematics.n_points if config.kinematics else 0)
                 + (2 * config.set_dim if config.set_inputs else 0))
-        self.inp = nn.Linear(n_in, d)  # [state, image, set features] -> d (no sqrt(d) scale: not a lookup table)
+        self.inp = nn.Linear(n_in, d)  # [state, image, arm, set features] -> d (no sqrt(d) scale: not a lookup)
         self.pos_emb = SinusoidalEmbedding(d)
         # u and v of Dai et al. 3.3, shared by all layers as in the reference implementation (r_w_bias, r_r_bias)
         self.u = nn.Parameter(torch.randn(H, dh) * 0.02)
@@ -204,7 +208,7 @@ class TransformerXL(nn.Module):
 
     def inputs(self, states: Tensor, images: Tensor | None = None) -> Tensor:
         """The input vector of each step: states (..., D) and images (..., N, 3, h, w) -> (..., D [+ N * image_dim]
-        [+ 2 * set_dim])."""
+        [+ 3 * 7 arm points] [+ 2 * set_dim])."""
         parts = [states]
         if self.encoder is not None:
             if images is None:
@@ -216,8 +220,13 @@ class TransformerXL(nn.Module):
             lead = images.shape[:-3]  # (..., N)
             feats = self.encoder(images.reshape(-1, *images.shape[-3:])).view(*lead[:-1], n * self.config.image_dim)
             parts.append(feats.to(states.dtype))
+        points = None
+        if self.kin is not None:
+            with torch.no_grad():  # fixed geometry of an input: nothing to learn, no backward to pay for
+                points = self.kin(states)  # (..., 8, 3): base, frames {1..6}, TCP
+            parts.append(points[..., 1:, :].flatten(-2))  # the base never moves
         if self.sets is not None:
-            parts.append(self.sets(states))
+            parts.append(self.sets(states, points))
         return parts[0] if len(parts) == 1 else torch.cat(parts, dim=-1)
 
     def forward(self, states: Tensor, memory: TXLMemory | None = None, valid: Tensor | None = None,
@@ -280,23 +289,104 @@ class ImageEncoder(nn.Module):
 class SetEncoder(nn.Module):
     """The elements of the state's sets (config.set_index rows, e.g. one obstacle's x, y, z, r) -> 2 * set_dim
     pooled features, the same whatever slot an element is in (DeepSets, Zaheer et al. 2017): each element with the
-    context (the state outside the sets) passes one shared two-layer MLP, then mean and max over elements."""
+    context (the state outside the sets) passes one shared two-layer MLP, then mean and max over elements.
+
+    With the arm's points (ArmKinematics), each element also gets, per link segment, the offset (m) from the
+    segment's nearest point to the element's centre and the clearance (distance - radius): what collision
+    avoidance depends on, which the MLP would otherwise have to compute from joint angles through six rotations.
+    """
 
     def __init__(self, config: TXLConfig):
         super().__init__()
         self.register_buffer("index", torch.tensor(config.set_index), persistent=False)  # (N, E)
         self.register_buffer("context", torch.tensor(config.set_context_index), persistent=False)  # (Dc,)
-        n = config.set_dim
-        self.elem = nn.Linear(self.index.shape[1], n)
+        n, E = config.set_dim, len(config.set_index[0])
+        self.geometry = config.kinematics
+        if self.geometry:
+            f = config.set_fields
+            centre = torch.tensor(config.set_index)[:, [f.index("x"), f.index("y"), f.index("z")]]  # (N, 3)
+            self.register_buffer("centre", centre, persistent=False)
+            radius = torch.tensor(config.set_index)[:, f.index("r")] if "r" in f else torch.empty(0, dtype=torch.long)
+            self.register_buffer("radius", radius, persistent=False)  # (N,) or empty: point elements
+            rng = torch.tensor(config.state_range, dtype=torch.float32)  # (D, 2)
+            for name, i in (("centre", centre), ("radius", radius)):  # metres = low + state * span
+                self.register_buffer(f"{name}_low", rng[i, 0], persistent=False)
+                self.register_buffer(f"{name}_span", rng[i, 1] - rng[i, 0], persistent=False)
+            E += 4 * ArmKinematics.n_segments
+        self.elem = nn.Linear(E, n)
         self.ctx = nn.Linear(len(config.set_context_index), n, bias=False)  # once per step, not per element
         self.out = nn.Linear(n, n)
 
-    def forward(self, states: Tensor) -> Tensor:
-        """states (..., D) -> (..., 2 * set_dim)."""
+    def forward(self, states: Tensor, points: Tensor | None = None) -> Tensor:
+        """states (..., D) [, points (..., 8, 3) m] -> (..., 2 * set_dim)."""
         elems = states[..., self.index]  # (..., N, E)
+        if self.geometry:
+            with torch.no_grad():
+                geometry = self.clearances(states, points)
+            elems = torch.cat([elems, geometry], dim=-1)  # (..., N, E + 4S)
         h = F.relu(self.elem(elems) + self.ctx(states[..., self.context]).unsqueeze(-2))  # (..., N, n)
         h = F.relu(self.out(h))
         return torch.cat([h.mean(-2), h.amax(-2)], dim=-1)
+
+    def clearances(self, states: Tensor, points: Tensor) -> Tensor:
+        """(..., N, 4S): per element and link segment (consecutive arm points), offset (3) and clearance (1)."""
+        centre = torch.addcmul(self.centre_low, states[..., self.centre], self.centre_span)  # (..., N, 3) m
+        p, q = points[..., :-1, :], points[..., 1:, :]  # segment ends (..., S, 3)
+        seg = q - p
+        rel = centre.unsqueeze(-2) - p.unsqueeze(-3)  # (..., N, S, 3)
+        t = ((rel * seg.unsqueeze(-3)).sum(-1) / (seg * seg).sum(-1).clamp_min(1e-9).unsqueeze(-2)).clamp(0, 1)
+        off = rel - t.unsqueeze(-1) * seg.unsqueeze(-3)  # nearest point of each segment -> centre
+        dist = off.norm(dim=-1)  # (..., N, S)
+        if self.radius.numel():
+            r = torch.addcmul(self.radius_low, states[..., self.radius], self.radius_span)  # (..., N)
+            # an empty slot (radius 0, centre at the origin) reads as nothing near: no offset, 1 m clear
+            present = (r > 0).unsqueeze(-1)
+            off = off * present.unsqueeze(-1)
+            dist = torch.where(present, dist - r.unsqueeze(-1), torch.ones_like(dist))
+        return torch.cat([off, dist.unsqueeze(-1)], dim=-1).flatten(-2)
+
+
+class ArmKinematics(nn.Module):
+    """Normalised state (..., D) -> the arm points of the joint targets (..., 8, 3), in metres: the base, the D-H
+    frame origins {1..6} (paper Table 2, T_i = Rz(theta_i) Tz(d_i) Tx(a_i) Rx(alpha_i); armdata.sim.dh) and the
+    TCP, TCP_OFFSET along the flange's z. The joint targets, not the measured angles: those would show the servo
+    lag, and with it the last command."""
+
+    n_points = 7  # moving points: frames {1..6} and the TCP
+    n_segments = 7  # base -> {1} -> ... -> {6} -> TCP
+
+    def __init__(self, config: TXLConfig):
+        super().__init__()
+        from armdata.sim.dh import TABLES
+        from armdata.sim.scene import TCP_OFFSET
+
+        table = TABLES[config.kin_arm]
+        rng = torch.tensor(config.state_range, dtype=torch.float32)[config.kin_joint_index]  # (6, 2)
+        self.register_buffer("joint", torch.tensor(config.kin_joint_index), persistent=False)  # (6,)
+        self.register_buffer("low", rng[:, 0], persistent=False)
+        self.register_buffer("span", rng[:, 1] - rng[:, 0], persistent=False)
+        # T_i = base + cos(theta_i) Kc + sin(theta_i) Ks: rows 0-1 of Rz(theta) Tz(d) Tx(a) Rx(alpha) are linear in
+        # (cos, sin), rows 2-3 constant; three (6, 4, 4) constants make each step one multiply-add
+        d, a = torch.tensor(table.d), torch.tensor(table.a)
+        ca, sa = torch.tensor(table.alpha).cos(), torch.tensor(table.alpha).sin()
+        base, kc, ks = torch.zeros(6, 4, 4), torch.zeros(6, 4, 4), torch.zeros(6, 4, 4)
+        kc[:, 0, 0], kc[:, 0, 3], kc[:, 1, 1], kc[:, 1, 2] = 1, a, ca, -sa
+        ks[:, 0, 1], ks[:, 0, 2], ks[:, 1, 0], ks[:, 1, 3] = -ca, sa, 1, a
+        base[:, 2, 1], base[:, 2, 2], base[:, 2, 3], base[:, 3, 3] = sa, ca, d, 1
+        for name, t in (("base", base), ("kc", kc), ("ks", ks)):
+            self.register_buffer(name, t.float(), persistent=False)
+        self.tcp_offset = TCP_OFFSET
+
+    def forward(self, states: Tensor) -> Tensor:
+        q = (self.low + states[..., self.joint] * self.span).unsqueeze(-1).unsqueeze(-1)  # (..., 6, 1, 1) rad
+        A = torch.addcmul(torch.addcmul(self.base, q.cos(), self.kc), q.sin(), self.ks)  # (..., 6, 4, 4)
+        T = A[..., 0, :, :]
+        origins = [torch.zeros_like(T[..., :3, 3]), T[..., :3, 3]]
+        for i in range(1, 6):
+            T = T @ A[..., i, :, :]
+            origins.append(T[..., :3, 3])
+        origins.append(T[..., :3, 3] + self.tcp_offset * T[..., :3, 2])  # TCP on the flange's z axis
+        return torch.stack(origins, dim=-2)  # (..., 8, 3)
 
 
 class TXLLayer(nn.Module):

@@ -333,7 +333,7 @@ def init_weights(policy, folder: Path) -> None:
     except Exception as e:  # noqa: BLE001 - a missing or malformed folder, named in the message
         raise ConfigError(f"init_policy={str(folder)!r} is invalid: allowed a policy folder ({e})") from None
     arch = ("d_model", "n_layers", "n_heads", "d_head", "d_inner", "gating", "action_nvec", "cameras", "image_dim",
-            "set_inputs", "set_dim", "set_index")
+            "set_inputs", "set_dim", "set_index", "kinematics", "kin_arm")
     diff = [f"{k}: folder {getattr(init_cfg, k)!r}, recipe {getattr(policy.config, k)!r}" for k in arch
             if getattr(init_cfg, k) != getattr(policy.config, k)]
     ours, theirs = policy.config.input_features, init_cfg.input_features
@@ -344,6 +344,25 @@ def init_weights(policy, folder: Path) -> None:
                           f"({'; '.join(diff)})")
     policy.load_state_dict(TXLPolicy.from_pretrained(folder).state_dict())
     print(f"[pretrain] starting from the weights of {folder}", file=sys.stderr)
+
+
+def fill_kinematics(pcfg, ref) -> None:
+    """policy.kinematics: the dataset's arm, joint-target channels and state ranges into the policy config."""
+    joints = [f"joint_cmd.j{k}" for k in range(1, 7)]
+    missing = [n for n in joints if n not in ref.state_names]
+    if missing:
+        raise ConfigError(f"policy.kinematics=True is invalid for this dataset: allowed with the joint-target "
+                          f"channels {joints} in the state (missing {missing}; state: {ref.state_names})")
+    if ref.cleaning is None or list(ref.cleaning.names_out) != list(ref.state_names):
+        raise ConfigError("policy.kinematics=True is invalid for this dataset: allowed with the cleaning statistics "
+                          "of its state (meta/armdata.json has none that match its state channels)")
+    arm = ref.armdata["recipe"]["env"]["sim"]["arm"]
+    if pcfg.kin_arm and pcfg.kin_arm != arm:
+        raise ConfigError(f"policy.kin_arm={pcfg.kin_arm!r} is invalid: allowed the dataset's arm {arm!r} "
+                          "(or leave it empty)")
+    pcfg.kin_arm = arm
+    pcfg.kin_joint_index = [ref.state_names.index(n) for n in joints]
+    pcfg.state_range = [[float(lo), float(hi)] for lo, hi in zip(ref.cleaning.min, ref.cleaning.max)]
 
 
 def pretrain(cfg: PretrainConfig) -> list[dict]:
@@ -383,6 +402,9 @@ def pretrain(cfg: PretrainConfig) -> list[dict]:
         raise ConfigError(f"policy.set_index={pcfg.set_index!r} is invalid: allowed the dataset's {index} for "
                           f"set_inputs {pcfg.set_inputs} (or leave it empty)")
     pcfg.set_index = index
+    pcfg.set_fields = [ref.state_names[i].split(".", 1)[1] for i in index[0]] if index else []
+    if pcfg.kinematics:
+        fill_kinematics(pcfg, ref)
     pcfg.validate_features()
 
     torch.manual_seed(cfg.seed)

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from conftest import REPO, TINY_TRAINING, tiny_policy_config
+from policy_helpers import REPO, TINY_TRAINING, tiny_policy_config
 
 from armdata.constants import OBS_IMAGES, OBS_STATE
 

@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 import torch
-from conftest import copy_folder, synthetic_episodes, tiny_policy_config
+from policy_helpers import copy_folder, synthetic_episodes, tiny_policy_config
 
 from armdata.cleaning import CleaningStats, OnlineCleaner
 from armdata.constants import OBS_SENSORS, OBS_STATE

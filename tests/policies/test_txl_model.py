@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 import torch
-from conftest import tiny_policy_config
+from policy_helpers import tiny_policy_config
 
 from armdata.constants import OBS_STATE
 from policies.txl import TXLPolicy

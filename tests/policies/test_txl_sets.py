@@ -6,7 +6,7 @@ import json
 
 import pytest
 import torch
-from conftest import REPO, TINY_TRAINING, tiny_policy_config
+from policy_helpers import REPO, TINY_TRAINING, tiny_policy_config
 
 from armdata.errors import ConfigError
 from policies.txl import TXLPolicy

@@ -10,7 +10,7 @@ import draccus
 import numpy as np
 import pytest
 import torch
-from conftest import tiny_policy_config
+from policy_helpers import tiny_policy_config
 
 from armdata.cli import main as armdata_main
 from armdata.constants import TASKS
