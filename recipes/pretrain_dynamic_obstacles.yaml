@@ -29,3 +29,4 @@ policy:
   image_dim: 32
   set_inputs: []              # numbered channel groups pooled by one shared encoder, e.g. [obstacle] (DeepSets)
   set_dim: 64
+  kinematics: false           # true: D-H points of the joint targets (and, with set_inputs, link clearances)

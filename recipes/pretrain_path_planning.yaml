@@ -29,3 +29,4 @@ policy:
   image_dim: 32
   set_inputs: [obstacle]      # obstacle slots pooled by one shared encoder (DeepSets): 38 -> 55 / 200 closed loop
   set_dim: 64
+  kinematics: true            # D-H points of the joint targets, each obstacle's clearance to each link: 55 -> 93 / 200
