@@ -59,7 +59,7 @@ def make_policy(state_dim: int, mem_len: int, camera_px: int = 0, sets: list[str
     cost does not depend on them)."""
     from lerobot.configs.types import FeatureType, PolicyFeature
 
-    from policies.txl.configuration_txl import set_index_from_names
+    from policies.txl.configuration_txl import KIN_JOINTS, set_fields_from_names, set_index_from_names
 
     torch.manual_seed(0)
     feats = {OBS_STATE: PolicyFeature(type=FeatureType.STATE, shape=(state_dim,))}
@@ -68,10 +68,10 @@ def make_policy(state_dim: int, mem_len: int, camera_px: int = 0, sets: list[str
     sets, names = sets or [], names or []
     index = set_index_from_names(sets, names)
     kin = dict(kinematics=True, kin_arm="spherical_wrist", state_range=[[0.0, 1.0]] * state_dim,
-               kin_joint_index=[names.index(f"joint_cmd.j{k}") for k in range(1, 7)],
-               set_fields=[names[i].split(".", 1)[1] for i in index[0]] if index else []) if kinematics else {}
+               kin_joint_index=[names.index(n) for n in KIN_JOINTS]) if kinematics else {}
     cfg = TXLConfig(mem_len=mem_len, action_nvec=[11] * 6 + [2], cameras=["front"] if camera_px else [],
-                    set_inputs=sets, set_index=index, **kin, input_features=feats, output_features={ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(7,))})
+                    set_inputs=sets, set_index=index, set_fields=set_fields_from_names(index, names), **kin,
+                    input_features=feats, output_features={ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(7,))})
     return TXLPolicy(cfg).eval()
 
 
@@ -146,8 +146,8 @@ def set_table(episodes: int, steps: int = 150) -> None:
             if ep:
                 times[label] += ts
     n_set = len(policies["state + set encoder"].config.set_index)
-    print(f"\nTable 4 - set encoder and arm geometry (PathPlanning state of {len(names)} channels, {n_set} obstacle slots of 4, "
-          f"set_dim {TXLConfig.set_dim}); ms per decision over {episodes} episodes of {steps} steps")
+    print(f"\nTable 4 - set encoder and arm geometry (PathPlanning state of {len(names)} channels, {n_set} obstacle "
+          f"slots of 4, set_dim {TXLConfig.set_dim}); ms per decision over {episodes} episodes of {steps} steps")
     print(f"{'variant':<40} | {'median':>7} {'p99':>7} | {'vs flat':>8}")
     print("-" * 69)
     base = _stats(times["flat state"])[0]

@@ -23,6 +23,7 @@ from armdata.errors import ConfigError, check, check_choice
 from armdata.sim.dh import TABLES
 
 GATINGS = ("residual", "gru")
+KIN_JOINTS = tuple(f"joint_cmd.j{k}" for k in range(1, 7))  # the joint-target channels policy.kinematics reads
 
 
 @PreTrainedConfig.register_subclass("txl")
@@ -262,3 +263,8 @@ def set_index_from_names(prefixes: list[str], names: list[str]) -> list[list[int
         raise ConfigError(f"policy.set_inputs={prefixes!r} is invalid: allowed sets whose elements all have the "
                           f"same fields (got {sorted(fields)})")
     return rows
+
+
+def set_fields_from_names(index: list[list[int]], names: list[str]) -> list[str]:
+    """The field names of one set element (`set_index_from_names` makes them equal for all): e.g. [x, y, z, r]."""
+    return [names[i].split(".", 1)[1] for i in index[0]] if index else []

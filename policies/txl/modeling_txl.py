@@ -304,14 +304,10 @@ class SetEncoder(nn.Module):
         self.geometry = config.kinematics
         if self.geometry:
             f = config.set_fields
-            centre = torch.tensor(config.set_index)[:, [f.index("x"), f.index("y"), f.index("z")]]  # (N, 3)
-            self.register_buffer("centre", centre, persistent=False)
-            radius = torch.tensor(config.set_index)[:, f.index("r")] if "r" in f else torch.empty(0, dtype=torch.long)
-            self.register_buffer("radius", radius, persistent=False)  # (N,) or empty: point elements
-            rng = torch.tensor(config.state_range, dtype=torch.float32)  # (D, 2)
-            for name, i in (("centre", centre), ("radius", radius)):  # metres = low + state * span
-                self.register_buffer(f"{name}_low", rng[i, 0], persistent=False)
-                self.register_buffer(f"{name}_span", rng[i, 1] - rng[i, 0], persistent=False)
+            centre = self.index[:, [f.index("x"), f.index("y"), f.index("z")]]  # (N, 3)
+            radius = self.index[:, f.index("r")] if "r" in f else torch.empty(0, dtype=torch.long)  # empty: points
+            register_metric(self, "centre", centre, config.state_range)
+            register_metric(self, "radius", radius, config.state_range)
             E += 4 * ArmKinematics.n_segments
         self.elem = nn.Linear(E, n)
         self.ctx = nn.Linear(len(config.set_context_index), n, bias=False)  # once per step, not per element
@@ -346,6 +342,15 @@ class SetEncoder(nn.Module):
         return torch.cat([off, dist.unsqueeze(-1)], dim=-1).flatten(-2)
 
 
+def register_metric(module: nn.Module, name: str, index: Tensor, state_range: list[list[float]]) -> None:
+    """Buffers `name` (state indices), `name_low` and `name_span`: their values in physical units are
+    `low + state * span` (formula 5 inverted; torch.addcmul(low, states[..., index], span))."""
+    rng = torch.tensor(state_range, dtype=torch.float32)[index]  # (*index.shape, 2)
+    module.register_buffer(name, index, persistent=False)
+    module.register_buffer(f"{name}_low", rng[..., 0], persistent=False)
+    module.register_buffer(f"{name}_span", rng[..., 1] - rng[..., 0], persistent=False)
+
+
 class ArmKinematics(nn.Module):
     """Normalised state (..., D) -> the arm points of the joint targets (..., 8, 3), in metres: the base, the D-H
     frame origins {1..6} (paper Table 2, T_i = Rz(theta_i) Tz(d_i) Tx(a_i) Rx(alpha_i); armdata.sim.dh) and the
@@ -361,10 +366,7 @@ class ArmKinematics(nn.Module):
         from armdata.sim.scene import TCP_OFFSET
 
         table = TABLES[config.kin_arm]
-        rng = torch.tensor(config.state_range, dtype=torch.float32)[config.kin_joint_index]  # (6, 2)
-        self.register_buffer("joint", torch.tensor(config.kin_joint_index), persistent=False)  # (6,)
-        self.register_buffer("low", rng[:, 0], persistent=False)
-        self.register_buffer("span", rng[:, 1] - rng[:, 0], persistent=False)
+        register_metric(self, "joint", torch.tensor(config.kin_joint_index), config.state_range)  # (6,)
         # T_i = base + cos(theta_i) Kc + sin(theta_i) Ks: rows 0-1 of Rz(theta) Tz(d) Tx(a) Rx(alpha) are linear in
         # (cos, sin), rows 2-3 constant; three (6, 4, 4) constants make each step one multiply-add
         d, a = torch.tensor(table.d), torch.tensor(table.a)
@@ -378,7 +380,7 @@ class ArmKinematics(nn.Module):
         self.tcp_offset = TCP_OFFSET
 
     def forward(self, states: Tensor) -> Tensor:
-        q = (self.low + states[..., self.joint] * self.span).unsqueeze(-1).unsqueeze(-1)  # (..., 6, 1, 1) rad
+        q = torch.addcmul(self.joint_low, states[..., self.joint], self.joint_span)[..., None, None]  # (..., 6, 1, 1)
         A = torch.addcmul(torch.addcmul(self.base, q.cos(), self.kc), q.sin(), self.ks)  # (..., 6, 4, 4)
         T = A[..., 0, :, :]
         origins = [torch.zeros_like(T[..., :3, 3]), T[..., :3, 3]]

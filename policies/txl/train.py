@@ -348,7 +348,9 @@ def init_weights(policy, folder: Path) -> None:
 
 def fill_kinematics(pcfg, ref) -> None:
     """policy.kinematics: the dataset's arm, joint-target channels and state ranges into the policy config."""
-    joints = [f"joint_cmd.j{k}" for k in range(1, 7)]
+    from policies.txl.configuration_txl import KIN_JOINTS
+
+    joints = list(KIN_JOINTS)
     missing = [n for n in joints if n not in ref.state_names]
     if missing:
         raise ConfigError(f"policy.kinematics=True is invalid for this dataset: allowed with the joint-target "
@@ -374,7 +376,7 @@ def pretrain(cfg: PretrainConfig) -> list[dict]:
     from lerobot.utils.random_utils import load_rng_state
 
     from armdata.constants import ACTION, OBS_STATE
-    from policies.txl.configuration_txl import set_index_from_names
+    from policies.txl.configuration_txl import set_fields_from_names, set_index_from_names
     from policies.txl.data import load_datasets, split_episodes
     from policies.txl.modeling_txl import TXLPolicy
     from policies.txl.processor_txl import make_txl_pre_post_processors
@@ -402,7 +404,7 @@ def pretrain(cfg: PretrainConfig) -> list[dict]:
         raise ConfigError(f"policy.set_index={pcfg.set_index!r} is invalid: allowed the dataset's {index} for "
                           f"set_inputs {pcfg.set_inputs} (or leave it empty)")
     pcfg.set_index = index
-    pcfg.set_fields = [ref.state_names[i].split(".", 1)[1] for i in index[0]] if index else []
+    pcfg.set_fields = set_fields_from_names(index, ref.state_names)
     if pcfg.kinematics:
         fill_kinematics(pcfg, ref)
     pcfg.validate_features()

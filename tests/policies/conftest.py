@@ -87,3 +87,27 @@ def training_dataset(request, tmp_path_factory) -> Path:
     if (REPO / "recipes" / "grasp.yaml").is_file():
         return request.getfixturevalue("armdata_dataset")
     return request.getfixturevalue("synthetic_dataset")
+
+
+@pytest.fixture(scope="session")
+def path_planning_dataset(tmp_path_factory) -> Path:
+    """A real 3-episode PathPlanning dataset built by `armdata build` (5 obstacle slots, joint targets)."""
+    from armdata.cli import main as armdata_main
+
+    root = tmp_path_factory.mktemp("txl_pp") / "pp"
+    assert armdata_main(["build", str(REPO / "recipes/path_planning.yaml"), "--episodes=3", f"--root={root}",
+                         "--workers=1"]) == 0
+    return root
+
+
+@pytest.fixture(scope="session")
+def path_planning_policy(path_planning_dataset, tmp_path_factory) -> Path:
+    """`armdata pretrain recipes/pretrain_path_planning.yaml` on it, 1 epoch, tiny model, the shipped recipe's
+    set encoder and arm geometry."""
+    from armdata.cli import main as armdata_main
+
+    out = tmp_path_factory.mktemp("txl_pp_policy") / "policy"
+    assert armdata_main(["pretrain", str(REPO / "recipes/pretrain_path_planning.yaml"),
+                         f"--dataset={path_planning_dataset}", "--epochs=1", f"--output={out}", *TINY_TRAINING,
+                         "--policy.set_dim=8"]) == 0
+    return out

@@ -127,22 +127,19 @@ def test_bad_kinematics_configs_are_named():
         _config(set_fields=["a", "b"]).validate_features()
 
 
-def test_pretrain_fills_the_arm_from_a_path_planning_dataset(tmp_path, capsys):
-    """End to end: a real PathPlanning build, `--policy.kinematics=true`, the folder drives the env."""
+def test_pretrain_fills_the_arm_from_a_path_planning_dataset(path_planning_dataset, path_planning_policy,
+                                                             tmp_path, capsys):
+    """End to end: a real PathPlanning build, the shipped recipe's `kinematics: true`, the folder drives the env."""
     import json
 
     from armdata.cli import main as armdata_main
     from policies.txl.closed_loop import evaluate_closed_loop, held_out_seeds, policy_env_config
 
-    data, out = tmp_path / "pp", tmp_path / "policy"
-    assert armdata_main(["build", str(REPO / "recipes/path_planning.yaml"), "--episodes=2", f"--root={data}",
-                         "--workers=1"]) == 0
-    recipe = str(REPO / "recipes/pretrain_path_planning.yaml")
-    assert armdata_main(["pretrain", recipe, f"--dataset={data}", "--epochs=1", f"--output={out}", *TINY_TRAINING,
-                         "--policy.set_dim=8", "--policy.kinematics=true"]) == 0
+    data, out = path_planning_dataset, path_planning_policy
     cfg = json.loads((out / "config.json").read_text())
     meta = json.loads((data / "meta" / "armdata.json").read_text())
     names = json.loads((out / "training" / "dataset_meta.json").read_text())["state_names"]
+    assert cfg["kinematics"] is True
     assert cfg["kin_arm"] == meta["recipe"]["env"]["sim"]["arm"] and cfg["set_fields"] == ["x", "y", "z", "r"]
     assert [names[i] for i in cfg["kin_joint_index"]] == [f"joint_cmd.j{k}" for k in range(1, 7)]
     assert cfg["state_range"] == [[lo, hi] for lo, hi in zip(meta["cleaning"]["stats"]["min"],
@@ -150,6 +147,7 @@ def test_pretrain_fills_the_arm_from_a_path_planning_dataset(tmp_path, capsys):
     res = evaluate_closed_loop(out, policy_env_config(out, ["--task.max_seconds=1.0"]), held_out_seeds(1))
     assert len(res.episodes) == 1 and 1 <= res.episodes[0].steps <= 10
     capsys.readouterr()
+    recipe = str(REPO / "recipes/pretrain_path_planning.yaml")
     assert armdata_main(["pretrain", recipe, f"--dataset={data}", "--epochs=1", f"--output={tmp_path / 'x'}",
-                         *TINY_TRAINING, "--policy.kinematics=true", "--policy.kin_arm=paper"]) != 0
+                         *TINY_TRAINING, "--policy.kin_arm=paper"]) != 0
     assert "policy.kin_arm='paper' is invalid" in capsys.readouterr().err

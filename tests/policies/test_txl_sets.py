@@ -77,19 +77,16 @@ def test_bad_set_configs_are_named():
         tiny_policy_config(state_dim=len(NAMES), set_inputs=["obstacle"], set_index=[[3, 40]]).validate_features()
 
 
-def test_pretrain_fills_the_set_index_from_a_path_planning_dataset_and_the_folder_drives_the_env(tmp_path, capsys):
-    """End to end: a real PathPlanning build, `--policy.set_inputs=[obstacle]`, lerobot's config loader, a rollout."""
+def test_pretrain_fills_the_set_index_from_a_path_planning_dataset_and_the_folder_drives_the_env(
+        path_planning_dataset, path_planning_policy, tmp_path, capsys):
+    """End to end: a real PathPlanning build, the shipped recipe's `set_inputs: [obstacle]`, lerobot's config
+    loader, a rollout."""
     from lerobot.configs.policies import PreTrainedConfig
 
     from armdata.cli import main as armdata_main
     from policies.txl.closed_loop import evaluate_closed_loop, held_out_seeds, policy_env_config
 
-    data, out = tmp_path / "pp", tmp_path / "policy"
-    assert armdata_main(["build", str(REPO / "recipes/path_planning.yaml"), "--episodes=3", f"--root={data}",
-                         "--workers=1"]) == 0
-    recipe = str(REPO / "recipes/pretrain_path_planning.yaml")
-    assert armdata_main(["pretrain", recipe, f"--dataset={data}", "--epochs=1", f"--output={out}", *TINY_TRAINING,
-                         "--policy.set_dim=8"]) == 0  # the shipped recipe pools the obstacles
+    data, out = path_planning_dataset, path_planning_policy
     cfg = PreTrainedConfig.from_pretrained(out)  # lerobot's own loader parses the nested index
     assert cfg.type == "txl" and cfg.set_inputs == ["obstacle"] and len(cfg.set_index) == 5  # n_obstacles max 5
     assert all(len(r) == 4 for r in cfg.set_index)
@@ -99,6 +96,7 @@ def test_pretrain_fills_the_set_index_from_a_path_planning_dataset_and_the_folde
     res = evaluate_closed_loop(out, env_cfg, held_out_seeds(1))
     assert len(res.episodes) == 1 and 1 <= res.episodes[0].steps <= 10
     capsys.readouterr()
+    recipe = str(REPO / "recipes/pretrain_path_planning.yaml")
     assert armdata_main(["pretrain", recipe, f"--dataset={data}", "--epochs=1", f"--output={tmp_path / 'x'}",
                          *TINY_TRAINING, "--policy.set_inputs=[obstacles]"]) != 0
     assert "set_inputs entry 'obstacles'" in capsys.readouterr().err
