@@ -25,7 +25,9 @@ state width of the DelayedReach environment. Prints four tables:
    (`render_camera`, offscreen EGL) costs on top.
 4. Set encoder (`policy.set_inputs=[obstacle]`, `--set-episodes`; `--only-sets` runs this table alone): one
    `select_action` on PathPlanning's state with and without it, and with it and the arm geometry
-   (`policy.kinematics`: forward kinematics of the joint targets, per-obstacle link clearances).
+   (`policy.kinematics`: forward kinematics of the joint targets, per-obstacle link clearances), and with its goal
+   features too (`policy.kin_goal`: the goal's offset from the TCP and its Jacobian-transpose step), and with each
+   obstacle's clearance gradient (`policy.kin_clearance_gradient`).
 """
 
 from __future__ import annotations
@@ -53,10 +55,12 @@ def _state_dim() -> int:
 
 
 def make_policy(state_dim: int, mem_len: int, camera_px: int = 0, sets: list[str] | None = None,
-                names: list[str] | None = None, kinematics: bool = False) -> TXLPolicy:
+                names: list[str] | None = None, kinematics: bool = False, goal: str = "",
+                gradient: bool = False) -> TXLPolicy:
     """The default-size policy on random weights (seed 0); `sets` (with the state's channel `names`) adds the set
     encoder over those channel groups, `kinematics` the arm geometry of the joint targets (unit state ranges: the
-    cost does not depend on them)."""
+    cost does not depend on them), `goal` its goal features for that channel prefix (policy.kin_goal), `gradient`
+    the obstacles' clearance gradients (policy.kin_clearance_gradient)."""
     from lerobot.configs.types import FeatureType, PolicyFeature
 
     from policies.txl.configuration_txl import KIN_JOINTS, set_fields_from_names, set_index_from_names
@@ -68,7 +72,9 @@ def make_policy(state_dim: int, mem_len: int, camera_px: int = 0, sets: list[str
     sets, names = sets or [], names or []
     index = set_index_from_names(sets, names)
     kin = dict(kinematics=True, kin_arm="spherical_wrist", state_range=[[0.0, 1.0]] * state_dim,
-               kin_joint_index=[names.index(n) for n in KIN_JOINTS]) if kinematics else {}
+               kin_joint_index=[names.index(n) for n in KIN_JOINTS], kin_goal=goal,
+               kin_goal_index=[names.index(f"{goal}.{c}") for c in "xyz"] if goal else [],
+               kin_clearance_gradient=gradient) if kinematics else {}
     cfg = TXLConfig(mem_len=mem_len, action_nvec=[11] * 6 + [2], cameras=["front"] if camera_px else [],
                     set_inputs=sets, set_index=index, set_fields=set_fields_from_names(index, names), **kin,
                     input_features=feats, output_features={ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(7,))})
@@ -134,9 +140,11 @@ def set_table(episodes: int, steps: int = 150) -> None:
     from armdata.envs import make_env
 
     names = make_env(EnvConfig(task=task_config("path_planning"))).sensor_names
-    policies = {label: make_policy(len(names), TXLConfig.mem_len, sets=sets, names=names, kinematics=kin)
-                for label, sets, kin in (("flat state", [], False), ("state + set encoder", ["obstacle"], False),
-                                         ("+ arm geometry", ["obstacle"], True))}
+    variants = (("flat state", [], False, "", False), ("state + set encoder", ["obstacle"], False, "", False),
+                ("+ arm geometry", ["obstacle"], True, "", False), ("+ goal features", ["obstacle"], True, "goal_pos", False),
+                ("+ clearance gradients", ["obstacle"], True, "goal_pos", True))
+    policies = {label: make_policy(len(names), TXLConfig.mem_len, sets=sets, names=names, kinematics=kin, goal=goal,
+                                   gradient=grad) for label, sets, kin, goal, grad in variants}
     xs = torch.rand(1, steps, len(names), generator=torch.Generator().manual_seed(3))
     batches = [{OBS_STATE: xs[:, t]} for t in range(steps)]
     times: dict[str, list[float]] = {k: [] for k in policies}

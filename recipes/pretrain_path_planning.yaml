@@ -30,3 +30,5 @@ policy:
   set_inputs: [obstacle]      # obstacle slots pooled by one shared encoder (DeepSets): 38 -> 55 / 200 closed loop
   set_dim: 64
   kinematics: true            # D-H points of the joint targets, each obstacle's clearance to each link: 55 -> 93 / 200
+  kin_goal: goal_pos          # the goal's offset from the TCP and its Jacobian-transpose step: 93 -> 145 / 200
+  kin_clearance_gradient: false  # each obstacle's clearance gradient in joint space: 145 -> 154 / 200, within noise

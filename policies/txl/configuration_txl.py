@@ -75,6 +75,15 @@ class TXLConfig(PreTrainedConfig):
     kin_arm: str = ""
     kin_joint_index: list[int] = field(default_factory=list)
     state_range: list[list[float]] = field(default_factory=list)
+    # with kinematics, a state-channel prefix whose .x .y .z are a point the TCP is to reach (e.g. goal_pos): its
+    # offset from the TCP (saturating: e / (|e| + KIN_GOAL_SOFT)), |e| in m, and that offset through the arm's
+    # Jacobian transpose (J^T e: how far turning each joint moves the TCP towards it, the resolved-rate step the
+    # expert takes) join the input. "" = none. Its state indices are filled by `armdata pretrain`
+    kin_goal: str = ""
+    kin_goal_index: list[int] = field(default_factory=list)
+    # with kinematics and a set encoder: each element also gets the joint-space gradient of its clearance to the
+    # nearest link (d clearance / d q_i, m/rad): which way each joint turns the arm away from it
+    kin_clearance_gradient: bool = False
 
     # --- inputs and outputs (filled from the dataset by `armdata pretrain`, or by lerobot's make_policy) -------------
     # Classes per action dimension: K command bins per joint, then 2 for the gripper (CommandCodec.nvec).
@@ -135,6 +144,17 @@ class TXLConfig(PreTrainedConfig):
             isinstance(r, list) and len(r) == 2 and all(isinstance(x, int | float) for x in r) and r[0] <= r[1]
             for r in self.state_range), "policy.state_range", self.state_range,
               "[min, max] per state channel (filled by armdata pretrain)")
+        check(isinstance(self.kin_goal, str), "policy.kin_goal", self.kin_goal,
+              "a state-channel prefix with .x .y .z (e.g. goal_pos), or \"\"")
+        check(not self.kin_goal or self.kinematics, "policy.kin_goal", self.kin_goal,
+              "\"\" unless policy.kinematics is true (the offset is taken from the TCP it computes)")
+        check(isinstance(self.kin_clearance_gradient, bool) and (not self.kin_clearance_gradient or (
+            self.kinematics and bool(self.set_inputs))), "policy.kin_clearance_gradient", self.kin_clearance_gradient,
+              "true or false; true only with policy.kinematics and policy.set_inputs")
+        check(isinstance(self.kin_goal_index, list) and all(isinstance(i, int) and i >= 0
+                                                            for i in self.kin_goal_index),
+              "policy.kin_goal_index", self.kin_goal_index, "the state indices of the kin_goal channels .x .y .z "
+              "(filled by armdata pretrain)")
         check(self.optimizer_lr > 0, "policy.optimizer_lr", self.optimizer_lr, "> 0")
         if self.n_obs_steps != 1:
             raise ConfigError(f"policy.n_obs_steps={self.n_obs_steps!r} is invalid: allowed 1 (the policy keeps "
@@ -209,6 +229,11 @@ class TXLConfig(PreTrainedConfig):
             if OBS_STATE in ins and len(self.state_range) != ins[OBS_STATE].shape[0]:
                 problems.append(f"state_range has {len(self.state_range)} rows, the state "
                                 f"{ins[OBS_STATE].shape[0]} channels (armdata pretrain fills it)")
+            if self.kin_goal and len(self.kin_goal_index) != 3:
+                problems.append(f"kin_goal_index {self.kin_goal_index} must hold the 3 state indices of "
+                                f"{self.kin_goal}.x .y .z (armdata pretrain fills it)")
+            if not self.kin_goal and self.kin_goal_index:
+                problems.append(f"kin_goal_index {self.kin_goal_index} is given without kin_goal")
             if self.set_inputs and not {"x", "y", "z"} <= set(self.set_fields):
                 problems.append(f"kinematics needs set elements with a centre (fields x, y, z); set_fields are "
                                 f"{self.set_fields}")

@@ -13,7 +13,8 @@ Read top to bottom:
   ImageEncoder      optional: camera frame -> features, joined to the state before the input projection
   SetEncoder        optional: the state's sets (e.g. obstacle slots) -> pooled features, joined likewise
   ArmKinematics     optional: joint targets -> D-H frame origins and TCP in metres, joined likewise and given to
-                    the SetEncoder for each element's offset and clearance to every link
+                    the SetEncoder for each element's offset and clearance to every link (and, optionally, that
+                    clearance's joint-space gradient); optionally the goal's offset from the TCP and J^T of it
   TXLLayer, RelMultiHeadAttention, PositionwiseFF, GRUGate, SinusoidalEmbedding   its layers
   TXLMemory         per-layer stop-gradient memory of the training forward, with per-lane validity
   TXLStepper        one-step inference with cached keys/values in preallocated ring buffers
@@ -194,6 +195,7 @@ class TransformerXL(nn.Module):
         self.sets = SetEncoder(config) if config.set_inputs else None
         n_in = (config.state_dim + len(config.cameras) * config.image_dim
                 + (3 * ArmKinematics.n_points if config.kinematics else 0)
+                + (ArmKinematics.n_goal if config.kin_goal else 0)
                 + (2 * config.set_dim if config.set_inputs else 0))
         self.inp = nn.Linear(n_in, d)  # [state, image, arm, set features] -> d (no sqrt(d) scale: not a lookup)
         self.pos_emb = SinusoidalEmbedding(d)
@@ -208,7 +210,7 @@ class TransformerXL(nn.Module):
 
     def inputs(self, states: Tensor, images: Tensor | None = None) -> Tensor:
         """The input vector of each step: states (..., D) and images (..., N, 3, h, w) -> (..., D [+ N * image_dim]
-        [+ 3 * 7 arm points] [+ 2 * set_dim])."""
+        [+ 3 * 7 arm points] [+ 10 goal features] [+ 2 * set_dim])."""
         parts = [states]
         if self.encoder is not None:
             if images is None:
@@ -220,13 +222,15 @@ class TransformerXL(nn.Module):
             lead = images.shape[:-3]  # (..., N)
             feats = self.encoder(images.reshape(-1, *images.shape[-3:])).view(*lead[:-1], n * self.config.image_dim)
             parts.append(feats.to(states.dtype))
-        points = None
+        points = axes = None
         if self.kin is not None:
             with torch.no_grad():  # fixed geometry of an input: nothing to learn, no backward to pay for
-                points = self.kin(states)  # (..., 8, 3): base, frames {1..6}, TCP
-            parts.append(points[..., 1:, :].flatten(-2))  # the base never moves
+                points, axes = self.kin.frames(states)  # (..., 8, 3): base, frames {1..6}, TCP; (..., 6, 3)
+                parts.append(points[..., 1:, :].flatten(-2))  # the base never moves
+                if self.config.kin_goal:
+                    parts.append(self.kin.goal_features(states, points, axes))  # (..., 10)
         if self.sets is not None:
-            parts.append(self.sets(states, points))
+            parts.append(self.sets(states, points, axes))
         return parts[0] if len(parts) == 1 else torch.cat(parts, dim=-1)
 
     def forward(self, states: Tensor, memory: TXLMemory | None = None, valid: Tensor | None = None,
@@ -294,6 +298,7 @@ class SetEncoder(nn.Module):
     With the arm's points (ArmKinematics), each element also gets, per link segment, the offset (m) from the
     segment's nearest point to the element's centre and the clearance (distance - radius): what collision
     avoidance depends on, which the MLP would otherwise have to compute from joint angles through six rotations.
+    With kin_clearance_gradient, also d(clearance)/dq of its nearest segment: which way each joint turns away.
     """
 
     def __init__(self, config: TXLConfig):
@@ -309,23 +314,35 @@ class SetEncoder(nn.Module):
             register_metric(self, "centre", centre, config.state_range)
             register_metric(self, "radius", radius, config.state_range)
             E += 4 * ArmKinematics.n_segments
+        self.gradient = config.kin_clearance_gradient
+        if self.gradient:
+            E += 6
         self.elem = nn.Linear(E, n)
         self.ctx = nn.Linear(len(config.set_context_index), n, bias=False)  # once per step, not per element
         self.out = nn.Linear(n, n)
 
-    def forward(self, states: Tensor, points: Tensor | None = None) -> Tensor:
-        """states (..., D) [, points (..., 8, 3) m] -> (..., 2 * set_dim)."""
+    def forward(self, states: Tensor, points: Tensor | None = None, axes: Tensor | None = None) -> Tensor:
+        """states (..., D) [, points (..., 8, 3) m [, joint axes (..., 6, 3)]] -> (..., 2 * set_dim)."""
         elems = states[..., self.index]  # (..., N, E)
         if self.geometry:
             with torch.no_grad():
-                geometry = self.clearances(states, points)
-            elems = torch.cat([elems, geometry], dim=-1)  # (..., N, E + 4S)
+                off, clear, near = self.nearest(states, points)  # (..., N, S, 3), (..., N, S), (..., N, S, 3)
+                geometry = [torch.cat([off, clear.unsqueeze(-1)], dim=-1).flatten(-2)]  # (..., N, 4S)
+                if self.gradient:
+                    geometry.append(self.clearance_gradient(off, clear, near, points, axes))  # (..., N, 6)
+            elems = torch.cat([elems, *geometry], dim=-1)  # (..., N, E + 4S [+ 6])
         h = F.relu(self.elem(elems) + self.ctx(states[..., self.context]).unsqueeze(-2))  # (..., N, n)
         h = F.relu(self.out(h))
         return torch.cat([h.mean(-2), h.amax(-2)], dim=-1)
 
     def clearances(self, states: Tensor, points: Tensor) -> Tensor:
         """(..., N, 4S): per element and link segment (consecutive arm points), offset (3) and clearance (1)."""
+        off, clear, _ = self.nearest(states, points)
+        return torch.cat([off, clear.unsqueeze(-1)], dim=-1).flatten(-2)
+
+    def nearest(self, states: Tensor, points: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """-> per element and link segment, the offset (..., N, S, 3) m from the segment's nearest point to the
+        element's centre, the clearance (..., N, S): distance - radius, and that nearest point (..., N, S, 3)."""
         centre = torch.addcmul(self.centre_low, states[..., self.centre], self.centre_span)  # (..., N, 3) m
         p, q = points[..., :-1, :], points[..., 1:, :]  # segment ends (..., S, 3)
         seg = q - p
@@ -339,7 +356,23 @@ class SetEncoder(nn.Module):
             present = (r > 0).unsqueeze(-1)
             off = off * present.unsqueeze(-1)
             dist = torch.where(present, dist - r.unsqueeze(-1), torch.ones_like(dist))
-        return torch.cat([off, dist.unsqueeze(-1)], dim=-1).flatten(-2)
+        return off, dist, p.unsqueeze(-3) + t.unsqueeze(-1) * seg.unsqueeze(-3)
+
+    def clearance_gradient(self, off: Tensor, clear: Tensor, near: Tensor, points: Tensor, axes: Tensor
+                           ) -> Tensor:
+        """-> (..., N, 6): d(clearance)/d(q_i) to each element's nearest link segment s, in m/rad: how turning
+        each joint moves the arm away from it. The nearest point x = o_s + t (o_{s+1} - o_s) moves with joints
+        1..s+1 by z_{i-1} x (x - o_{i-1}) (for joint s+1 that equals t z_s x (o_{s+1} - o_s)), and t's own change
+        adds nothing at the minimum; n = (x - centre) / |x - centre|. An empty slot (no offset) gets 0."""
+        s = clear.argmin(-1, keepdim=True)  # (..., N, 1)
+        pick = s.unsqueeze(-1).expand(*s.shape, 3)
+        o = off.gather(-2, pick).squeeze(-2)  # (..., N, 3): x -> centre
+        x = near.gather(-2, pick).squeeze(-2)  # (..., N, 3)
+        n = -o / o.norm(dim=-1, keepdim=True).clamp_min(1e-9)  # away from the element
+        # Jacobian columns at x, (..., N, 6, 3); joint i turns about z_{i-1} through o_{i-1} = points[i-1]
+        cols = torch.linalg.cross(axes.unsqueeze(-3), x.unsqueeze(-2) - points[..., None, :6, :], dim=-1)
+        moves = torch.arange(6, device=s.device) <= s  # (..., N, 6): joints 1..s+1 move segment s
+        return (cols * n.unsqueeze(-2)).sum(-1) * moves
 
 
 def register_metric(module: nn.Module, name: str, index: Tensor, state_range: list[list[float]]) -> None:
@@ -351,6 +384,9 @@ def register_metric(module: nn.Module, name: str, index: Tensor, state_range: li
     module.register_buffer(f"{name}_span", rng[..., 1] - rng[..., 0], persistent=False)
 
 
+KIN_GOAL_SOFT = 0.05  # m: the goal offset's saturation (policy.kin_goal); half its gain at 5 cm
+
+
 class ArmKinematics(nn.Module):
     """Normalised state (..., D) -> the arm points of the joint targets (..., 8, 3), in metres: the base, the D-H
     frame origins {1..6} (paper Table 2, T_i = Rz(theta_i) Tz(d_i) Tx(a_i) Rx(alpha_i); armdata.sim.dh) and the
@@ -359,6 +395,7 @@ class ArmKinematics(nn.Module):
 
     n_points = 7  # moving points: frames {1..6} and the TCP
     n_segments = 7  # base -> {1} -> ... -> {6} -> TCP
+    n_goal = 10  # goal features: saturated offset (3), distance (1), Jacobian-transpose step (6)
 
     def __init__(self, config: TXLConfig):
         super().__init__()
@@ -378,17 +415,38 @@ class ArmKinematics(nn.Module):
         for name, t in (("base", base), ("kc", kc), ("ks", ks)):
             self.register_buffer(name, t.float(), persistent=False)
         self.tcp_offset = TCP_OFFSET
+        if config.kin_goal:
+            register_metric(self, "goal", torch.tensor(config.kin_goal_index), config.state_range)  # (3,)
 
     def forward(self, states: Tensor) -> Tensor:
+        return self.frames(states)[0]
+
+    def frames(self, states: Tensor) -> tuple[Tensor, Tensor]:
+        """-> the points (..., 8, 3) and the joint axes z_0..z_5 (..., 6, 3): joint i turns about z_{i-1}."""
         q = torch.addcmul(self.joint_low, states[..., self.joint], self.joint_span)[..., None, None]  # (..., 6, 1, 1)
         A = torch.addcmul(torch.addcmul(self.base, q.cos(), self.kc), q.sin(), self.ks)  # (..., 6, 4, 4)
         T = A[..., 0, :, :]
-        origins = [torch.zeros_like(T[..., :3, 3]), T[..., :3, 3]]
+        z0 = torch.zeros_like(T[..., :3, 3])
+        z0[..., 2] = 1.0  # the base frame is the world's: joint 1 turns about world z
+        origins, axes = [torch.zeros_like(z0), T[..., :3, 3]], [z0, T[..., :3, 2]]
         for i in range(1, 6):
             T = T @ A[..., i, :, :]
             origins.append(T[..., :3, 3])
+            if i < 5:
+                axes.append(T[..., :3, 2])
         origins.append(T[..., :3, 3] + self.tcp_offset * T[..., :3, 2])  # TCP on the flange's z axis
-        return torch.stack(origins, dim=-2)  # (..., 8, 3)
+        return torch.stack(origins, dim=-2), torch.stack(axes, dim=-2)  # (..., 8, 3), (..., 6, 3)
+
+    def goal_features(self, states: Tensor, points: Tensor, axes: Tensor) -> Tensor:
+        """-> (..., 10): g = e / (|e| + KIN_GOAL_SOFT) for the TCP's offset e to the goal (a unit vector far off,
+        linear with gain 1 / KIN_GOAL_SOFT near it), |e| in m, and J^T g with J the TCP's position Jacobian
+        (column i = z_{i-1} x (tcp - o_{i-1})): the joint-space step of resolved-rate control towards the goal."""
+        tcp = points[..., -1, :]  # (..., 3)
+        e = torch.addcmul(self.goal_low, states[..., self.goal], self.goal_span) - tcp  # (..., 3)
+        dist = e.norm(dim=-1, keepdim=True)  # (..., 1)
+        g = e / (dist + KIN_GOAL_SOFT)
+        J = torch.linalg.cross(axes, tcp[..., None, :] - points[..., :6, :], dim=-1)  # (..., 6, 3) columns
+        return torch.cat([g, dist, (J * g[..., None, :]).sum(-1)], dim=-1)
 
 
 class TXLLayer(nn.Module):

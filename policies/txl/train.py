@@ -333,7 +333,8 @@ def init_weights(policy, folder: Path) -> None:
     except Exception as e:  # noqa: BLE001 - a missing or malformed folder, named in the message
         raise ConfigError(f"init_policy={str(folder)!r} is invalid: allowed a policy folder ({e})") from None
     arch = ("d_model", "n_layers", "n_heads", "d_head", "d_inner", "gating", "action_nvec", "cameras", "image_dim",
-            "set_inputs", "set_dim", "set_index", "kinematics", "kin_arm")
+            "set_inputs", "set_dim", "set_index", "kinematics", "kin_arm", "kin_goal",
+            "kin_clearance_gradient")
     diff = [f"{k}: folder {getattr(init_cfg, k)!r}, recipe {getattr(policy.config, k)!r}" for k in arch
             if getattr(init_cfg, k) != getattr(policy.config, k)]
     ours, theirs = policy.config.input_features, init_cfg.input_features
@@ -365,6 +366,13 @@ def fill_kinematics(pcfg, ref) -> None:
     pcfg.kin_arm = arm
     pcfg.kin_joint_index = [ref.state_names.index(n) for n in joints]
     pcfg.state_range = [[float(lo), float(hi)] for lo, hi in zip(ref.cleaning.min, ref.cleaning.max)]
+    if pcfg.kin_goal:
+        goal = [f"{pcfg.kin_goal}.{c}" for c in "xyz"]
+        if not set(goal) <= set(ref.state_names):
+            prefixes = sorted({n.rsplit(".", 1)[0] for n in ref.state_names if n.endswith(".z")})
+            raise ConfigError(f"policy.kin_goal={pcfg.kin_goal!r} is invalid for this dataset: allowed a state-channel "
+                              f"prefix with .x .y .z, one of {prefixes} (or \"\")")
+        pcfg.kin_goal_index = [ref.state_names.index(n) for n in goal]
 
 
 def pretrain(cfg: PretrainConfig) -> list[dict]:

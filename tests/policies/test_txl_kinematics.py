@@ -13,7 +13,7 @@ from armdata.sim.physics import ArmPhysics
 from armdata.sim.scene import SceneSpec
 from policies.txl import TXLPolicy
 from policies.txl.configuration_txl import set_index_from_names
-from policies.txl.modeling_txl import ArmKinematics, SetEncoder
+from policies.txl.modeling_txl import KIN_GOAL_SOFT, ArmKinematics, SetEncoder
 
 # a PathPlanning-like state: joint targets, goal, three obstacle slots (the channel names armdata's env writes)
 NAMES = ([f"joint_cmd.j{k}" for k in range(1, 7)] + [f"goal_pos.{a}" for a in "xyz"]
@@ -22,6 +22,7 @@ RANGE = [[-3.0, 3.0]] * 6 + [[-1.0, 1.0]] * 3 + [[-1.0, 1.0], [-1.0, 1.0], [0.0,
 KIN = dict(set_inputs=["obstacle"], set_dim=16, set_index=set_index_from_names(["obstacle"], NAMES),
            set_fields=["x", "y", "z", "r"], kinematics=True, kin_arm="spherical_wrist",
            kin_joint_index=list(range(6)), state_range=RANGE)
+GOAL = dict(kin_goal="goal_pos", kin_goal_index=[6, 7, 8])
 
 
 def _config(**kw):
@@ -54,6 +55,32 @@ def test_arm_points_are_the_mujoco_arm_frames_and_tcp_of_the_joint_targets(arm):
         np.testing.assert_allclose(points[7], d.site_xpos[physics.tcp], atol=1e-5)
 
 
+@pytest.mark.parametrize("arm", ["spherical_wrist", "paper"])
+def test_goal_features_are_the_offset_and_the_mujoco_jacobian_transpose_step(arm):
+    physics = ArmPhysics(arm, 0.002, SceneSpec())
+    m, d = physics.model, physics.data
+    kin = ArmKinematics(_config(kin_arm=arm, **GOAL))
+    rng = np.random.default_rng(2)
+    jac = np.zeros((3, m.nv))
+    for k in range(20):
+        q = rng.uniform(np.maximum(physics.joint_low, -3), np.minimum(physics.joint_high, 3))
+        d.qpos[physics.qpos_idx] = q
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_comPos(m, d)
+        mujoco.mj_jacSite(m, d, jac, None, physics.tcp)
+        tcp = d.site_xpos[physics.tcp]
+        goal = tcp + rng.normal(size=3) * (0.01 if k < 5 else 0.3)  # near the goal (linear) and far (saturated)
+        state = np.zeros(len(NAMES))
+        state[:6], state[6:9] = q, goal
+        x = _normalise(state)
+        feats = kin.goal_features(x, *kin.frames(x)).double().numpy()  # (10,)
+        e = goal - tcp
+        g = e / (np.linalg.norm(e) + KIN_GOAL_SOFT)
+        np.testing.assert_allclose(feats[:3], g, atol=1e-4)
+        np.testing.assert_allclose(feats[3], np.linalg.norm(e), atol=1e-5)
+        np.testing.assert_allclose(feats[4:], jac[:, physics.dof_idx].T @ g, atol=1e-4)
+
+
 def test_clearances_are_the_distances_from_each_link_segment_less_the_radius():
     enc = SetEncoder(_config())
     kin = ArmKinematics(_config())
@@ -76,6 +103,29 @@ def test_clearances_are_the_distances_from_each_link_segment_less_the_radius():
     np.testing.assert_array_equal(geo[2, :, 3], 1.0)
 
 
+def test_clearance_gradient_is_the_joint_space_gradient_of_each_obstacles_nearest_clearance():
+    """Against autograd through the points and clearances (float64), with obstacles at random places and one empty
+    slot (gradient 0)."""
+    cfg = _config(kin_clearance_gradient=True)
+    kin, enc = ArmKinematics(cfg).double(), SetEncoder(cfg).double()
+    lo, hi = (torch.tensor(v, dtype=torch.float64) for v in np.array(RANGE).T)
+    rng = np.random.default_rng(3)
+    for _ in range(10):
+        state = np.zeros(len(NAMES))
+        state[:6] = rng.uniform(-2, 2, 6)
+        for k in range(2):
+            state[9 + 4 * k:13 + 4 * k] = [*rng.uniform([-0.5, -0.5, 0.1], [0.5, 0.5, 0.7]), 0.06]
+        q = torch.tensor(state[:6], requires_grad=True)
+        x = torch.cat([(q - lo[:6]) / (hi[:6] - lo[:6]), ((torch.tensor(state) - lo) / (hi - lo))[6:]])
+        points, axes = kin.frames(x)
+        off, clear, near = enc.nearest(x, points)
+        grad = enc.clearance_gradient(off, clear, near, points, axes).detach()  # (3, 6)
+        for k in range(2):
+            (expected,) = torch.autograd.grad(clear[k].min(), q, retain_graph=True)
+            torch.testing.assert_close(grad[k], expected, rtol=0, atol=1e-9)
+        assert grad[2].abs().max() == 0  # the empty slot
+
+
 def test_set_features_with_geometry_do_not_depend_on_the_slot_but_on_the_arm():
     torch.manual_seed(0)
     model = TXLPolicy(_config()).eval().model
@@ -91,10 +141,11 @@ def test_set_features_with_geometry_do_not_depend_on_the_slot_but_on_the_arm():
         assert not torch.allclose(model.sets(turned, model.kin(turned)), out, atol=1e-4)
 
 
-@pytest.mark.parametrize("mem_len", [64, 0])
-def test_one_step_cache_equals_the_full_forward_with_kinematics(mem_len):
+@pytest.mark.parametrize("mem_len,goal", [(64, False), (0, False), (0, True)])
+def test_one_step_cache_equals_the_full_forward_with_kinematics(mem_len, goal):
     torch.manual_seed(0)
-    p = TXLPolicy(_config(mem_len=mem_len)).eval()
+    extra = dict(**GOAL, kin_clearance_gradient=True) if goal else {}
+    p = TXLPolicy(_config(mem_len=mem_len, **extra)).eval()
     x = torch.rand(3, 30, len(NAMES))
     with torch.no_grad():
         full = p.model(x)[0] if mem_len else torch.cat([p.model(x[:, t:t + 1])[0] for t in range(30)], 1)
@@ -105,10 +156,11 @@ def test_one_step_cache_equals_the_full_forward_with_kinematics(mem_len):
 
 def test_kinematics_folder_round_trip(tmp_path):
     torch.manual_seed(0)
-    p = TXLPolicy(_config()).eval()
+    p = TXLPolicy(_config(**GOAL)).eval()
     p.save_pretrained(tmp_path / "policy")
     loaded = TXLPolicy.from_pretrained(tmp_path / "policy")
     assert loaded.config.state_range == RANGE and loaded.config.kin_arm == "spherical_wrist"
+    assert loaded.config.kin_goal == "goal_pos" and loaded.config.kin_goal_index == [6, 7, 8]
     x = torch.rand(2, 10, len(NAMES))
     with torch.no_grad():
         torch.testing.assert_close(loaded.model(x)[0], p.model(x)[0], rtol=0, atol=0)
@@ -125,6 +177,14 @@ def test_bad_kinematics_configs_are_named():
         _config(state_range=[[1.0, 0.0]] * len(NAMES))
     with pytest.raises(ConfigError, match=r"fields x, y, z.*\['a', 'b'\]"):
         _config(set_fields=["a", "b"]).validate_features()
+    with pytest.raises(ConfigError, match=r"policy.kin_goal.*unless policy.kinematics is true"):
+        _config(kinematics=False, kin_goal="goal_pos")
+    with pytest.raises(ConfigError, match=r"kin_goal_index \[6\] must hold the 3 state indices of goal_pos"):
+        _config(kin_goal="goal_pos", kin_goal_index=[6]).validate_features()
+    with pytest.raises(ConfigError, match=r"kin_clearance_gradient.*only with policy.kinematics"):
+        _config(kin_clearance_gradient=True, set_inputs=[], set_index=[], set_fields=[])
+    with pytest.raises(ConfigError, match="given without kin_goal"):
+        _config(kin_goal_index=[6, 7, 8]).validate_features()
 
 
 def test_pretrain_fills_the_arm_from_a_path_planning_dataset(path_planning_dataset, path_planning_policy,
@@ -142,6 +202,8 @@ def test_pretrain_fills_the_arm_from_a_path_planning_dataset(path_planning_datas
     assert cfg["kinematics"] is True
     assert cfg["kin_arm"] == meta["recipe"]["env"]["sim"]["arm"] and cfg["set_fields"] == ["x", "y", "z", "r"]
     assert [names[i] for i in cfg["kin_joint_index"]] == [f"joint_cmd.j{k}" for k in range(1, 7)]
+    assert cfg["kin_goal"] == "goal_pos" and [names[i] for i in cfg["kin_goal_index"]] == [
+        "goal_pos.x", "goal_pos.y", "goal_pos.z"]
     assert cfg["state_range"] == [[lo, hi] for lo, hi in zip(meta["cleaning"]["stats"]["min"],
                                                             meta["cleaning"]["stats"]["max"])]
     res = evaluate_closed_loop(out, policy_env_config(out, ["--task.max_seconds=1.0"]), held_out_seeds(1))
@@ -151,3 +213,7 @@ def test_pretrain_fills_the_arm_from_a_path_planning_dataset(path_planning_datas
     assert armdata_main(["pretrain", recipe, f"--dataset={data}", "--epochs=1", f"--output={tmp_path / 'x'}",
                          *TINY_TRAINING, "--policy.kin_arm=paper"]) != 0
     assert "policy.kin_arm='paper' is invalid" in capsys.readouterr().err
+    assert armdata_main(["pretrain", recipe, f"--dataset={data}", "--epochs=1", f"--output={tmp_path / 'y'}",
+                         *TINY_TRAINING, "--policy.kin_goal=target"]) != 0
+    err = capsys.readouterr().err
+    assert "policy.kin_goal='target' is invalid" in err and "goal_pos" in err and not (tmp_path / "y").exists()
