@@ -327,7 +327,7 @@ class SetEncoder(nn.Module):
         if self.geometry:
             with torch.no_grad():
                 off, clear, near = self.nearest(states, points)  # (..., N, S, 3), (..., N, S), (..., N, S, 3)
-                geometry = [torch.cat([off, clear.unsqueeze(-1)], dim=-1).flatten(-2)]  # (..., N, 4S)
+                geometry = [self.packed(off, clear)]  # (..., N, 4S)
                 if self.gradient:
                     geometry.append(self.clearance_gradient(off, clear, near, points, axes))  # (..., N, 6)
             elems = torch.cat([elems, *geometry], dim=-1)  # (..., N, E + 4S [+ 6])
@@ -337,7 +337,11 @@ class SetEncoder(nn.Module):
 
     def clearances(self, states: Tensor, points: Tensor) -> Tensor:
         """(..., N, 4S): per element and link segment (consecutive arm points), offset (3) and clearance (1)."""
-        off, clear, _ = self.nearest(states, points)
+        return self.packed(*self.nearest(states, points)[:2])
+
+    @staticmethod
+    def packed(off: Tensor, clear: Tensor) -> Tensor:
+        """(..., N, S, 3) offsets and (..., N, S) clearances -> (..., N, 4S), segment by segment."""
         return torch.cat([off, clear.unsqueeze(-1)], dim=-1).flatten(-2)
 
     def nearest(self, states: Tensor, points: Tensor) -> tuple[Tensor, Tensor, Tensor]:
@@ -369,8 +373,7 @@ class SetEncoder(nn.Module):
         o = off.gather(-2, pick).squeeze(-2)  # (..., N, 3): x -> centre
         x = near.gather(-2, pick).squeeze(-2)  # (..., N, 3)
         n = -o / o.norm(dim=-1, keepdim=True).clamp_min(1e-9)  # away from the element
-        # Jacobian columns at x, (..., N, 6, 3); joint i turns about z_{i-1} through o_{i-1} = points[i-1]
-        cols = torch.linalg.cross(axes.unsqueeze(-3), x.unsqueeze(-2) - points[..., None, :6, :], dim=-1)
+        cols = position_jacobian(points.unsqueeze(-3), axes.unsqueeze(-3), x)  # (..., N, 6, 3)
         moves = torch.arange(6, device=s.device) <= s  # (..., N, 6): joints 1..s+1 move segment s
         return (cols * n.unsqueeze(-2)).sum(-1) * moves
 
@@ -382,6 +385,12 @@ def register_metric(module: nn.Module, name: str, index: Tensor, state_range: li
     module.register_buffer(name, index, persistent=False)
     module.register_buffer(f"{name}_low", rng[..., 0], persistent=False)
     module.register_buffer(f"{name}_span", rng[..., 1] - rng[..., 0], persistent=False)
+
+
+def position_jacobian(points: Tensor, axes: Tensor, x: Tensor) -> Tensor:
+    """Arm points (..., 8, 3), joint axes (..., 6, 3), a point x (..., 3) carried by all six joints -> the columns
+    dx/dq_i (..., 6, 3) = z_{i-1} x (x - o_{i-1}): joint i turns about z_{i-1} through o_{i-1} = points[i-1]."""
+    return torch.linalg.cross(axes, x.unsqueeze(-2) - points[..., :6, :], dim=-1)
 
 
 KIN_GOAL_SOFT = 0.05  # m: the goal offset's saturation (policy.kin_goal); half its gain at 5 cm
@@ -445,7 +454,7 @@ class ArmKinematics(nn.Module):
         e = torch.addcmul(self.goal_low, states[..., self.goal], self.goal_span) - tcp  # (..., 3)
         dist = e.norm(dim=-1, keepdim=True)  # (..., 1)
         g = e / (dist + KIN_GOAL_SOFT)
-        J = torch.linalg.cross(axes, tcp[..., None, :] - points[..., :6, :], dim=-1)  # (..., 6, 3) columns
+        J = position_jacobian(points, axes, tcp)  # (..., 6, 3) columns
         return torch.cat([g, dist, (J * g[..., None, :]).sum(-1)], dim=-1)
 
 
