@@ -27,7 +27,8 @@ state width of the DelayedReach environment. Prints four tables:
    `select_action` on PathPlanning's state with and without it, and with it and the arm geometry
    (`policy.kinematics`: forward kinematics of the joint targets, per-obstacle link clearances), and with its goal
    features too (`policy.kin_goal`: the goal's offset from the TCP and its Jacobian-transpose step), and with each
-   obstacle's clearance gradient (`policy.kin_clearance_gradient`).
+   obstacle's clearance gradient (`policy.kin_clearance_gradient`), and with the goal's damped-least-squares step
+   instead (`policy.kin_goal_step`: one 3 x 3 solve per decision).
 """
 
 from __future__ import annotations
@@ -56,11 +57,12 @@ def _state_dim() -> int:
 
 def make_policy(state_dim: int, mem_len: int, camera_px: int = 0, sets: list[str] | None = None,
                 names: list[str] | None = None, kinematics: bool = False, goal: str = "",
-                gradient: bool = False) -> TXLPolicy:
+                gradient: bool = False, goal_step: float = 0.0) -> TXLPolicy:
     """The default-size policy on random weights (seed 0); `sets` (with the state's channel `names`) adds the set
     encoder over those channel groups, `kinematics` the arm geometry of the joint targets (unit state ranges: the
     cost does not depend on them), `goal` its goal features for that channel prefix (policy.kin_goal), `gradient`
-    the obstacles' clearance gradients (policy.kin_clearance_gradient)."""
+    the obstacles' clearance gradients (policy.kin_clearance_gradient), `goal_step` the goal's damped-least-squares
+    step (policy.kin_goal_step)."""
     from lerobot.configs.types import FeatureType, PolicyFeature
 
     from policies.txl.configuration_txl import KIN_JOINTS, set_fields_from_names, set_index_from_names
@@ -74,7 +76,7 @@ def make_policy(state_dim: int, mem_len: int, camera_px: int = 0, sets: list[str
     kin = dict(kinematics=True, kin_arm="spherical_wrist", state_range=[[0.0, 1.0]] * state_dim,
                kin_joint_index=[names.index(n) for n in KIN_JOINTS], kin_goal=goal,
                kin_goal_index=[names.index(f"{goal}.{c}") for c in "xyz"] if goal else [],
-               kin_clearance_gradient=gradient) if kinematics else {}
+               kin_goal_step=goal_step, kin_clearance_gradient=gradient) if kinematics else {}
     cfg = TXLConfig(mem_len=mem_len, action_nvec=[11] * 6 + [2], cameras=["front"] if camera_px else [],
                     set_inputs=sets, set_index=index, set_fields=set_fields_from_names(index, names), **kin,
                     input_features=feats, output_features={ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(7,))})
@@ -140,11 +142,13 @@ def set_table(episodes: int, steps: int = 150) -> None:
     from armdata.envs import make_env
 
     names = make_env(EnvConfig(task=task_config("path_planning"))).sensor_names
-    variants = (("flat state", [], False, "", False), ("state + set encoder", ["obstacle"], False, "", False),
-                ("+ arm geometry", ["obstacle"], True, "", False), ("+ goal features", ["obstacle"], True, "goal_pos", False),
-                ("+ clearance gradients", ["obstacle"], True, "goal_pos", True))
+    variants = (("flat state", [], False, "", False, 0.0), ("state + set encoder", ["obstacle"], False, "", False, 0.0),
+                ("+ arm geometry", ["obstacle"], True, "", False, 0.0),
+                ("+ goal features", ["obstacle"], True, "goal_pos", False, 0.0),
+                ("+ clearance gradients", ["obstacle"], True, "goal_pos", True, 0.0),
+                ("goal features + DLS step", ["obstacle"], True, "goal_pos", False, 0.02))
     policies = {label: make_policy(len(names), TXLConfig.mem_len, sets=sets, names=names, kinematics=kin, goal=goal,
-                                   gradient=grad) for label, sets, kin, goal, grad in variants}
+                                   gradient=grad, goal_step=step) for label, sets, kin, goal, grad, step in variants}
     xs = torch.rand(1, steps, len(names), generator=torch.Generator().manual_seed(3))
     batches = [{OBS_STATE: xs[:, t]} for t in range(steps)]
     times: dict[str, list[float]] = {k: [] for k in policies}

@@ -8,7 +8,9 @@ Diagnostics for imitation: `--agreement` also runs the task's scripted expert be
 joint, how often the policy's command equals the expert's answer in the states the *policy* reached (on-policy,
 unlike the teacher-forced validation loss); `--expert_steps=K` lets the expert act for the first K steps (the
 policy sees every observation, so its memory fills) and hands over: success that rises with K says the policy
-can finish what it could not start.
+can finish what it could not start; `--by_plan` has the expert plan each scene at reset (it never acts) and breaks the
+success rate down by how it planned (PathPlanning: "cartesian", "detour", "rrt", ...): which kinds of scene the
+policy has not learnt.
 
 The environment defaults to the one the policy's training dataset was recorded in (its recipe's `env` block, kept
 in <policy>/training/dataset_meta.json); `--env.<field>=value` overrides any field. Seeds are held out: they start
@@ -86,6 +88,7 @@ class EpisodeResult:
     steps: int
     reason: str
     agreement: list[float] | None = None  # per joint: policy command == expert's answer, over the steps
+    plan: str = ""  # with by_plan: how the task's expert planned this scene (its `method`)
 
 
 @dataclass
@@ -109,6 +112,15 @@ class ClosedLoopResult:
         out = (f"{self.task}: {k}/{n} successful ({100 * k / max(n, 1):.1f} %), mean length "
                f"{np.mean([e.steps for e in self.episodes]):.0f} steps, decision {self.decision_ms:.2f} ms median, "
                f"{self.seconds:.0f} s" + (f"; failures: {fails}" if fails else ""))
+        plans: dict[str, list[int]] = {}
+        for e in self.episodes:
+            if e.plan:
+                plans.setdefault(e.plan, [0, 0])
+                plans[e.plan][0] += e.success
+                plans[e.plan][1] += 1
+        if plans:
+            out += "\nsuccess by the expert's plan: " + ", ".join(
+                f"{m} {k}/{n} ({100 * k / n:.0f} %)" for m, (k, n) in sorted(plans.items(), key=lambda x: -x[1][1]))
         agree = self.agreement
         if agree is not None:
             out += "\non-policy agreement with the expert, per joint: " + " ".join(f"{a:.2f}" for a in agree)
@@ -170,12 +182,13 @@ def held_out_seeds(n: int, start: int = HELD_OUT_SEED, exclude: set[int] | None 
 
 def evaluate_closed_loop(policy_dir: str | Path, env_config=None, seeds: list[int] | None = None,
                          episodes: int = 20, progress: bool = False, threads: int = 1, agreement: bool = False,
-                         expert_steps: int = 0) -> ClosedLoopResult:
+                         expert_steps: int = 0, by_plan: bool = False) -> ClosedLoopResult:
     """Run the policy folder in its task's environment on held-out seeds; success = the env's `is_success`.
 
     One decision is tiny: it runs on `threads` torch threads (1: no thread hand-offs, no contention).
     `agreement`: also ask the task's expert what it would command in every state reached (per-joint agreement);
-    `expert_steps`: the expert acts for the first K steps, the policy after (it sees every observation)."""
+    `expert_steps`: the expert acts for the first K steps, the policy after (it sees every observation);
+    `by_plan`: record how the expert planned each scene (`EpisodeResult.plan`; experts without a `method`: "")."""
     if not (isinstance(expert_steps, int) and expert_steps >= 0):
         raise ValueError(f"expert_steps={expert_steps!r} is invalid: an integer >= 0")
     import torch
@@ -190,7 +203,7 @@ def evaluate_closed_loop(policy_dir: str | Path, env_config=None, seeds: list[in
     ctrl = TXLController(policy_dir)
     env = make_env(env_config)
     expert = None
-    if agreement or expert_steps:
+    if agreement or expert_steps or by_plan:
         from armdata.experts import make_expert
 
         expert = make_expert(env)
@@ -209,13 +222,14 @@ def evaluate_closed_loop(policy_dir: str | Path, env_config=None, seeds: list[in
             ctrl.reset()
             if expert is not None:
                 expert.reset()
+            plan = str(getattr(expert, "method", "")) if by_plan else ""
             steps, terminated, truncated = 0, False, False
             same = []
             while not (terminated or truncated):
                 t0 = time.perf_counter()
                 action = ctrl(obs, ctrl.render(env))  # (rendering counts: it is part of the decision)
                 times.append(time.perf_counter() - t0)
-                if expert is not None:
+                if expert is not None and (agreement or steps < expert_steps):
                     answer = expert.act()  # (feedback experts read the env's current command: ask every step)
                     same.append(action[:-1] == answer[:-1])
                     if steps < expert_steps:
@@ -224,7 +238,7 @@ def evaluate_closed_loop(policy_dir: str | Path, env_config=None, seeds: list[in
                 steps += 1
             res.episodes.append(EpisodeResult(seed, bool(info.get("is_success")), steps,
                                               "" if info.get("is_success") else str(info.get("reason", "")),
-                                              np.mean(same, axis=0).tolist() if agreement else None))
+                                              np.mean(same, axis=0).tolist() if agreement else None, plan))
             if bar is not None:
                 bar.update(1)
                 bar.set_postfix(success=f"{res.success_rate:.0%}")
@@ -249,6 +263,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", default=None, help="also write the per-episode results here")
     ap.add_argument("--agreement", action="store_true", help="report per-joint agreement with the task's expert")
     ap.add_argument("--expert_steps", type=int, default=0, help="the expert acts for the first K steps")
+    ap.add_argument("--by_plan", action="store_true", help="success rate by how the task's expert plans each scene")
     args, env_overrides = ap.parse_known_args(argv)
     bad = [a for a in env_overrides if not a.startswith("--env.")]
     if bad:
@@ -258,7 +273,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.expert_steps < 0:
         ap.error(f"--expert_steps={args.expert_steps} is invalid: an integer >= 0")
     res = evaluate_closed_loop(args.policy, env_cfg, seeds, progress=True, agreement=args.agreement,
-                               expert_steps=args.expert_steps)
+                               expert_steps=args.expert_steps, by_plan=args.by_plan)
     print(res.summary())
     if args.json:
         Path(args.json).write_text(json.dumps({"task": res.task, "success_rate": res.success_rate,

@@ -81,6 +81,12 @@ class TXLConfig(PreTrainedConfig):
     # expert takes) join the input. "" = none. Its state indices are filled by `armdata pretrain`
     kin_goal: str = ""
     kin_goal_index: list[int] = field(default_factory=list)
+    # with kin_goal, > 0: also the damped-least-squares joint step that moves the TCP at most this far (m) towards
+    # the goal, dq = J^T (J J^T + kin_goal_damping^2 I)^-1 v, in units of this step (rad / m). It is the step the
+    # Cartesian expert's resolved-rate controller takes (armdata.experts.ik.dls_step); J^T e alone can point a joint
+    # the other way. 0 = off
+    kin_goal_step: float = 0.0
+    kin_goal_damping: float = 0.05
     # with kinematics and a set encoder: each element also gets the joint-space gradient of its clearance to the
     # nearest link (d clearance / d q_i, m/rad): which way each joint turns the arm away from it
     kin_clearance_gradient: bool = False
@@ -148,6 +154,11 @@ class TXLConfig(PreTrainedConfig):
               "a state-channel prefix with .x .y .z (e.g. goal_pos), or \"\"")
         check(not self.kin_goal or self.kinematics, "policy.kin_goal", self.kin_goal,
               "\"\" unless policy.kinematics is true (the offset is taken from the TCP it computes)")
+        check(isinstance(self.kin_goal_step, int | float) and not isinstance(self.kin_goal_step, bool)
+              and self.kin_goal_step >= 0 and (not self.kin_goal_step or self.kin_goal), "policy.kin_goal_step",
+              self.kin_goal_step, "a step in m >= 0 (0 = off); > 0 only with policy.kin_goal")
+        check(isinstance(self.kin_goal_damping, int | float) and not isinstance(self.kin_goal_damping, bool)
+              and self.kin_goal_damping > 0, "policy.kin_goal_damping", self.kin_goal_damping, "> 0 (m)")
         check(isinstance(self.kin_clearance_gradient, bool) and (not self.kin_clearance_gradient or (
             self.kinematics and bool(self.set_inputs))), "policy.kin_clearance_gradient", self.kin_clearance_gradient,
               "true or false; true only with policy.kinematics and policy.set_inputs")

@@ -195,7 +195,7 @@ class TransformerXL(nn.Module):
         self.sets = SetEncoder(config) if config.set_inputs else None
         n_in = (config.state_dim + len(config.cameras) * config.image_dim
                 + (3 * ArmKinematics.n_points if config.kinematics else 0)
-                + (ArmKinematics.n_goal if config.kin_goal else 0)
+                + (ArmKinematics.n_goal if config.kin_goal else 0) + (ArmKinematics.n_goal_step if config.kin_goal_step else 0)
                 + (2 * config.set_dim if config.set_inputs else 0))
         self.inp = nn.Linear(n_in, d)  # [state, image, arm, set features] -> d (no sqrt(d) scale: not a lookup)
         self.pos_emb = SinusoidalEmbedding(d)
@@ -210,7 +210,7 @@ class TransformerXL(nn.Module):
 
     def inputs(self, states: Tensor, images: Tensor | None = None) -> Tensor:
         """The input vector of each step: states (..., D) and images (..., N, 3, h, w) -> (..., D [+ N * image_dim]
-        [+ 3 * 7 arm points] [+ 10 goal features] [+ 2 * set_dim])."""
+        [+ 3 * 7 arm points] [+ 10 (+ 6) goal features] [+ 2 * set_dim])."""
         parts = [states]
         if self.encoder is not None:
             if images is None:
@@ -405,6 +405,7 @@ class ArmKinematics(nn.Module):
     n_points = 7  # moving points: frames {1..6} and the TCP
     n_segments = 7  # base -> {1} -> ... -> {6} -> TCP
     n_goal = 10  # goal features: saturated offset (3), distance (1), Jacobian-transpose step (6)
+    n_goal_step = 6  # with kin_goal_step: the damped-least-squares step
 
     def __init__(self, config: TXLConfig):
         super().__init__()
@@ -426,6 +427,7 @@ class ArmKinematics(nn.Module):
         self.tcp_offset = TCP_OFFSET
         if config.kin_goal:
             register_metric(self, "goal", torch.tensor(config.kin_goal_index), config.state_range)  # (3,)
+        self.goal_step, self.goal_damping = float(config.kin_goal_step), float(config.kin_goal_damping)
 
     def forward(self, states: Tensor) -> Tensor:
         return self.frames(states)[0]
@@ -447,15 +449,24 @@ class ArmKinematics(nn.Module):
         return torch.stack(origins, dim=-2), torch.stack(axes, dim=-2)  # (..., 8, 3), (..., 6, 3)
 
     def goal_features(self, states: Tensor, points: Tensor, axes: Tensor) -> Tensor:
-        """-> (..., 10): g = e / (|e| + KIN_GOAL_SOFT) for the TCP's offset e to the goal (a unit vector far off,
-        linear with gain 1 / KIN_GOAL_SOFT near it), |e| in m, and J^T g with J the TCP's position Jacobian
-        (column i = z_{i-1} x (tcp - o_{i-1})): the joint-space step of resolved-rate control towards the goal."""
+        """-> (..., 10 [+ 6]): g = e / (|e| + KIN_GOAL_SOFT) for the TCP's offset e to the goal (a unit vector far
+        off, linear with gain 1 / KIN_GOAL_SOFT near it), |e| in m, and J^T g with J the TCP's position Jacobian
+        (column i = z_{i-1} x (tcp - o_{i-1})): the joint-space step of resolved-rate control towards the goal.
+        With kin_goal_step s: also the damped-least-squares step J^T (J J^T + lambda^2 I)^-1 v for v = e capped at
+        s metres, divided by s (rad / m): the step itself, where J^T g is only its direction's first guess."""
         tcp = points[..., -1, :]  # (..., 3)
         e = torch.addcmul(self.goal_low, states[..., self.goal], self.goal_span) - tcp  # (..., 3)
         dist = e.norm(dim=-1, keepdim=True)  # (..., 1)
         g = e / (dist + KIN_GOAL_SOFT)
         J = position_jacobian(points, axes, tcp)  # (..., 6, 3) columns
-        return torch.cat([g, dist, (J * g[..., None, :]).sum(-1)], dim=-1)
+        parts = [g, dist, (J * g[..., None, :]).sum(-1)]
+        if self.goal_step:
+            v = e * (self.goal_step / dist.clamp_min(self.goal_step))  # (..., 3): at most goal_step m
+            jjt = J.transpose(-1, -2) @ J  # (..., 3, 3): J J^T for the (3, 6) Jacobian
+            eye = torch.eye(3, dtype=J.dtype, device=J.device)
+            w = torch.linalg.solve(jjt + self.goal_damping ** 2 * eye, v.unsqueeze(-1))  # (..., 3, 1)
+            parts.append((J @ w).squeeze(-1) / self.goal_step)  # (..., 6): J^T w
+        return torch.cat(parts, dim=-1)
 
 
 class TXLLayer(nn.Module):

@@ -71,3 +71,24 @@ def test_dagger_build_is_driven_by_the_policy_and_labelled_by_the_expert(trained
     assert armdata_main(["build", recipe, *args, f"--root={tmp_path / 'x'}",
                          f"--dagger.policy={tmp_path / 'missing'}"]) != 0
     assert "dagger.policy=" in capsys.readouterr().err and not (tmp_path / "x").exists()
+
+
+def test_by_plan_names_how_the_expert_planned_each_scene_and_changes_nothing_else(path_planning_policy):
+    from armdata.envs import make_env
+    from armdata.experts import make_expert
+
+    out = path_planning_policy
+    env_cfg = policy_env_config(out, ["--task.max_seconds=1.5"])
+    seeds = held_out_seeds(3, exclude=training_seeds(out))
+    res = evaluate_closed_loop(out, env_cfg, seeds, by_plan=True)
+    env = make_env(env_cfg)
+    expert = make_expert(env)
+    for e, seed in zip(res.episodes, seeds):
+        env.reset(seed=seed)
+        expert.reset()
+        assert e.plan == expert.method and e.plan in ("cartesian", "direct", "detour", "rrt", "field", "none")
+    plain = evaluate_closed_loop(out, env_cfg, seeds)
+    assert [(e.success, e.steps, e.reason) for e in plain.episodes] == [
+        (e.success, e.steps, e.reason) for e in res.episodes]  # planning beside the policy never touches the env
+    assert all(e.plan == "" for e in plain.episodes) and "by the expert's plan" not in plain.summary()
+    assert "success by the expert's plan: " in res.summary()

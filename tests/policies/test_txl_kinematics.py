@@ -81,6 +81,29 @@ def test_goal_features_are_the_offset_and_the_mujoco_jacobian_transpose_step(arm
         np.testing.assert_allclose(feats[4:], jac[:, physics.dof_idx].T @ g, atol=1e-4)
 
 
+@pytest.mark.parametrize("arm", ["spherical_wrist", "paper"])
+def test_goal_step_is_the_cartesian_experts_damped_least_squares_step(arm):
+    """policy.kin_goal_step: the 6 extra goal features are armdata's resolved-rate step (IKSolver.position_step on
+    joints 1-5, the Cartesian PathPlanning expert's), divided by the step, near the goal and far from it."""
+    from armdata.experts.ik import IKSolver
+
+    physics = ArmPhysics(arm, 0.002, SceneSpec())
+    ik = IKSolver(physics)
+    step = 0.02
+    kin = ArmKinematics(_config(kin_arm=arm, kin_goal_step=step, kin_goal_damping=ik.damping, **GOAL))
+    rng = np.random.default_rng(4)
+    for k in range(20):
+        q = rng.uniform(np.maximum(physics.joint_low, -3), np.minimum(physics.joint_high, 3))
+        goal = ik.fk(q)[0] + rng.normal(size=3) * (0.005 if k < 5 else 0.3)  # within one step and far
+        state = np.zeros(len(NAMES))
+        state[:6], state[6:9] = q, goal
+        x = _normalise(state)
+        feats = kin.goal_features(x, *kin.frames(x)).double().numpy()  # (16,)
+        _, dq = ik.position_step(q, goal, step)  # (6,), joint 6 = 0
+        np.testing.assert_allclose(feats[10:] * step, dq, atol=2e-4)
+        assert np.abs(dq).max() > 1e-3  # a real step, not two zeros agreeing
+
+
 def test_clearances_are_the_distances_from_each_link_segment_less_the_radius():
     enc = SetEncoder(_config())
     kin = ArmKinematics(_config())
@@ -144,7 +167,7 @@ def test_set_features_with_geometry_do_not_depend_on_the_slot_but_on_the_arm():
 @pytest.mark.parametrize("mem_len,goal", [(64, False), (0, False), (0, True)])
 def test_one_step_cache_equals_the_full_forward_with_kinematics(mem_len, goal):
     torch.manual_seed(0)
-    extra = dict(**GOAL, kin_clearance_gradient=True) if goal else {}
+    extra = dict(**GOAL, kin_goal_step=0.02, kin_clearance_gradient=True) if goal else {}
     p = TXLPolicy(_config(mem_len=mem_len, **extra)).eval()
     x = torch.rand(3, 30, len(NAMES))
     with torch.no_grad():
@@ -156,11 +179,12 @@ def test_one_step_cache_equals_the_full_forward_with_kinematics(mem_len, goal):
 
 def test_kinematics_folder_round_trip(tmp_path):
     torch.manual_seed(0)
-    p = TXLPolicy(_config(**GOAL)).eval()
+    p = TXLPolicy(_config(**GOAL, kin_goal_step=0.02, kin_goal_damping=0.04)).eval()
     p.save_pretrained(tmp_path / "policy")
     loaded = TXLPolicy.from_pretrained(tmp_path / "policy")
     assert loaded.config.state_range == RANGE and loaded.config.kin_arm == "spherical_wrist"
     assert loaded.config.kin_goal == "goal_pos" and loaded.config.kin_goal_index == [6, 7, 8]
+    assert (loaded.config.kin_goal_step, loaded.config.kin_goal_damping) == (0.02, 0.04)
     x = torch.rand(2, 10, len(NAMES))
     with torch.no_grad():
         torch.testing.assert_close(loaded.model(x)[0], p.model(x)[0], rtol=0, atol=0)
@@ -185,6 +209,12 @@ def test_bad_kinematics_configs_are_named():
         _config(kin_clearance_gradient=True, set_inputs=[], set_index=[], set_fields=[])
     with pytest.raises(ConfigError, match="given without kin_goal"):
         _config(kin_goal_index=[6, 7, 8]).validate_features()
+    with pytest.raises(ConfigError, match=r"policy.kin_goal_step=0.02.*only with policy.kin_goal"):
+        _config(kin_goal_step=0.02)
+    with pytest.raises(ConfigError, match=r"policy.kin_goal_step=-0.1.*>= 0"):
+        _config(kin_goal_step=-0.1, **GOAL)
+    with pytest.raises(ConfigError, match=r"policy.kin_goal_damping=0.*> 0"):
+        _config(kin_goal_damping=0, **GOAL)
 
 
 def test_pretrain_fills_the_arm_from_a_path_planning_dataset(path_planning_dataset, path_planning_policy,
