@@ -31,4 +31,5 @@ policy:
   set_dim: 64
   kinematics: true            # D-H points of the joint targets, each obstacle's clearance to each link: 55 -> 93 / 200
   kin_goal: goal_pos          # the goal's offset from the TCP and its Jacobian-transpose step: 93 -> 145 / 200
+  kin_goal_step: 0.0          # > 0 (e.g. 0.02 m): also the goal's damped-least-squares step; 597 -> 562 / 800, off
   kin_clearance_gradient: false  # each obstacle's clearance gradient in joint space: 145 -> 154 / 200, within noise
