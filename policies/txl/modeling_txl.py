@@ -195,7 +195,7 @@ class TransformerXL(nn.Module):
         self.sets = SetEncoder(config) if config.set_inputs else None
         n_in = (config.state_dim + len(config.cameras) * config.image_dim
                 + (3 * ArmKinematics.n_points if config.kinematics else 0)
-                + (ArmKinematics.n_goal if config.kin_goal else 0) + (ArmKinematics.n_goal_step if config.kin_goal_step else 0)
+                + ArmKinematics.goal_width(config)
                 + (2 * config.set_dim if config.set_inputs else 0))
         self.inp = nn.Linear(n_in, d)  # [state, image, arm, set features] -> d (no sqrt(d) scale: not a lookup)
         self.pos_emb = SinusoidalEmbedding(d)
@@ -228,7 +228,7 @@ class TransformerXL(nn.Module):
                 points, axes = self.kin.frames(states)  # (..., 8, 3): base, frames {1..6}, TCP; (..., 6, 3)
                 parts.append(points[..., 1:, :].flatten(-2))  # the base never moves
                 if self.config.kin_goal:
-                    parts.append(self.kin.goal_features(states, points, axes))  # (..., 10)
+                    parts.append(self.kin.goal_features(states, points, axes))  # (..., goal_width)
         if self.sets is not None:
             parts.append(self.sets(states, points, axes))
         return parts[0] if len(parts) == 1 else torch.cat(parts, dim=-1)
@@ -407,6 +407,11 @@ class ArmKinematics(nn.Module):
     n_goal = 10  # goal features: saturated offset (3), distance (1), Jacobian-transpose step (6)
     n_goal_step = 6  # with kin_goal_step: the damped-least-squares step
 
+    @classmethod
+    def goal_width(cls, config: TXLConfig) -> int:
+        """How many goal features `goal_features` returns for this config (0 without kin_goal)."""
+        return (cls.n_goal + (cls.n_goal_step if config.kin_goal_step else 0)) if config.kin_goal else 0
+
     def __init__(self, config: TXLConfig):
         super().__init__()
         from armdata.sim.dh import TABLES
@@ -427,7 +432,9 @@ class ArmKinematics(nn.Module):
         self.tcp_offset = TCP_OFFSET
         if config.kin_goal:
             register_metric(self, "goal", torch.tensor(config.kin_goal_index), config.state_range)  # (3,)
-        self.goal_step, self.goal_damping = float(config.kin_goal_step), float(config.kin_goal_damping)
+        self.goal_step = float(config.kin_goal_step)
+        if self.goal_step:  # lambda^2 I of the damped least squares, built once
+            self.register_buffer("goal_damping_eye", config.kin_goal_damping ** 2 * torch.eye(3), persistent=False)
 
     def forward(self, states: Tensor) -> Tensor:
         return self.frames(states)[0]
@@ -463,8 +470,7 @@ class ArmKinematics(nn.Module):
         if self.goal_step:
             v = e * (self.goal_step / dist.clamp_min(self.goal_step))  # (..., 3): at most goal_step m
             jjt = J.transpose(-1, -2) @ J  # (..., 3, 3): J J^T for the (3, 6) Jacobian
-            eye = torch.eye(3, dtype=J.dtype, device=J.device)
-            w = torch.linalg.solve(jjt + self.goal_damping ** 2 * eye, v.unsqueeze(-1))  # (..., 3, 1)
+            w = torch.linalg.solve(jjt + self.goal_damping_eye.to(J.dtype), v.unsqueeze(-1))  # (..., 3, 1)
             parts.append((J @ w).squeeze(-1) / self.goal_step)  # (..., 6): J^T w
         return torch.cat(parts, dim=-1)
 
