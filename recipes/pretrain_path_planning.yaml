@@ -14,6 +14,8 @@ lr_patience: 5
 lr_factor: 0.5
 grad_clip: 1.0
 change_weight: 1.0             # > 1 weights the steps where a command changes (against the copycat shortcut)
+clearance_weight: 1.0          # > 1 weights the steps within clearance_near m of an obstacle: 310 -> 286 / 400, off
+clearance_near: 0.06
 policy:
   d_model: 128
   n_layers: 4
@@ -33,3 +35,4 @@ policy:
   kin_goal: goal_pos          # the goal's offset from the TCP and its Jacobian-transpose step: 93 -> 145 / 200
   kin_goal_step: 0.0          # > 0 (e.g. 0.02 m): also the goal's damped-least-squares step; 597 -> 562 / 800, off
   kin_clearance_gradient: false  # each obstacle's clearance gradient in joint space: 145 -> 154 / 200, within noise
+  kin_frame: world              # or base: the scene seen from joint 1's heading; 597 -> 538 / 800, off

@@ -23,6 +23,7 @@ from armdata.errors import ConfigError, check, check_choice
 from armdata.sim.dh import TABLES
 
 GATINGS = ("residual", "gru")
+KIN_FRAMES = ("world", "base")  # policy.kin_frame
 KIN_JOINTS = tuple(f"joint_cmd.j{k}" for k in range(1, 7))  # the joint-target channels policy.kinematics reads
 
 
@@ -90,6 +91,15 @@ class TXLConfig(PreTrainedConfig):
     # with kinematics and a set encoder: each element also gets the joint-space gradient of its clearance to the
     # nearest link (d clearance / d q_i, m/rad): which way each joint turns the arm away from it
     kin_clearance_gradient: bool = False
+    # with kinematics, the frame every Cartesian input is expressed in. "world": as the sensors give it. "base": the
+    # frame turned with joint 1's target q1 (Rz(-q1)): each channel pair P.x/P.y (and P.vx/P.vy) rotated, the yaw
+    # pair object_yaw.cos4/sin4 by 4 q1, and joint 1's angle channels shifted by -q1, before anything else reads the
+    # state. Turning the whole scene about the base's vertical axis then gives the same input: the policy cannot
+    # learn one behaviour per direction the scene lies in, and needs no example of each. Filled by `armdata
+    # pretrain`: kin_frame_pairs rows [index of x, index of y, multiple of q1]; kin_frame_angles joint 1's channels
+    kin_frame: str = "world"
+    kin_frame_pairs: list[list[int]] = field(default_factory=list)
+    kin_frame_angles: list[int] = field(default_factory=list)
 
     # --- inputs and outputs (filled from the dataset by `armdata pretrain`, or by lerobot's make_policy) -------------
     # Classes per action dimension: K command bins per joint, then 2 for the gripper (CommandCodec.nvec).
@@ -162,6 +172,16 @@ class TXLConfig(PreTrainedConfig):
         check(isinstance(self.kin_clearance_gradient, bool) and (not self.kin_clearance_gradient or (
             self.kinematics and bool(self.set_inputs))), "policy.kin_clearance_gradient", self.kin_clearance_gradient,
               "true or false; true only with policy.kinematics and policy.set_inputs")
+        check_choice("policy.kin_frame", self.kin_frame, KIN_FRAMES)
+        check(self.kin_frame == "world" or self.kinematics, "policy.kin_frame", self.kin_frame,
+              '"world" unless policy.kinematics is true')
+        check(isinstance(self.kin_frame_pairs, list) and all(
+            isinstance(r, list) and len(r) == 3 and all(isinstance(i, int) and i >= 0 for i in r)
+            for r in self.kin_frame_pairs), "policy.kin_frame_pairs", self.kin_frame_pairs,
+              "rows [x index, y index, multiple of q1] (filled by armdata pretrain)")
+        check(isinstance(self.kin_frame_angles, list) and all(isinstance(i, int) and i >= 0
+                                                              for i in self.kin_frame_angles),
+              "policy.kin_frame_angles", self.kin_frame_angles, "state indices (filled by armdata pretrain)")
         check(isinstance(self.kin_goal_index, list) and all(isinstance(i, int) and i >= 0
                                                             for i in self.kin_goal_index),
               "policy.kin_goal_index", self.kin_goal_index, "the state indices of the kin_goal channels .x .y .z "
@@ -245,6 +265,12 @@ class TXLConfig(PreTrainedConfig):
                                 f"{self.kin_goal}.x .y .z (armdata pretrain fills it)")
             if not self.kin_goal and self.kin_goal_index:
                 problems.append(f"kin_goal_index {self.kin_goal_index} is given without kin_goal")
+            if self.kin_frame == "base" and self.kin_joint_index and self.kin_joint_index[0] not in \
+                    self.kin_frame_angles:
+                problems.append(f"kin_frame_angles {self.kin_frame_angles} must hold joint 1's target channel "
+                                f"{self.kin_joint_index[0]} for kin_frame base (armdata pretrain fills it)")
+            if self.kin_frame == "world" and (self.kin_frame_pairs or self.kin_frame_angles):
+                problems.append("kin_frame_pairs / kin_frame_angles are given with kin_frame world")
             if self.set_inputs and not {"x", "y", "z"} <= set(self.set_fields):
                 problems.append(f"kinematics needs set elements with a centre (fields x, y, z); set_fields are "
                                 f"{self.set_fields}")
@@ -304,3 +330,21 @@ def set_index_from_names(prefixes: list[str], names: list[str]) -> list[list[int
 def set_fields_from_names(index: list[list[int]], names: list[str]) -> list[str]:
     """The field names of one set element (`set_index_from_names` makes them equal for all): e.g. [x, y, z, r]."""
     return [names[i].split(".", 1)[1] for i in index[0]] if index else []
+
+
+# kin_frame "base": the channel pairs that turn with the scene about the base's vertical axis, as (x field, y field,
+# multiple of the angle); every other channel (heights, radii, joints 2-6, velocities of joints, cues) stays
+FRAME_PAIRS = (("x", "y", 1), ("vx", "vy", 1), ("cos4", "sin4", 4))
+FRAME_ANGLES = ("joint_cmd.j1", "joint_pos.j1")  # joint 1's angle channels: shifted by -q1
+
+
+def frame_channels_from_names(names: list[str]) -> tuple[list[list[int]], list[int]]:
+    """For policy.kin_frame "base": rows [x index, y index, multiple of q1] of every pair P.x/P.y, P.vx/P.vy and
+    P.cos4/P.sin4 in the state, and the indices of joint 1's angle channels."""
+    pairs = []
+    for i, name in enumerate(names):
+        prefix, _, fld = name.rpartition(".")
+        for fx, fy, k in FRAME_PAIRS:
+            if prefix and fld == fx and f"{prefix}.{fy}" in names:
+                pairs.append([i, names.index(f"{prefix}.{fy}"), k])
+    return pairs, [names.index(n) for n in FRAME_ANGLES if n in names]

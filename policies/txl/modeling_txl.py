@@ -134,6 +134,17 @@ class TXLPolicy(PreTrainedPolicy):
         return loss, per_head, memory
 
     @torch.no_grad()
+    def min_clearance(self, states: Tensor) -> Tensor:
+        """Normalised states (..., D) -> (...,) m: the smallest clearance (distance - radius) between an obstacle
+        and a segment between the joint targets' arm points (`SetEncoder.nearest`), as the policy's input sees it.
+        Needs kinematics and a set of spheres (set_inputs)."""
+        model = self.model
+        if model.kin is None or model.sets is None or not model.sets.geometry:
+            raise ValueError("min_clearance needs policy.kinematics=true and a set input (policy.set_inputs)")
+        _, clear, _ = model.sets.nearest(states, model.kin(states))  # (..., N, S)
+        return clear.flatten(-2).amin(-1)
+
+    @torch.no_grad()
     def step_logits(self, states: Tensor, images: Tensor | None = None) -> Tensor:
         """One step with the cached memory: states (B, D) (and images (B, N, 3, h, w)) -> logits (B, C). Lanes =
         rows of `states`."""
@@ -191,6 +202,7 @@ class TransformerXL(nn.Module):
         self.config = config
         d, H, dh = config.d_model, config.n_heads, config.d_head
         self.encoder = ImageEncoder(config.image_dim) if config.cameras else None
+        self.frame = BaseFrame(config) if config.kin_frame == "base" else None
         self.kin = ArmKinematics(config) if config.kinematics else None
         self.sets = SetEncoder(config) if config.set_inputs else None
         n_in = (config.state_dim + len(config.cameras) * config.image_dim
@@ -211,6 +223,8 @@ class TransformerXL(nn.Module):
     def inputs(self, states: Tensor, images: Tensor | None = None) -> Tensor:
         """The input vector of each step: states (..., D) and images (..., N, 3, h, w) -> (..., D [+ N * image_dim]
         [+ 3 * 7 arm points] [+ 10 (+ 6) goal features] [+ 2 * set_dim])."""
+        if self.frame is not None:
+            states = self.frame(states)  # every reader below sees the scene from joint 1's heading
         parts = [states]
         if self.encoder is not None:
             if images is None:
@@ -391,6 +405,38 @@ def position_jacobian(points: Tensor, axes: Tensor, x: Tensor) -> Tensor:
     """Arm points (..., 8, 3), joint axes (..., 6, 3), a point x (..., 3) carried by all six joints -> the columns
     dx/dq_i (..., 6, 3) = z_{i-1} x (x - o_{i-1}): joint i turns about z_{i-1} through o_{i-1} = points[i-1]."""
     return torch.linalg.cross(axes, x.unsqueeze(-2) - points[..., :6, :], dim=-1)
+
+
+class BaseFrame(nn.Module):
+    """policy.kin_frame "base": normalised state (..., D) -> the same state seen from the frame turned with joint 1's
+    target q1: each pair (x, y) rotated by -k q1 (k = 1 for positions and velocities, 4 for the cos4/sin4 of a yaw
+    with 90-degree symmetry) and joint 1's angle channels shifted by -q1, so joint 1's target reads 0. Values are
+    normalised back with the same ranges (formula 5) and may leave [0, 1]. The scene turned about the base's axis
+    together with the arm gives the same output."""
+
+    def __init__(self, config: TXLConfig):
+        super().__init__()
+        pairs = torch.tensor(config.kin_frame_pairs, dtype=torch.long).view(-1, 3)
+        register_metric(self, "q1", torch.tensor(config.kin_joint_index[0]), config.state_range)  # ()
+        register_metric(self, "xy", pairs[:, :2], config.state_range)  # (P, 2)
+        self.register_buffer("mult", pairs[:, 2].float(), persistent=False)  # (P,)
+        register_metric(self, "angle", torch.tensor(config.kin_frame_angles, dtype=torch.long), config.state_range)
+        for name in ("xy", "angle"):  # formula 5's scale, 0 for a constant channel (as armdata.cleaning has it)
+            span = getattr(self, f"{name}_span")
+            self.register_buffer(f"{name}_scale", torch.where(span > 0, 1 / span.clamp_min(1e-12), 0.0),
+                                 persistent=False)
+
+    def forward(self, states: Tensor) -> Tensor:
+        q1 = torch.addcmul(self.q1_low, states[..., self.q1], self.q1_span).unsqueeze(-1)  # (..., 1) rad
+        v = torch.addcmul(self.xy_low, states[..., self.xy], self.xy_span)  # (..., P, 2) physical
+        c, s = (q1 * self.mult).cos().unsqueeze(-1), (q1 * self.mult).sin().unsqueeze(-1)  # (..., P, 1)
+        x, y = v[..., 0:1], v[..., 1:2]
+        turned = torch.cat([c * x + s * y, c * y - s * x], dim=-1)  # Rz(-k q1) (x, y)
+        out = states.clone()
+        out[..., self.xy] = (turned - self.xy_low) * self.xy_scale
+        a = torch.addcmul(self.angle_low, states[..., self.angle], self.angle_span) - q1  # (..., G) rad
+        out[..., self.angle] = (a - self.angle_low) * self.angle_scale
+        return out
 
 
 KIN_GOAL_SOFT = 0.05  # m: the goal offset's saturation (policy.kin_goal); half its gain at 5 cm

@@ -65,6 +65,11 @@ class PretrainConfig:
     # training loss weight of the steps where a joint's command changes (`data.change_points`) against 1 for the
     # rest: > 1 counters the copycat shortcut ("repeat the last command"); validation loss stays unweighted
     change_weight: float = 1.0
+    # training loss weight of the steps where the arm (the segments between the joint targets' D-H points) comes
+    # within clearance_near m of an obstacle's surface, against 1 for the rest: the rare steps where a command
+    # decides a collision. Needs policy.kinematics and an obstacle set (policy.set_inputs); multiplies change_weight
+    clearance_weight: float = 1.0
+    clearance_near: float = 0.06
     # start from this policy folder's weights (fine-tuning, e.g. on DAgger data); `policy` must describe the same
     # model. List the folder's own training datasets first, so the normalisation it learned stays the same
     init_policy: str | None = None
@@ -90,6 +95,10 @@ class PretrainConfig:
         check(self.grad_clip >= 0, "grad_clip", self.grad_clip, ">= 0 (0 = off)")
         check(isinstance(self.change_weight, (int, float)) and self.change_weight > 0, "change_weight",
               self.change_weight, "> 0 (1 = plain cross-entropy)")
+        check(isinstance(self.clearance_weight, (int, float)) and self.clearance_weight > 0, "clearance_weight",
+              self.clearance_weight, "> 0 (1 = plain cross-entropy)")
+        check(isinstance(self.clearance_near, (int, float)) and self.clearance_near > 0, "clearance_near",
+              self.clearance_near, "> 0 (metres)")
         check(isinstance(self.threads, int) and self.threads >= 0, "threads", self.threads, "an integer >= 0")
         check(isinstance(self.keep_checkpoints, int) and self.keep_checkpoints >= 1, "keep_checkpoints",
               self.keep_checkpoints, "an integer >= 1")
@@ -150,9 +159,10 @@ class LRSchedule:
 
 def run_epoch(policy, episodes, *, lanes: int, seg_len: int, optimizer=None, grad_clip: float = 0.0,
               order: np.ndarray | None = None, epoch: int = 0, progress: bool = False, desc: str = "",
-              change_weight: float = 1.0) -> dict:
+              change_weight: float = 1.0, clearance_weight: float = 1.0, clearance_near: float = 0.06) -> dict:
     """One pass over `episodes` in lanes of consecutive segments; trains when `optimizer` is given, with the
-    change points' loss weighted by `change_weight` (the reported losses are unweighted).
+    change points' loss weighted by `change_weight` and the steps within `clearance_near` m of an obstacle by
+    `clearance_weight` (`TXLPolicy.min_clearance`; the reported losses are unweighted).
 
     Returns {"loss": mean CE over valid steps, "per_head": [...], "samples": valid steps, "seconds": wall time}.
     """
@@ -178,16 +188,22 @@ def run_epoch(policy, episodes, *, lanes: int, seg_len: int, optimizer=None, gra
 
         bar = tqdm(total=n_segments, desc=desc, unit="seg", leave=False, dynamic_ncols=True, file=sys.stderr)
     with torch.set_grad_enabled(train):
-        weighted = train and change_weight != 1.0
-        for i, batch in enumerate(iterate_segments(episodes, lanes, seg_len, order, with_changes=weighted)):
+        by_change = train and change_weight != 1.0
+        by_clearance = train and clearance_weight != 1.0
+        for i, batch in enumerate(iterate_segments(episodes, lanes, seg_len, order, with_changes=by_change)):
             memory.reset_lanes(torch.from_numpy(batch.reset))
             n = batch.n_valid
             if n:
                 states = torch.from_numpy(batch.states)
                 actions = torch.from_numpy(batch.actions)
                 valid = torch.from_numpy(batch.valid)
-                weight = None if not weighted else torch.from_numpy(
-                    np.where(batch.changes, np.float32(change_weight), np.float32(1.0)))
+                weight = None
+                if by_change:
+                    weight = torch.from_numpy(np.where(batch.changes, np.float32(change_weight), np.float32(1.0)))
+                if by_clearance:
+                    near = policy.min_clearance(states) < clearance_near  # (B, S)
+                    w = torch.where(near, clearance_weight, 1.0).unsqueeze(-1).expand_as(actions)  # (B, S, A)
+                    weight = w if weight is None else weight * w
                 images = None if batch.images is None else torch.from_numpy(batch.images)
                 loss, per_head, memory = policy.forward_segment(states, actions, valid, memory, weight, images)
                 if not torch.isfinite(loss):
@@ -245,6 +261,10 @@ def save_checkpoint(out: Path, epoch: int, policy, pre, post, optimizer, state: 
     from policies.txl.folder import save_policy_folder
 
     save_policy_folder(tmp / PRETRAINED_MODEL_DIR, policy, pre, post)
+    meta = out / TRAINING_REPORT_DIR / "dataset_meta.json"
+    if meta.is_file():  # the run's env and datasets: `closed_loop` then evaluates a checkpoint like the output folder
+        (tmp / PRETRAINED_MODEL_DIR / TRAINING_REPORT_DIR).mkdir()
+        shutil.copy2(meta, tmp / PRETRAINED_MODEL_DIR / TRAINING_REPORT_DIR / meta.name)
     save_optimizer_state(optimizer, tmp / TRAINING_STATE_DIR)
     save_rng_state(tmp / TRAINING_STATE_DIR)
     (tmp / TRAINING_STATE_DIR / TRAINING_STATE_FILE).write_text(json.dumps(state, indent=1))
@@ -334,7 +354,7 @@ def init_weights(policy, folder: Path) -> None:
         raise ConfigError(f"init_policy={str(folder)!r} is invalid: allowed a policy folder ({e})") from None
     arch = ("d_model", "n_layers", "n_heads", "d_head", "d_inner", "gating", "action_nvec", "cameras", "image_dim",
             "set_inputs", "set_dim", "set_index", "kinematics", "kin_arm", "kin_goal",
-            "kin_goal_step", "kin_goal_damping", "kin_clearance_gradient")
+            "kin_goal_step", "kin_goal_damping", "kin_clearance_gradient", "kin_frame")
     diff = [f"{k}: folder {getattr(init_cfg, k)!r}, recipe {getattr(policy.config, k)!r}" for k in arch
             if getattr(init_cfg, k) != getattr(policy.config, k)]
     ours, theirs = policy.config.input_features, init_cfg.input_features
@@ -349,7 +369,7 @@ def init_weights(policy, folder: Path) -> None:
 
 def fill_kinematics(pcfg, ref) -> None:
     """policy.kinematics: the dataset's arm, joint-target channels and state ranges into the policy config."""
-    from policies.txl.configuration_txl import KIN_JOINTS
+    from policies.txl.configuration_txl import KIN_JOINTS, frame_channels_from_names
 
     joints = list(KIN_JOINTS)
     missing = [n for n in joints if n not in ref.state_names]
@@ -373,6 +393,14 @@ def fill_kinematics(pcfg, ref) -> None:
             raise ConfigError(f"policy.kin_goal={pcfg.kin_goal!r} is invalid for this dataset: allowed a state-channel "
                               f"prefix with .x .y .z, one of {prefixes} (or \"\")")
         pcfg.kin_goal_index = [ref.state_names.index(n) for n in goal]
+    if pcfg.kin_frame == "base":
+        pairs, angles = frame_channels_from_names(ref.state_names)
+        for name, given, filled in (("kin_frame_pairs", pcfg.kin_frame_pairs, pairs),
+                                    ("kin_frame_angles", pcfg.kin_frame_angles, angles)):
+            if given and given != filled:
+                raise ConfigError(f"policy.{name}={given!r} is invalid: allowed the dataset's {filled} for kin_frame "
+                                  "base (or leave it empty)")
+        pcfg.kin_frame_pairs, pcfg.kin_frame_angles = pairs, angles
 
 
 def pretrain(cfg: PretrainConfig) -> list[dict]:
@@ -416,6 +444,10 @@ def pretrain(cfg: PretrainConfig) -> list[dict]:
     if pcfg.kinematics:
         fill_kinematics(pcfg, ref)
     pcfg.validate_features()
+    if cfg.clearance_weight != 1.0 and not (pcfg.kinematics and pcfg.set_index):
+        raise ConfigError(f"clearance_weight={cfg.clearance_weight!r} is invalid here: allowed only with "
+                          "policy.kinematics=true and an obstacle set (policy.set_inputs=[obstacle]), which measure "
+                          f"the clearance (this recipe: kinematics={pcfg.kinematics}, set_inputs={pcfg.set_inputs})")
 
     torch.manual_seed(cfg.seed)
     policy = TXLPolicy(pcfg)
@@ -473,7 +505,8 @@ def pretrain(cfg: PretrainConfig) -> list[dict]:
             len(train_eps))
         tr = run_epoch(policy, train_eps, lanes=cfg.lanes, seg_len=cfg.segment_len, optimizer=optimizer,
                        grad_clip=cfg.grad_clip, order=order, epoch=epoch, progress=cfg.progress,
-                       change_weight=cfg.change_weight,
+                       change_weight=cfg.change_weight, clearance_weight=cfg.clearance_weight,
+                       clearance_near=cfg.clearance_near,
                        desc=f"epoch {epoch + 1}/{cfg.epochs}")
         va = run_epoch(policy, val_eps, lanes=cfg.lanes, seg_len=cfg.segment_len, epoch=epoch)
         val_loss = va["loss"] if val_eps else tr["loss"]  # no validation split: the schedule follows training

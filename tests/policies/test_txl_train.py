@@ -87,6 +87,12 @@ def test_pretrain_command_writes_policy_folder_figure_and_table(trained_policy, 
     assert policy.config.d_model == 32
     assert sorted(p.name for p in (out / "checkpoints").iterdir()) == ["epoch_001", "epoch_002"]
     assert (out / "checkpoints/epoch_002/training_state/optimizer_state.safetensors").is_file()
+    # a checkpoint's policy folder carries the run's dataset record, so the closed loop finds its env and seeds
+    from policies.txl.closed_loop import policy_env_config, training_seeds
+
+    ckpt = out / "checkpoints/epoch_001/pretrained_model"
+    assert (ckpt / "training/dataset_meta.json").read_text() == (out / "training/dataset_meta.json").read_text()
+    assert policy_env_config(ckpt) == policy_env_config(out) and training_seeds(ckpt) == training_seeds(out)
 
 
 def test_pretrain_prints_table_1(synthetic_dataset, tmp_path, capsys):
@@ -176,6 +182,11 @@ def test_change_points_and_change_weighted_training(synthetic_dataset, tmp_path,
     assert hist[-1]["train_loss"] < hist[0]["train_loss"] and all(np.isfinite(h["val_loss"]) for h in hist)
     assert armdata_main(["pretrain", str(ROOT / "recipes/pretrain_grasp.yaml"), "--change_weight=0"]) == 2
     assert "change_weight=0" in capsys.readouterr().err
+    assert armdata_main(["pretrain", str(ROOT / "recipes/pretrain_grasp.yaml"), "--clearance_near=0"]) == 2
+    assert "clearance_near=0" in capsys.readouterr().err
+    # the clearance needs the arm and the obstacles: a Grasp recipe's policy has neither
+    assert armdata_main(["pretrain", str(ROOT / "recipes/pretrain_grasp.yaml"), *args, "--clearance_weight=5"]) == 1
+    assert "clearance_weight=5" in (err := capsys.readouterr().err) and "policy.kinematics=true" in err
 
 
 def test_training_lowers_the_loss(synthetic_dataset, tmp_path):
