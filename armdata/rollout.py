@@ -48,14 +48,15 @@ def episode_seed(base_seed: int, index: int) -> int:
 
 def run_expert_episode(env_cfg: EnvConfig, seed: int, cameras: tuple[str, ...] = (),
                        image_size: tuple[int, int] = (96, 96), env=None, expert_noise: float = 0.0,
-                       driver=None, expert_prob: float = 1.0) -> Episode:
+                       driver=None, expert_prob: float = 1.0, replan: bool = True) -> Episode:
     """`expert_noise`: chance per joint and step that the executed command is one bin off the expert's (DART);
     `Episode.action` keeps the expert's label. Drawn from its own stream of `seed`.
 
     `driver` (DAgger, Ross et al. 2011): a controller (`reset()`, `__call__(observation) -> command`, e.g. a
     policy folder's `TXLController`) that sees every observation and whose command is executed on each step
-    except with chance `expert_prob`, when the expert's is. The expert answers every state (`replan` on, where it
-    has it) and `Episode.action` is always its answer: the labels of the states the driver leads to."""
+    except with chance `expert_prob`, when the expert's is. The expert answers every state (with its `replan` set
+    to `replan`, where it has one: False answers by the plan made at reset) and `Episode.action` is always its
+    answer: the labels of the states the driver leads to."""
     from armdata.envs import make_env
     from armdata.experts import make_expert
 
@@ -70,7 +71,7 @@ def run_expert_episode(env_cfg: EnvConfig, seed: int, cameras: tuple[str, ...] =
         mix_rng = np.random.default_rng([seed, 0xDA66])
         if driver is not None:
             if hasattr(expert, "replan"):
-                expert.replan = True
+                expert.replan = replan
             driver.reset()
         n_joints, n_bins = env.codec.n_joints, env.config.actions.bins
         obs, _ = env.reset(seed=seed)

@@ -119,13 +119,13 @@ def _driver(policy: str):
 def simulate_attempt(store_dir: str, env_cfg, seed_base: int, expert_noise: float, dagger: tuple | None,
                      attempt: int, cameras: tuple[str, ...], image_size: tuple[int, int], fps: int,
                      video: dict | None) -> tuple[int, bool, int]:
-    """Simulate and stage one attempt (the expert's, or with `dagger` = (policy folder, expert_prob) the
+    """Simulate and stage one attempt (the expert's, or with `dagger` = (policy folder, expert_prob, replan) the
     policy's, labelled by the expert); returns (attempt, success, length)."""
     from armdata.rollout import episode_seed, run_expert_episode
 
-    driver, expert_prob = (_driver(dagger[0]), dagger[1]) if dagger else (None, 1.0)
+    driver, expert_prob, replan = (_driver(dagger[0]), dagger[1], dagger[2]) if dagger else (None, 1.0, True)
     ep = run_expert_episode(env_cfg, episode_seed(seed_base, attempt), cameras=cameras, image_size=image_size,
-                            expert_noise=expert_noise, driver=driver, expert_prob=expert_prob)
+                            expert_noise=expert_noise, driver=driver, expert_prob=expert_prob, replan=replan)
     staged = EpisodeStore(Path(store_dir)).save(attempt, ep, fps, video)
     return attempt, staged.success, staged.length
 
@@ -191,7 +191,8 @@ def simulate(recipe: RecipeConfig, store: EpisodeStore, *, progress: bool = True
     workers = n_workers(recipe)
     cameras = recipe.camera.active
     image_size = (recipe.camera.width, recipe.camera.height)
-    dagger = (str(recipe.dagger.policy), float(recipe.dagger.expert_prob)) if recipe.dagger.active else None
+    dagger = ((str(recipe.dagger.policy), float(recipe.dagger.expert_prob), bool(recipe.dagger.replan))
+              if recipe.dagger.active else None)
     args = (str(store.directory), recipe.env, recipe.seed, float(recipe.expert_noise), dagger)
     video = None
     if cameras:
@@ -276,7 +277,8 @@ def dataset_card(recipe: RecipeConfig, episodes: list[StagedEpisode], attempts: 
     driver = "the scripted expert" + (f" (DART noise {recipe.expert_noise})" if recipe.expert_noise else "")
     if recipe.dagger.active:
         driver = (f"DAgger: policy `{recipe.dagger.policy}` drives (the expert's command with chance "
-                  f"{recipe.dagger.expert_prob}); `action` is the expert's answer in every state; \"expert success\" "
+                  f"{recipe.dagger.expert_prob}); `action` is the expert's answer in every state"
+                  f"{'' if recipe.dagger.replan else ' by the plan it made at reset'}; \"expert success\" "
                   "below is the driven episodes' success")
     dropped = ", ".join(report.dropped) or "none"
     return f"""Scripted-expert demonstrations of the **{recipe.task}** task ("{episodes[0].task}") for a 6-joint \
@@ -324,6 +326,8 @@ def behaviour_key(recipe: RecipeConfig) -> dict:
     if recipe.dagger.active:
         out["dagger"] = {"policy": policy_fingerprint(recipe.dagger.policy),
                          "expert_prob": float(recipe.dagger.expert_prob)}
+        if not recipe.dagger.replan:
+            out["dagger"]["replan"] = False
     return out
 
 

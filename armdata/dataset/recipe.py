@@ -68,12 +68,16 @@ class DaggerConfig:
 
     policy: str | None = None  # policy folder (armdata pretrain --output) that drives; None: the expert drives
     expert_prob: float = 0.0  # chance per step that the expert's own command is executed instead (DAgger's beta)
+    # the expert plans again wherever the rest of its plan no longer holds from the state the policy reached (its
+    # `replan`); false: it answers by the plan it made at reset, from wherever the arm is (its feedback along it)
+    replan: bool = True
 
     def __post_init__(self):
         check(self.policy is None or (isinstance(self.policy, str) and self.policy.strip() != ""), "dagger.policy",
               self.policy, "a policy folder path, or null")
         check(isinstance(self.expert_prob, (int, float)) and not isinstance(self.expert_prob, bool)
               and 0.0 <= self.expert_prob <= 1.0, "dagger.expert_prob", self.expert_prob, "a probability in 0..1")
+        check(isinstance(self.replan, bool), "dagger.replan", self.replan, "true or false")
 
     @property
     def active(self) -> bool:
@@ -183,6 +187,8 @@ def recipe_hash(cfg: RecipeConfig | dict) -> str:
     d = recipe_to_dict(cfg) if isinstance(cfg, RecipeConfig) else cfg
     d = {k: v for k, v in d.items() if k not in _NOT_HASHED}
     dagger = d.pop("dagger", None) or {}
+    if dagger.get("replan", True):  # the default: hashes of DAgger datasets from before the option stay the same
+        dagger.pop("replan", None)
     if dagger.get("policy") is not None:
         d["dagger"] = {**dagger, "policy": policy_fingerprint(dagger["policy"])}
     return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:16]

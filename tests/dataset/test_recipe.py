@@ -49,6 +49,13 @@ def test_the_hash_ignores_where_and_how_fast_but_not_what():
     # without a DAgger policy the dagger block is left out: hashes of datasets built before it existed hold
     d = recipe_to_dict(a)
     assert "dagger" in d and recipe_hash({k: v for k, v in d.items() if k != "dagger"}) == recipe_hash(a)
+    # replan's default leaves DAgger hashes as they were; turning it off makes another dataset
+    p = parse_recipe(RECIPES / "grasp.yaml", ["--dagger.policy=out/p"])
+    old = recipe_to_dict(p)
+    old["dagger"].pop("replan")
+    assert recipe_hash(old) == recipe_hash(p)
+    assert recipe_hash(parse_recipe(RECIPES / "grasp.yaml", ["--dagger.policy=out/p", "--dagger.replan=false"])) != \
+        recipe_hash(p)
 
 
 def test_a_dagger_policy_counts_by_its_weights_not_its_path(tmp_path):

@@ -58,7 +58,7 @@ def test_dagger_build_is_driven_by_the_policy_and_labelled_by_the_expert(trained
     args = ["--episodes=2", "--workers=1", "--env.task.max_seconds=1.5", "--dagger.expert_prob=0.25"]
     assert armdata_main(["build", recipe, *args, f"--root={root}", f"--dagger.policy={trained_policy}"]) == 0
     meta = json.loads((root / "meta/armdata.json").read_text())
-    assert meta["recipe"]["dagger"] == {"policy": str(trained_policy), "expert_prob": 0.25}
+    assert meta["recipe"]["dagger"] == {"policy": str(trained_policy), "expert_prob": 0.25, "replan": True}
     assert [e["attempt"] for e in meta["episodes"]] == [0, 1]  # every attempt is kept, whatever its outcome
     assert "DAgger: policy" in (root / "README.md").read_text()
     table = pq.read_table(sorted((root / "data").glob("**/*.parquet")), columns=["episode_index", "action"])

@@ -102,6 +102,31 @@ class _Scripted:
         return a
 
 
+def test_dagger_labels_with_and_without_replanning_are_the_experts_answers():
+    """`replan` sets the PathPlanning expert's own switch: its labels are its answers, step by step, in the states
+    the driver leads to, planning again (True) or keeping its reset plan (False); the driven states are the same."""
+    from armdata.envs import make_env
+    from armdata.experts import make_expert
+
+    cfg = EnvConfig(task=task_config("path_planning", max_seconds=2.0))
+    eps = {r: run_expert_episode(cfg, 1, driver=_Scripted(), expert_prob=0.0, replan=r) for r in (True, False)}
+    assert eps[True].qpos.tobytes() == eps[False].qpos.tobytes()  # the driver drives either way
+    assert (eps[True].action != eps[False].action).any()
+    for replan, ep in eps.items():
+        env, drv = make_env(cfg), _Scripted()
+        expert = make_expert(env)
+        expert.replan = replan
+        obs, _ = env.reset(seed=1)
+        expert.reset()
+        drv.reset()
+        answers, done = [], False
+        while not done:
+            answers.append(expert.act())
+            obs, _, term, trunc, _ = env.step(drv(obs))
+            done = term or trunc
+        np.testing.assert_array_equal(np.array(answers), ep.action)
+
+
 def test_dagger_driver_executes_and_the_expert_labels():
     from armdata.actions import CommandCodec
 
