@@ -41,7 +41,7 @@ import draccus
 from armdata.actions import CommandCodec
 from armdata.cleaning import fit_cleaning
 from armdata.constants import ARMDATA_META, OBS_SENSORS, OBS_STATE
-from armdata.dataset.recipe import RecipeConfig, load_build_plan, recipe_hash, recipe_to_dict
+from armdata.dataset.recipe import DaggerConfig, RecipeConfig, load_build_plan, recipe_hash, recipe_to_dict
 from armdata.dataset.staging import EpisodeStore, StagedEpisode, simulation_key
 from armdata.errors import ConfigError
 
@@ -116,16 +116,17 @@ def _driver(policy: str):
     return _DRIVERS[policy]
 
 
-def simulate_attempt(store_dir: str, env_cfg, seed_base: int, expert_noise: float, dagger: tuple | None,
+def simulate_attempt(store_dir: str, env_cfg, seed_base: int, expert_noise: float, dagger: DaggerConfig | None,
                      attempt: int, cameras: tuple[str, ...], image_size: tuple[int, int], fps: int,
                      video: dict | None) -> tuple[int, bool, int]:
-    """Simulate and stage one attempt (the expert's, or with `dagger` = (policy folder, expert_prob, replan) the
-    policy's, labelled by the expert); returns (attempt, success, length)."""
+    """Simulate and stage one attempt (the expert's, or with an active `dagger` the policy's, labelled by the
+    expert); returns (attempt, success, length)."""
     from armdata.rollout import episode_seed, run_expert_episode
 
-    driver, expert_prob, replan = (_driver(dagger[0]), dagger[1], dagger[2]) if dagger else (None, 1.0, True)
+    dagger_kw = dict(driver=_driver(str(dagger.policy)), expert_prob=float(dagger.expert_prob),
+                     replan=dagger.replan) if dagger else {}
     ep = run_expert_episode(env_cfg, episode_seed(seed_base, attempt), cameras=cameras, image_size=image_size,
-                            expert_noise=expert_noise, driver=driver, expert_prob=expert_prob, replan=replan)
+                            expert_noise=expert_noise, **dagger_kw)
     staged = EpisodeStore(Path(store_dir)).save(attempt, ep, fps, video)
     return attempt, staged.success, staged.length
 
@@ -191,8 +192,7 @@ def simulate(recipe: RecipeConfig, store: EpisodeStore, *, progress: bool = True
     workers = n_workers(recipe)
     cameras = recipe.camera.active
     image_size = (recipe.camera.width, recipe.camera.height)
-    dagger = ((str(recipe.dagger.policy), float(recipe.dagger.expert_prob), bool(recipe.dagger.replan))
-              if recipe.dagger.active else None)
+    dagger = recipe.dagger if recipe.dagger.active else None
     args = (str(store.directory), recipe.env, recipe.seed, float(recipe.expert_noise), dagger)
     video = None
     if cameras:
