@@ -29,7 +29,8 @@ state width of the DelayedReach environment. Prints four tables:
    features too (`policy.kin_goal`: the goal's offset from the TCP and its Jacobian-transpose step), and with each
    obstacle's clearance gradient (`policy.kin_clearance_gradient`), and with the goal's damped-least-squares step
    instead (`policy.kin_goal_step`: one 3 x 3 solve per decision), and with the goal features seen from joint 1's
-   heading (`policy.kin_frame=base`: the state's points turned by -q1 first).
+   heading (`policy.kin_frame=base`: the state's points turned by -q1 first), and with the goal features and the
+   autoregressive action head (`policy.action_head=autoregressive`: the 7 dimensions decided one after another).
 """
 
 from __future__ import annotations
@@ -58,12 +59,14 @@ def _state_dim() -> int:
 
 def make_policy(state_dim: int, mem_len: int, camera_px: int = 0, sets: list[str] | None = None,
                 names: list[str] | None = None, kinematics: bool = False, goal: str = "",
-                gradient: bool = False, goal_step: float = 0.0, frame: str = "world") -> TXLPolicy:
+                gradient: bool = False, goal_step: float = 0.0, frame: str = "world",
+                head: str = "factorised") -> TXLPolicy:
     """The default-size policy on random weights (seed 0); `sets` (with the state's channel `names`) adds the set
     encoder over those channel groups, `kinematics` the arm geometry of the joint targets (unit state ranges: the
     cost does not depend on them), `goal` its goal features for that channel prefix (policy.kin_goal), `gradient`
     the obstacles' clearance gradients (policy.kin_clearance_gradient), `goal_step` the goal's damped-least-squares
-    step (policy.kin_goal_step), `frame` the frame its inputs are seen from (policy.kin_frame)."""
+    step (policy.kin_goal_step), `frame` the frame its inputs are seen from (policy.kin_frame), `head` the action
+    head (policy.action_head)."""
     from lerobot.configs.types import FeatureType, PolicyFeature
 
     from policies.txl.configuration_txl import (
@@ -86,7 +89,7 @@ def make_policy(state_dim: int, mem_len: int, camera_px: int = 0, sets: list[str
     if frame == "base":
         pairs, angles = frame_channels_from_names(names)
         kin.update(kin_frame="base", kin_frame_pairs=pairs, kin_frame_angles=angles)
-    cfg = TXLConfig(mem_len=mem_len, action_nvec=[11] * 6 + [2], cameras=["front"] if camera_px else [],
+    cfg = TXLConfig(mem_len=mem_len, action_nvec=[11] * 6 + [2], action_head=head, cameras=["front"] if camera_px else [],
                     set_inputs=sets, set_index=index, set_fields=set_fields_from_names(index, names), **kin,
                     input_features=feats, output_features={ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(7,))})
     return TXLPolicy(cfg).eval()
@@ -151,16 +154,18 @@ def set_table(episodes: int, steps: int = 150) -> None:
     from armdata.envs import make_env
 
     names = make_env(EnvConfig(task=task_config("path_planning"))).sensor_names
-    variants = (("flat state", [], False, "", False, 0.0, "world"),
-                ("state + set encoder", ["obstacle"], False, "", False, 0.0, "world"),
-                ("+ arm geometry", ["obstacle"], True, "", False, 0.0, "world"),
-                ("+ goal features", ["obstacle"], True, "goal_pos", False, 0.0, "world"),
-                ("+ clearance gradients", ["obstacle"], True, "goal_pos", True, 0.0, "world"),
-                ("goal features + DLS step", ["obstacle"], True, "goal_pos", False, 0.02, "world"),
-                ("goal features, base frame", ["obstacle"], True, "goal_pos", False, 0.0, "base"))
+    fact, ar = "factorised", "autoregressive"
+    variants = (("flat state", [], False, "", False, 0.0, "world", fact),
+                ("state + set encoder", ["obstacle"], False, "", False, 0.0, "world", fact),
+                ("+ arm geometry", ["obstacle"], True, "", False, 0.0, "world", fact),
+                ("+ goal features", ["obstacle"], True, "goal_pos", False, 0.0, "world", fact),
+                ("+ clearance gradients", ["obstacle"], True, "goal_pos", True, 0.0, "world", fact),
+                ("goal features + DLS step", ["obstacle"], True, "goal_pos", False, 0.02, "world", fact),
+                ("goal features, base frame", ["obstacle"], True, "goal_pos", False, 0.0, "base", fact),
+                ("goal features, AR head", ["obstacle"], True, "goal_pos", False, 0.0, "world", ar))
     policies = {label: make_policy(len(names), TXLConfig.mem_len, sets=sets, names=names, kinematics=kin, goal=goal,
-                                   gradient=grad, goal_step=step, frame=frame)
-                for label, sets, kin, goal, grad, step, frame in variants}
+                                   gradient=grad, goal_step=step, frame=frame, head=head)
+                for label, sets, kin, goal, grad, step, frame, head in variants}
     xs = torch.rand(1, steps, len(names), generator=torch.Generator().manual_seed(3))
     batches = [{OBS_STATE: xs[:, t]} for t in range(steps)]
     times: dict[str, list[float]] = {k: [] for k in policies}

@@ -23,6 +23,7 @@ from armdata.errors import ConfigError, check, check_choice
 from armdata.sim.dh import TABLES
 
 GATINGS = ("residual", "gru")
+ACTION_HEADS = ("factorised", "autoregressive")  # policy.action_head
 KIN_FRAMES = ("world", "base")  # policy.kin_frame
 KIN_JOINTS = tuple(f"joint_cmd.j{k}" for k in range(1, 7))  # the joint-target channels policy.kinematics reads
 
@@ -46,6 +47,11 @@ class TXLConfig(PreTrainedConfig):
     #        GRU-type gate in place of each residual connection.
     gating: str = "residual"
     gate_bias: float = 2.0  # GTrXL's b_g: z starts near 0, so each layer starts close to the identity
+    # "factorised": one independent classifier per action dimension (paper 3.2.3). "autoregressive": dimension j's
+    # classifier also sees the bins chosen for dimensions < j (the expert's in training, its own greedy choices when
+    # acting), so the joints of one command are chosen together instead of each from its own marginal
+    action_head: str = "factorised"
+    ar_dim: int = 64  # width of the autoregressive head's hidden layer
 
     # --- camera input (optional) -----------------------------------------------------------------------------------
     # dataset cameras whose frames the policy sees, e.g. [front]: each frame passes a small CNN (`ImageEncoder`)
@@ -132,6 +138,9 @@ class TXLConfig(PreTrainedConfig):
             check(isinstance(v, int | float) and 0 <= v < 1, f"policy.{name}", v, "a number in [0, 1)")
         check_choice("policy.gating", self.gating, GATINGS)
         check(isinstance(self.gate_bias, int | float), "policy.gate_bias", self.gate_bias, "a number (GTrXL: 2)")
+        check_choice("policy.action_head", self.action_head, ACTION_HEADS)
+        check(isinstance(self.ar_dim, int) and not isinstance(self.ar_dim, bool) and self.ar_dim >= 1,
+              "policy.ar_dim", self.ar_dim, "an integer >= 1")
         check(isinstance(self.action_nvec, list) and all(isinstance(k, int) and k >= 2 for k in self.action_nvec),
               "policy.action_nvec", self.action_nvec, "a list of class counts >= 2 (e.g. [11]*6 + [2])")
         check(isinstance(self.cameras, list) and all(isinstance(c, str) and c for c in self.cameras)

@@ -9,7 +9,8 @@ are commented where they happen.
 
 Read top to bottom:
   TXLPolicy         LeRobot wrapper: reset / select_action / forward -> (loss, info), hub-style loading
-  TransformerXL     the core nn.Module: forward(states, memory, images) -> (logits, memory)
+  TransformerXL     the core nn.Module: forward(states, memory, images, actions) -> (logits, memory)
+  AutoregressiveHead  optional: each action dimension's logits also conditioned on the bins of the ones before it
   ImageEncoder      optional: camera frame -> features, joined to the state before the input projection
   SetEncoder        optional: the state's sets (e.g. obstacle slots) -> pooled features, joined likewise
   ArmKinematics     optional: joint targets -> D-H frame origins and TCP in metres, joined likewise and given to
@@ -27,6 +28,7 @@ N cameras with frames of 3 x h x w (uint8, or float in [0, 1] as LeRobot passes 
 
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -82,7 +84,8 @@ class TXLPolicy(PreTrainedPolicy):
     @torch.no_grad()
     def select_action(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
         """One decision per lane: batch[OBS_STATE] (B, D) (and each camera's batch[observation.images.<cam>]
-        (B, 3, h, w)) -> command bins (B, A) int64 (argmax per head)."""
+        (B, 3, h, w)) -> command bins (B, A) int64 (argmax per head; with the autoregressive head, each given the
+        bins chosen before it)."""
         return argmax_commands(self.step_logits(batch[OBS_STATE], self.images_of(batch)), self.config.action_nvec)
 
     def images_of(self, batch: dict[str, Tensor]) -> Tensor | None:
@@ -112,7 +115,7 @@ class TXLPolicy(PreTrainedPolicy):
         valid = ~batch["action_is_pad"] if "action_is_pad" in batch else None
         if valid is not None and valid.dim() == 1:
             valid = valid[:, None]
-        logits, _ = self.model(states, images=images)
+        logits, _ = self.model(states, images=images, actions=actions)
         loss, per_head = txl_cross_entropy(logits, actions, self.config.action_nvec, valid)
         return loss, {"ce": loss.item(), **{f"ce_{i}": v for i, v in enumerate(per_head.tolist())}}
 
@@ -129,7 +132,7 @@ class TXLPolicy(PreTrainedPolicy):
         """
         if memory is None:
             memory = TXLMemory.empty(self.config, states.size(0), states.device, states.dtype)
-        logits, memory = self.model(states, memory, valid, images)
+        logits, memory = self.model(states, memory, valid, images, actions)
         loss, per_head = txl_cross_entropy(logits, actions, self.config.action_nvec, valid, weight)
         return loss, per_head, memory
 
@@ -219,6 +222,7 @@ class TransformerXL(nn.Module):
         # GTrXL's reordering leaves the residual stream un-normalised: normalise it once before the heads
         self.out_norm = nn.LayerNorm(d) if config.gating == "gru" else nn.Identity()
         self.head = nn.Linear(d, sum(config.action_nvec))  # all factorised heads in one matmul, split by nvec
+        self.ar = AutoregressiveHead(config) if config.action_head == "autoregressive" else None
 
     def inputs(self, states: Tensor, images: Tensor | None = None) -> Tensor:
         """The input vector of each step: states (..., D) and images (..., N, 3, h, w) -> (..., D [+ N * image_dim]
@@ -248,9 +252,12 @@ class TransformerXL(nn.Module):
         return parts[0] if len(parts) == 1 else torch.cat(parts, dim=-1)
 
     def forward(self, states: Tensor, memory: TXLMemory | None = None, valid: Tensor | None = None,
-                images: Tensor | None = None) -> tuple[Tensor, TXLMemory | None]:
+                images: Tensor | None = None, actions: Tensor | None = None) -> tuple[Tensor, TXLMemory | None]:
         """states (B, T, D) (and images (B, T, N, 3, h, w) with cameras) -> logits (B, T, C) and the next segment's
         memory (None when memory is None).
+
+        With the autoregressive head, dimension j's logits are conditioned on actions (B, T, A) (the expert's bins:
+        teacher forcing), or without them on the greedy choice of each dimension before j, as when acting.
 
         Without memory this is a plain causal forward over the T steps (the full-sequence reference for tests and
         the full-recompute baseline). `valid` (B, T) marks real steps; padded ones never enter the memory as keys.
@@ -275,12 +282,64 @@ class TransformerXL(nn.Module):
         for i, layer in enumerate(self.layers):
             hids.append(h)  # memory of layer i = its input (Dai et al. 3.2: h^{n-1})
             h = layer(h, None if memory is None else memory.hids[i], r, self.u, self.v, allowed)
-        logits = self.head(self.drop(self.out_norm(h)))  # (B, T, C)
+        h = self.drop(self.out_norm(h))
+        logits = self.head(h)  # (B, T, C)
+        if self.ar is not None:
+            logits = self.ar(h, logits, actions)
         if memory is None:
             return logits, None
         if valid is None:
             valid = torch.ones(B, T, dtype=torch.bool, device=states.device)
         return logits, memory.update(hids, valid)
+
+
+class AutoregressiveHead(nn.Module):
+    """Makes action dimension j's logits depend on the bins a_i of the dimensions i < j (chain rule):
+
+        logits_j = head(h)_j + W_j GELU(P_j h + sum_{i<j} E_i[a_i])
+
+    A factorised head takes each joint's most likely bin on its own: where the demonstrations go two ways (round an
+    obstacle on the left or over it) it can mix the joints of both. Training feeds the expert's bins (one parallel
+    pass); acting decides the dimensions in order, feeding each greedy choice to the next (A small steps). W starts
+    at zero, so training starts from the factorised model.
+    """
+
+    def __init__(self, config: TXLConfig):
+        super().__init__()
+        nvec, w = list(config.action_nvec), config.ar_dim
+        self.nvec, A, kmax = nvec, len(nvec), max(nvec)
+        self.proj = nn.Linear(config.d_model, A * w)  # every P_j in one matmul
+        self.emb = nn.Embedding(max(1, sum(nvec[:-1])), w)  # E_i[a] at row offset_i + a; the last dimension feeds none
+        self.out = nn.Parameter(torch.zeros(A, w, kmax))  # W_j, padded to the widest dimension
+        offsets = [sum(nvec[:j]) for j in range(A)]
+        self.offsets = offsets
+        self.register_buffer("emb_offset", torch.tensor(offsets[:-1], dtype=torch.long), persistent=False)
+        # (j, k) of the padded (A, kmax) grid for each of the C logits, in the factorised layout
+        self.register_buffer("flat", torch.tensor([j * kmax + k for j, n in enumerate(nvec) for k in range(n)]),
+                             persistent=False)
+
+    def forward(self, h: Tensor, base: Tensor, actions: Tensor | None = None) -> Tensor:
+        """h (..., d) the final hidden state, base (..., C) its factorised logits, actions (..., A) int64 or None
+        (greedy) -> logits (..., C), dimension j's conditioned on the bins of dimensions < j."""
+        pre = self.proj(h).unflatten(-1, (len(self.nvec), -1))  # (..., A, w)
+        if actions is None:
+            return self.greedy(pre, base)
+        e = self.emb(actions[..., :-1] + self.emb_offset)  # (..., A-1, w)
+        prefix = F.pad(e.cumsum(-2), (0, 0, 1, 0))  # (..., A, w): at j the sum over i < j
+        z = F.gelu(pre + prefix)
+        corr = torch.einsum("...aw,awk->...ak", z, self.out).flatten(-2)[..., self.flat]  # (..., C)
+        return base + corr
+
+    def greedy(self, pre: Tensor, base: Tensor) -> Tensor:
+        """pre (..., A, w), base (..., C) -> logits (..., C) with each dimension conditioned on the argmax of the
+        ones before it (so the argmax of the result is the greedy command)."""
+        out, acc = base.clone(), torch.zeros_like(pre[..., 0, :])
+        for j, (o, k) in enumerate(zip(self.offsets, self.nvec)):
+            lj = base[..., o:o + k] + F.gelu(pre[..., j, :] + acc) @ self.out[j, :, :k]  # (..., k)
+            out[..., o:o + k] = lj
+            if j + 1 < len(self.nvec):
+                acc = acc + self.emb(lj.argmax(-1) + o)
+        return out
 
 
 class ImageEncoder(nn.Module):
@@ -747,6 +806,7 @@ class TXLStepper:
             self.out_norm = ((model.out_norm.weight.clone(), model.out_norm.bias.clone())
                              if self.gru else None)
             self.w_head, self.b_head = model.head.weight.t().contiguous(), model.head.bias.clone()
+            self.ar = copy.deepcopy(model.ar)  # its own weights, like everything above
             # additive mask over the window while fewer than W steps exist: slice [n, n + W) of [-inf]*W + [0]*W
             self._ramp = torch.cat([torch.full((W,), float("-inf"), device=dev, dtype=dt),
                                     torch.zeros(W, device=dev, dtype=dt)])
@@ -799,7 +859,8 @@ class TXLStepper:
         if self.out_norm is not None:
             h = F.layer_norm(h, (d,), *self.out_norm)
         self.t += 1
-        return torch.addmm(self.b_head, h, self.w_head)  # (B, C)
+        logits = torch.addmm(self.b_head, h, self.w_head)  # (B, C)
+        return logits if self.ar is None else self.ar(h, logits)
 
 
 def _gru_gate(x: Tensor, y: Tensor, w: tuple[Tensor, Tensor, Tensor, Tensor]) -> Tensor:
@@ -828,9 +889,10 @@ def rel_shift(x: Tensor) -> Tensor:
 
 def txl_cross_entropy(logits: Tensor, target: Tensor, nvec: list[int], valid: Tensor | None = None,
                       weight: Tensor | None = None) -> tuple[Tensor, Tensor]:
-    """Formula 17 for factorised heads: loss = sum over heads of the mean CE over valid steps.
+    """Formula 17 per action dimension: loss = sum over dimensions of the mean CE over valid steps.
 
-    The sum over heads is the negative log-likelihood of the whole command under the factorised model.
+    The sum is the negative log-likelihood of the whole command, under the factorised model or, with the
+    autoregressive head's teacher-forced logits, by the chain rule.
     logits (B, T, C) with C = sum(nvec); target (B, T, A) int64 class per head; valid (B, T) bool or None;
     weight (B, T, A) float or None: the loss then takes each head's weighted mean instead (sum w CE / sum w).
     Returns (loss scalar, per-head mean CE (A,), unweighted, detached: comparable whatever the weights).

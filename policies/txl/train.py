@@ -354,7 +354,8 @@ def init_weights(policy, folder: Path) -> None:
         raise ConfigError(f"init_policy={str(folder)!r} is invalid: allowed a policy folder ({e})") from None
     arch = ("d_model", "n_layers", "n_heads", "d_head", "d_inner", "gating", "action_nvec", "cameras", "image_dim",
             "set_inputs", "set_dim", "set_index", "kinematics", "kin_arm", "kin_goal",
-            "kin_goal_step", "kin_goal_damping", "kin_clearance_gradient", "kin_frame")
+            "kin_goal_step", "kin_goal_damping", "kin_clearance_gradient", "kin_frame",
+            "action_head", "ar_dim")
     diff = [f"{k}: folder {getattr(init_cfg, k)!r}, recipe {getattr(policy.config, k)!r}" for k in arch
             if getattr(init_cfg, k) != getattr(policy.config, k)]
     ours, theirs = policy.config.input_features, init_cfg.input_features
