@@ -20,7 +20,8 @@ Output (`output`): the policy folder of the best validation epoch (config.json, 
 files with the cleaning statistics and command bins), plus
   training/history.json, loss_curve.png (paper Figure 3), lr_table.md (Table 1), pretrain_config.json
   checkpoints/epoch_NNN/{pretrained_model/ (a policy folder), training_state/ (optimizer, scheduler, RNG)}
-Resuming from a checkpoint reproduces the uninterrupted run's curve exactly (same seed, same machine).
+Resuming from a checkpoint reproduces the uninterrupted run's curve exactly (same seed, same machine). With
+`ema_decay` > 0 the policy folders hold the weight average and training_state/ the trained weights as well.
 """
 
 from __future__ import annotations
@@ -45,6 +46,7 @@ PRETRAINED_MODEL_DIR = "pretrained_model"
 TRAINING_STATE_DIR = "training_state"
 TRAINING_REPORT_DIR = "training"
 TRAINING_STATE_FILE = "training_state.json"
+RAW_WEIGHTS_FILE = "raw_model.safetensors"  # with ema_decay: the trained (not averaged) weights, for resuming
 
 
 @dataclass
@@ -62,6 +64,9 @@ class PretrainConfig:
     lr_factor: float = 0.5
     lr_threshold: float = 1e-4  # relative improvement that counts as "better"
     grad_clip: float = 1.0  # max gradient norm (0 = off)
+    # > 0 (e.g. 0.999): validation, the output folder and the checkpoints' policy folders use an exponential moving
+    # average of the weights, updated after every step (Polyak averaging; torch.optim.swa_utils). 0 = off
+    ema_decay: float = 0.0
     # training loss weight of the steps where a joint's command changes (`data.change_points`) against 1 for the
     # rest: > 1 counters the copycat shortcut ("repeat the last command"); validation loss stays unweighted
     change_weight: float = 1.0
@@ -93,6 +98,8 @@ class PretrainConfig:
         check(0 < self.lr_factor < 1, "lr_factor", self.lr_factor, "a number in (0, 1)")
         check(self.lr_threshold >= 0, "lr_threshold", self.lr_threshold, ">= 0")
         check(self.grad_clip >= 0, "grad_clip", self.grad_clip, ">= 0 (0 = off)")
+        check(isinstance(self.ema_decay, (int, float)) and 0 <= self.ema_decay < 1, "ema_decay", self.ema_decay,
+              "a number in [0, 1) (0 = off, e.g. 0.999)")
         check(isinstance(self.change_weight, (int, float)) and self.change_weight > 0, "change_weight",
               self.change_weight, "> 0 (1 = plain cross-entropy)")
         check(isinstance(self.clearance_weight, (int, float)) and self.clearance_weight > 0, "clearance_weight",
@@ -159,10 +166,12 @@ class LRSchedule:
 
 def run_epoch(policy, episodes, *, lanes: int, seg_len: int, optimizer=None, grad_clip: float = 0.0,
               order: np.ndarray | None = None, epoch: int = 0, progress: bool = False, desc: str = "",
-              change_weight: float = 1.0, clearance_weight: float = 1.0, clearance_near: float = 0.06) -> dict:
+              change_weight: float = 1.0, clearance_weight: float = 1.0, clearance_near: float = 0.06,
+              ema=None) -> dict:
     """One pass over `episodes` in lanes of consecutive segments; trains when `optimizer` is given, with the
     change points' loss weighted by `change_weight` and the steps within `clearance_near` m of an obstacle by
-    `clearance_weight` (`TXLPolicy.min_clearance`; the reported losses are unweighted).
+    `clearance_weight` (`TXLPolicy.min_clearance`; the reported losses are unweighted), and updates the weight
+    average `ema` (a torch.optim.swa_utils.AveragedModel of `policy`) after every step when given.
 
     Returns {"loss": mean CE over valid steps, "per_head": [...], "samples": valid steps, "seconds": wall time}.
     """
@@ -218,6 +227,8 @@ def run_epoch(policy, episodes, *, lanes: int, seg_len: int, optimizer=None, gra
                     if grad_clip > 0:
                         torch.nn.utils.clip_grad_norm_(policy.parameters(), grad_clip)
                     optimizer.step()
+                    if ema is not None:
+                        ema.update_parameters(policy)
                 total += float(per_head.sum()) * n  # unweighted: comparable across change_weight values
                 total_heads = per_head * n if total_heads is None else total_heads + per_head * n
                 n_total += n
@@ -250,7 +261,10 @@ def _write_policy(path: Path, policy, pre, post) -> None:
     tmp.rmdir()
 
 
-def save_checkpoint(out: Path, epoch: int, policy, pre, post, optimizer, state: dict, keep: int) -> Path:
+def save_checkpoint(out: Path, epoch: int, policy, pre, post, optimizer, state: dict, keep: int,
+                    raw=None) -> Path:
+    """checkpoints/epoch_NNN: `policy` as a policy folder, and the optimizer, RNG and `state` to resume from (with
+    the weight average, `policy` is the average and `raw` the trained weights)."""
     from lerobot.optim.optimizers import save_optimizer_state
     from lerobot.utils.random_utils import save_rng_state
 
@@ -266,6 +280,10 @@ def save_checkpoint(out: Path, epoch: int, policy, pre, post, optimizer, state: 
         (tmp / PRETRAINED_MODEL_DIR / TRAINING_REPORT_DIR).mkdir()
         shutil.copy2(meta, tmp / PRETRAINED_MODEL_DIR / TRAINING_REPORT_DIR / meta.name)
     save_optimizer_state(optimizer, tmp / TRAINING_STATE_DIR)
+    if raw is not None:
+        from safetensors.torch import save_file
+
+        save_file(raw.state_dict(), tmp / TRAINING_STATE_DIR / RAW_WEIGHTS_FILE)
     save_rng_state(tmp / TRAINING_STATE_DIR)
     (tmp / TRAINING_STATE_DIR / TRAINING_STATE_FILE).write_text(json.dumps(state, indent=1))
     shutil.rmtree(ckpt, ignore_errors=True)
@@ -456,6 +474,13 @@ def pretrain(cfg: PretrainConfig) -> list[dict]:
     if cfg.init_policy is not None:
         init_weights(policy, Path(cfg.init_policy))
     optimizer = torch.optim.Adam(policy.parameters(), lr=cfg.lr)
+    ema = None
+    if cfg.ema_decay:
+        from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
+
+        # parameters only: the buffers are constants (index maps, D-H geometry), some of them integers
+        ema = AveragedModel(policy, multi_avg_fn=get_ema_multi_avg_fn(cfg.ema_decay))
+    deploy = policy if ema is None else ema.module  # what is validated and saved
     sched = LRSchedule(cfg.lr_schedule, cfg.lr, cfg.lr_factor, cfg.lr_patience, cfg.lr_threshold)
     history: list[dict] = []
     start = 0
@@ -472,7 +497,12 @@ def pretrain(cfg: PretrainConfig) -> list[dict]:
             raise ConfigError(f"resume=True is invalid: allowed only with the recipe of {ckpt} "
                               f"(these fields differ: {diff}; only epochs may change)")
         loaded = TXLPolicy.from_pretrained(ckpt / PRETRAINED_MODEL_DIR)
-        policy.load_state_dict(loaded.state_dict())
+        deploy.load_state_dict(loaded.state_dict())
+        if ema is not None:
+            from safetensors.torch import load_file
+
+            policy.load_state_dict(load_file(ckpt / TRAINING_STATE_DIR / RAW_WEIGHTS_FILE))
+            ema.n_averaged.fill_(state["ema_updates"])
         optimizer = load_optimizer_state(optimizer, ckpt / TRAINING_STATE_DIR)
         load_rng_state(ckpt / TRAINING_STATE_DIR)
         sched = LRSchedule.from_state_dict(state["schedule"])
@@ -507,9 +537,9 @@ def pretrain(cfg: PretrainConfig) -> list[dict]:
         tr = run_epoch(policy, train_eps, lanes=cfg.lanes, seg_len=cfg.segment_len, optimizer=optimizer,
                        grad_clip=cfg.grad_clip, order=order, epoch=epoch, progress=cfg.progress,
                        change_weight=cfg.change_weight, clearance_weight=cfg.clearance_weight,
-                       clearance_near=cfg.clearance_near,
+                       clearance_near=cfg.clearance_near, ema=ema,
                        desc=f"epoch {epoch + 1}/{cfg.epochs}")
-        va = run_epoch(policy, val_eps, lanes=cfg.lanes, seg_len=cfg.segment_len, epoch=epoch)
+        va = run_epoch(deploy, val_eps, lanes=cfg.lanes, seg_len=cfg.segment_len, epoch=epoch)
         val_loss = va["loss"] if val_eps else tr["loss"]  # no validation split: the schedule follows training
         rec = {"epoch": epoch + 1, "lr": sched.lr, "train_loss": tr["loss"], "val_loss": va["loss"],
                "train_per_head": tr["per_head"], "val_per_head": va["per_head"], "train_samples": tr["samples"],
@@ -520,13 +550,16 @@ def pretrain(cfg: PretrainConfig) -> list[dict]:
               f"  {rec['samples_per_s']:.0f} samples/s  {rec['seconds']:.1f} s", file=sys.stderr)
         if val_loss < best_val:
             best_val = val_loss
-            _write_policy(out, policy, pre, post)  # the output folder holds the best epoch
+            _write_policy(out, deploy, pre, post)  # the output folder holds the best epoch
         state = {"epoch": epoch + 1, "history": history, "schedule": sched.state_dict(),
                  "best_val": None if not math.isfinite(best_val) else best_val, "config": _comparable(cfg)}
-        save_checkpoint(out, epoch + 1, policy, pre, post, optimizer, state, cfg.keep_checkpoints)
+        if ema is not None:
+            state["ema_updates"] = int(ema.n_averaged)
+        save_checkpoint(out, epoch + 1, deploy, pre, post, optimizer, state, cfg.keep_checkpoints,
+                        raw=None if ema is None else policy)
         write_report(out, history, title=f"TXL pretraining on {ref.task or ref.root.name} (cf. paper Figure 3)")
     if not (out / "model.safetensors").is_file():  # e.g. every validation loss was NaN-free but not better
-        _write_policy(out, policy, pre, post)
+        _write_policy(out, deploy, pre, post)
     return history
 
 

@@ -128,6 +128,53 @@ def test_resume_gives_the_same_curve_as_an_uninterrupted_run(synthetic_dataset, 
     assert sorted(p.name for p in (tmp_path / "b/checkpoints").iterdir()) == ["epoch_001"]
 
 
+def test_weight_average_is_saved_validated_and_resumed(synthetic_dataset, tmp_path, monkeypatch):
+    """ema_decay: the output folder holds e_k = d e_(k-1) + (1 - d) w_k over the trained weights w_k of every step
+    (e_1 = w_1), validation scores it, and resuming continues both the weights and their average."""
+    from safetensors.torch import load_file
+    from torch.optim.swa_utils import AveragedModel
+
+    recipe = str(ROOT / "recipes/pretrain_grasp.yaml")
+    args = [f"--dataset={synthetic_dataset}", *TINY, "--val_fraction=0.2", "--ema_decay=0.8"]
+    seen = []
+    real = AveragedModel.update_parameters
+
+    def record(self, model):
+        seen.append(model.model.head.bias.detach().clone())
+        return real(self, model)
+
+    monkeypatch.setattr(AveragedModel, "update_parameters", record)
+    assert armdata_main(["pretrain", recipe, *args, "--epochs=1", f"--output={tmp_path / 'one'}"]) == 0
+    monkeypatch.setattr(AveragedModel, "update_parameters", real)
+    assert len(seen) > 3
+    expected = seen[0]
+    for w in seen[1:]:
+        expected = 0.8 * expected + 0.2 * w
+    saved = load_file(tmp_path / "one/model.safetensors")["model.head.bias"]
+    torch.testing.assert_close(saved, expected, atol=1e-6, rtol=0)
+    assert not torch.allclose(saved, seen[-1], atol=1e-4)  # the average, not the last weights
+    raw = load_file(tmp_path / "one/checkpoints/epoch_001/training_state/raw_model.safetensors")
+    torch.testing.assert_close(raw["model.head.bias"], seen[-1], atol=0, rtol=0)
+    from policies.txl import TXLPolicy
+
+    _, per = load_datasets([synthetic_dataset])
+    _, val = split_episodes(per, 0.2, seed=0)
+    va = run_epoch(TXLPolicy.from_pretrained(tmp_path / "one"), val, lanes=3, seg_len=8)
+    logged = json.loads((tmp_path / "one/training/history.json").read_text())[0]["val_loss"]
+    assert va["loss"] == pytest.approx(logged, rel=1e-5)
+
+    assert armdata_main(["pretrain", recipe, *args, "--epochs=3", f"--output={tmp_path / 'a'}"]) == 0
+    assert armdata_main(["pretrain", recipe, *args, "--epochs=2", f"--output={tmp_path / 'b'}"]) == 0
+    assert armdata_main(["pretrain", recipe, *args, "--epochs=3", f"--output={tmp_path / 'b'}",
+                         "--resume=true"]) == 0
+    a = json.loads((tmp_path / "a/training/history.json").read_text())
+    b = json.loads((tmp_path / "b/training/history.json").read_text())
+    assert [[h["train_loss"], h["val_loss"]] for h in a] == [[h["train_loss"], h["val_loss"]] for h in b]
+    for f in ("model.safetensors", "checkpoints/epoch_003/training_state/raw_model.safetensors"):
+        wa, wb = load_file(tmp_path / "a" / f), load_file(tmp_path / "b" / f)
+        assert all(torch.equal(wa[k], wb[k]) for k in wa), f
+
+
 def test_nan_loss_stops_training_with_a_clear_message(synthetic_dataset, tmp_path, monkeypatch, capsys):
     from policies.txl import TXLPolicy
 
