@@ -16,6 +16,7 @@ grad_clip: 1.0
 change_weight: 1.0             # > 1 weights the steps where a command changes (against the copycat shortcut)
 clearance_weight: 1.0          # > 1 weights the steps within clearance_near m of an obstacle: 310 -> 286 / 400, off
 clearance_near: 0.06
+ema_decay: 0.0                 # > 0 (e.g. 0.999): validate and save a moving average of the weights: 597 -> 593 / 800, off
 policy:
   d_model: 128
   n_layers: 4
@@ -26,6 +27,8 @@ policy:
   dropout: 0.1
   dropatt: 0.0
   gating: residual            # or gru (GTrXL, gate_bias 2)
+  action_head: factorised     # or autoregressive: each joint also sees the bins chosen before it; 597 -> 482 / 800, off
+  ar_dim: 64
   cameras: []                 # dataset cameras whose frames the policy sees, e.g. [front] (datasets built with
                               # --camera.enabled=true); each passes a small CNN into image_dim features
   image_dim: 32
