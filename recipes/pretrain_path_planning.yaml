@@ -24,7 +24,7 @@ policy:
   d_head: 32
   d_inner: 512
   mem_len: 256
-  dropout: 0.1
+  dropout: 0.1                # 0.2: 597 -> 579 / 800 closed loop
   dropatt: 0.0
   gating: residual            # or gru (GTrXL, gate_bias 2)
   action_head: factorised     # or autoregressive: each joint also sees the bins chosen before it; 597 -> 482 / 800, off
