@@ -104,15 +104,19 @@ def test_pretrain_prints_table_1(synthetic_dataset, tmp_path, capsys):
     assert f"policy folder: {tmp_path / 'p'}" in printed
 
 
-def test_resume_gives_the_same_curve_as_an_uninterrupted_run(synthetic_dataset, tmp_path):
-    recipe = str(ROOT / "recipes/pretrain_grasp.yaml")
-    args = [f"--dataset={synthetic_dataset}", *TINY, "--lr_schedule=step", "--lr_patience=2", "--val_fraction=0.2"]
+def _uninterrupted_and_resumed(recipe: str, args: list[str], tmp_path: Path) -> tuple[list[dict], list[dict]]:
+    """3 epochs into tmp_path/a; 2 into tmp_path/b, then resumed there to 3: both histories."""
     assert armdata_main(["pretrain", recipe, *args, "--epochs=3", f"--output={tmp_path / 'a'}"]) == 0
     assert armdata_main(["pretrain", recipe, *args, "--epochs=2", f"--output={tmp_path / 'b'}"]) == 0
     assert armdata_main(["pretrain", recipe, *args, "--epochs=3", f"--output={tmp_path / 'b'}",
                          "--resume=true"]) == 0
-    a = json.loads((tmp_path / "a/training/history.json").read_text())
-    b = json.loads((tmp_path / "b/training/history.json").read_text())
+    return tuple(json.loads((tmp_path / f"{n}/training/history.json").read_text()) for n in "ab")
+
+
+def test_resume_gives_the_same_curve_as_an_uninterrupted_run(synthetic_dataset, tmp_path):
+    recipe = str(ROOT / "recipes/pretrain_grasp.yaml")
+    args = [f"--dataset={synthetic_dataset}", *TINY, "--lr_schedule=step", "--lr_patience=2", "--val_fraction=0.2"]
+    a, b = _uninterrupted_and_resumed(recipe, args, tmp_path)
     keys = ("epoch", "lr", "train_loss", "val_loss")
     assert [[h[k] for k in keys] for h in a] == [[h[k] for k in keys] for h in b]
     assert len({h["lr"] for h in a}) > 1  # the schedule state was resumed too
@@ -163,12 +167,7 @@ def test_weight_average_is_saved_validated_and_resumed(synthetic_dataset, tmp_pa
     logged = json.loads((tmp_path / "one/training/history.json").read_text())[0]["val_loss"]
     assert va["loss"] == pytest.approx(logged, rel=1e-5)
 
-    assert armdata_main(["pretrain", recipe, *args, "--epochs=3", f"--output={tmp_path / 'a'}"]) == 0
-    assert armdata_main(["pretrain", recipe, *args, "--epochs=2", f"--output={tmp_path / 'b'}"]) == 0
-    assert armdata_main(["pretrain", recipe, *args, "--epochs=3", f"--output={tmp_path / 'b'}",
-                         "--resume=true"]) == 0
-    a = json.loads((tmp_path / "a/training/history.json").read_text())
-    b = json.loads((tmp_path / "b/training/history.json").read_text())
+    a, b = _uninterrupted_and_resumed(recipe, args, tmp_path)
     assert [[h["train_loss"], h["val_loss"]] for h in a] == [[h["train_loss"], h["val_loss"]] for h in b]
     for f in ("model.safetensors", "checkpoints/epoch_003/training_state/raw_model.safetensors"):
         wa, wb = load_file(tmp_path / "a" / f), load_file(tmp_path / "b" / f)
