@@ -30,7 +30,9 @@ state width of the DelayedReach environment. Prints four tables:
    obstacle's clearance gradient (`policy.kin_clearance_gradient`), and with the goal's damped-least-squares step
    instead (`policy.kin_goal_step`: one 3 x 3 solve per decision), and with the goal features seen from joint 1's
    heading (`policy.kin_frame=base`: the state's points turned by -q1 first), and with the goal features and the
-   autoregressive action head (`policy.action_head=autoregressive`: the 7 dimensions decided one after another).
+   autoregressive action head (`policy.action_head=autoregressive`: the 7 dimensions decided one after another),
+   and with the goal features and the collision shield (`policy.shield`): when the greedy command keeps the margin
+   (one capsule check) and when it does not (all 3^6 candidates checked).
 """
 
 from __future__ import annotations
@@ -60,13 +62,13 @@ def _state_dim() -> int:
 def make_policy(state_dim: int, mem_len: int, camera_px: int = 0, sets: list[str] | None = None,
                 names: list[str] | None = None, kinematics: bool = False, goal: str = "",
                 gradient: bool = False, goal_step: float = 0.0, frame: str = "world",
-                head: str = "factorised") -> TXLPolicy:
+                head: str = "factorised", shield_margin: float | None = None) -> TXLPolicy:
     """The default-size policy on random weights (seed 0); `sets` (with the state's channel `names`) adds the set
     encoder over those channel groups, `kinematics` the arm geometry of the joint targets (unit state ranges: the
     cost does not depend on them), `goal` its goal features for that channel prefix (policy.kin_goal), `gradient`
     the obstacles' clearance gradients (policy.kin_clearance_gradient), `goal_step` the goal's damped-least-squares
     step (policy.kin_goal_step), `frame` the frame its inputs are seen from (policy.kin_frame), `head` the action
-    head (policy.action_head)."""
+    head (policy.action_head), `shield_margin` the collision shield's margin (policy.shield; None = off)."""
     from lerobot.configs.types import FeatureType, PolicyFeature
 
     from policies.txl.configuration_txl import (
@@ -86,6 +88,11 @@ def make_policy(state_dim: int, mem_len: int, camera_px: int = 0, sets: list[str
                kin_joint_index=[names.index(n) for n in KIN_JOINTS], kin_goal=goal,
                kin_goal_index=[names.index(f"{goal}.{c}") for c in "xyz"] if goal else [],
                kin_goal_step=goal_step, kin_clearance_gradient=gradient) if kinematics else {}
+    if shield_margin is not None:
+        from armdata.actions import ActionConfig, CommandCodec
+
+        kin.update(shield=True, shield_margin=shield_margin,
+                   command_deltas=[float(x) for x in CommandCodec(ActionConfig()).deltas])
     if frame == "base":
         pairs, angles = frame_channels_from_names(names)
         kin.update(kin_frame="base", kin_frame_pairs=pairs, kin_frame_angles=angles)
@@ -162,27 +169,37 @@ def set_table(episodes: int, steps: int = 150) -> None:
                 ("+ clearance gradients", ["obstacle"], True, "goal_pos", True, 0.0, "world", fact),
                 ("goal features + DLS step", ["obstacle"], True, "goal_pos", False, 0.02, "world", fact),
                 ("goal features, base frame", ["obstacle"], True, "goal_pos", False, 0.0, "base", fact),
-                ("goal features, AR head", ["obstacle"], True, "goal_pos", False, 0.0, "world", ar))
+                ("goal features, AR head", ["obstacle"], True, "goal_pos", False, 0.0, "world", ar),
+                # the shield checks the greedy command (the state's obstacles are empty: it always passes), or, with
+                # a 1 m margin nothing keeps, searches all 3^6 candidates every step
+                ("goal features + shield, pass", ["obstacle"], True, "goal_pos", False, 0.0, "world", fact),
+                ("goal features + shield, search", ["obstacle"], True, "goal_pos", False, 0.0, "world", fact))
+    margins = {"goal features + shield, pass": 0.005, "goal features + shield, search": 0.99}
     policies = {label: make_policy(len(names), TXLConfig.mem_len, sets=sets, names=names, kinematics=kin, goal=goal,
-                                   gradient=grad, goal_step=step, frame=frame, head=head)
+                                   gradient=grad, goal_step=step, frame=frame, head=head,
+                                   shield_margin=margins.get(label))
                 for label, sets, kin, goal, grad, step, frame, head in variants}
     xs = torch.rand(1, steps, len(names), generator=torch.Generator().manual_seed(3))
     batches = [{OBS_STATE: xs[:, t]} for t in range(steps)]
+    radius = [i for i, n in enumerate(names) if n.startswith("obstacle") and n.endswith(".r")]
+    empty = xs.clone()
+    empty[..., radius] = 0.0  # no obstacles: the greedy command always passes the shield's check
+    passing = [{OBS_STATE: empty[:, t]} for t in range(steps)]
     times: dict[str, list[float]] = {k: [] for k in policies}
     for ep in range(episodes + 1):  # interleaved, the first a warm-up
         for label, policy in policies.items():
-            ts = time_decisions(policy, batches)
+            ts = time_decisions(policy, passing if label.endswith("pass") else batches)
             if ep:
                 times[label] += ts
     n_set = len(policies["state + set encoder"].config.set_index)
     print(f"\nTable 4 - set encoder and arm geometry (PathPlanning state of {len(names)} channels, {n_set} obstacle "
           f"slots of 4, set_dim {TXLConfig.set_dim}); ms per decision over {episodes} episodes of {steps} steps")
-    print(f"{'variant':<40} | {'median':>7} {'p99':>7} | {'vs flat':>8}")
-    print("-" * 69)
+    print(f"{'variant':<46} | {'median':>7} {'p99':>7} | {'vs flat':>8}")
+    print("-" * 75)
     base = _stats(times["flat state"])[0]
     for label, ts in times.items():
         med, p99 = _stats(ts)
-        print(f"select_action, {label:<25} | {med:>7.3f} {p99:>7.3f} | {med / base:>7.2f}x")
+        print(f"select_action, {label:<31} | {med:>7.3f} {p99:>7.3f} | {med / base:>7.2f}x")
 
 
 def _stats(ts) -> tuple[float, float]:

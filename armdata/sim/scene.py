@@ -25,6 +25,8 @@ RADIUS = (0.05, 0.045, 0.04, 0.035, 0.035, 0.03)
 JOINT_RANGE_DEG = ((-170, 170), (-10, 190), (-170, 170), (-170, 170), (-170, 170), (-180, 180))
 
 FINGER_OPEN = 0.04  # m per finger (8 cm between the pads)
+PALM_HALF, PALM_Z = (0.025, 0.06, 0.015), 0.045  # palm box half sizes and centre along the flange's z (m)
+PAD_HALF, FINGER_Y, FINGER_Z, PAD_Z = (0.012, 0.006, 0.03), 0.006, 0.09, 0.01  # pad box; finger body; pad in it
 TCP_OFFSET = 0.11  # m from the flange along its z
 TABLE_HALF = (0.8, 1.0)  # m; the table top is z = 0, the arm's base at the origin
 PARK = (0.0, 0.0, -2.0)  # where unused mocap bodies wait (below the table, out of every collision group)
@@ -47,6 +49,33 @@ class SceneSpec:
     object_size: float = 0.0  # 0 = no object; else a free cube of this edge
     n_targets: int = 0  # mocap marker spheres without collision (goal / cued targets)
     obstacle_margin: float = 0.0
+
+
+def collision_capsules(arm: str) -> list[tuple[int, tuple[float, float, float], tuple[float, float, float], float]]:
+    """Capsules that contain every arm geom of `build_xml` (gripper open), for a collision check without MuJoCo:
+    (frame, p, q, radius) with the ends p, q in the frame's coordinates. Frame i < 6 is body link{i+1}'s after
+    its joint turned (D-H frame {i} turned by theta_{i+1} about its z); frame 6 is the flange (D-H {6}), with the
+    fingers open. Links are capsules already; a motor cylinder (radius 1.1 r, half height 1.2 r) gets the capsule
+    of its whole axis, radius 1.1 r (so its rims are inside); a box gets a capsule along its longest axis."""
+    table = TABLES[arm]
+    out = []
+    for i in range(table.n):
+        d, a, r = table.d[i], table.a[i], RADIUS[i]
+        if i == 0:  # motor 1 sits on the base plate (see build_xml)
+            out.append((i, (0.0, 0.0, 0.05), (0.0, 0.0, 0.09), 1.1 * r))
+        else:
+            out.append((i, (0.0, 0.0, -1.2 * r), (0.0, 0.0, 1.2 * r), 1.1 * r))
+        if d > 1e-9:
+            out.append((i, (0.0, 0.0, 0.07 if i == 0 else 0.0), (0.0, 0.0, d), r))
+        if a > 1e-9:
+            out.append((i, (0.0, 0.0, d), (a, 0.0, d), r))
+    hx, hy, hz = PALM_HALF  # along y, ends hz in from the faces: radius |(hx, hz, hz)| reaches the corners
+    out.append((6, (0.0, -(hy - hz), PALM_Z), (0.0, hy - hz, PALM_Z), float(np.linalg.norm((hx, hz, hz)))))
+    px, py, pz = PAD_HALF  # along z, likewise
+    for sign in (1.0, -1.0):
+        y, z = sign * (FINGER_Y + FINGER_OPEN), FINGER_Z + PAD_Z
+        out.append((6, (0.0, y, z - (pz - py)), (0.0, y, z + (pz - py)), float(np.linalg.norm((px, py, py)))))
+    return out
 
 
 def _quat_rx(alpha: float) -> tuple[float, float, float, float]:
@@ -100,18 +129,18 @@ def build_xml(arm: str, physics_dt: float, spec: SceneSpec) -> str:
     gripper = f"""{pad}<site name="flange" pos="{a6:.10g} 0 {d6:.10g}" quat="{_fmt(_quat_rx(al6))}" size="0.01"/>
 {pad}<body name="gripper" pos="{a6:.10g} 0 {d6:.10g}" quat="{_fmt(_quat_rx(al6))}" gravcomp="1">
 {pad}  <inertial pos="0 0 0.04" mass="0.3" diaginertia="0.0005 0.0005 0.0003"/>
-{pad}  <geom name="palm" type="box" size="0.025 0.06 0.015" pos="0 0 0.045" class="arm"/>
+{pad}  <geom name="palm" type="box" size="{_fmt(PALM_HALF)}" pos="0 0 {PALM_Z}" class="arm"/>
 {pad}  <site name="tcp" pos="0 0 {TCP_OFFSET}" size="0.006" rgba="1 0.3 0.3 1"/>
 {pad}  <camera name="wrist" pos="0.055 0 0.03" quat="0 1 0 0" fovy="70"/>
-{pad}  <body name="finger_left" pos="0 0.006 0.09" gravcomp="1">
+{pad}  <body name="finger_left" pos="0 {FINGER_Y} {FINGER_Z}" gravcomp="1">
 {pad}    <joint name="finger_left" type="slide" axis="0 1 0" range="0 {FINGER_OPEN}" damping="5" armature="0.01"/>
 {pad}    <inertial pos="0 0 0" mass="0.05" diaginertia="1e-5 1e-5 1e-5"/>
-{pad}    <geom name="pad_left" type="box" size="0.012 0.006 0.03" pos="0 0 0.01" class="pad"/>
+{pad}    <geom name="pad_left" type="box" size="{_fmt(PAD_HALF)}" pos="0 0 {PAD_Z}" class="pad"/>
 {pad}  </body>
-{pad}  <body name="finger_right" pos="0 -0.006 0.09" gravcomp="1">
+{pad}  <body name="finger_right" pos="0 -{FINGER_Y} {FINGER_Z}" gravcomp="1">
 {pad}    <joint name="finger_right" type="slide" axis="0 -1 0" range="0 {FINGER_OPEN}" damping="5" armature="0.01"/>
 {pad}    <inertial pos="0 0 0" mass="0.05" diaginertia="1e-5 1e-5 1e-5"/>
-{pad}    <geom name="pad_right" type="box" size="0.012 0.006 0.03" pos="0 0 0.01" class="pad"/>
+{pad}    <geom name="pad_right" type="box" size="{_fmt(PAD_HALF)}" pos="0 0 {PAD_Z}" class="pad"/>
 {pad}  </body>
 {pad}</body>
 """

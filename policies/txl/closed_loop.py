@@ -3,6 +3,7 @@
     python -m policies.txl.closed_loop --policy=out/policy_grasp --episodes=50
     python -m policies.txl.closed_loop --policy=out/policy_dr --episodes=20 --env.task.delay_s=90
     python -m policies.txl.closed_loop --policy=out/policy_pp --episodes=20 --agreement --expert_steps=20
+    python -m policies.txl.closed_loop --policy=out/policy_pp --episodes=200 --policy.shield=true
 
 Diagnostics for imitation: `--agreement` also runs the task's scripted expert beside the policy and reports, per
 joint, how often the policy's command equals the expert's answer in the states the *policy* reached (on-policy,
@@ -36,11 +37,14 @@ class TXLController:
     """raw sensor vector (D_raw,) (and, for a policy with cameras, their frames) -> command (A,) int64, through the
     folder's preprocessor, policy, postprocessor."""
 
-    def __init__(self, policy_dir: str | Path, device: str = "cpu"):
+    def __init__(self, policy_dir: str | Path, device: str = "cpu", overrides: dict | None = None):
+        """`overrides`: acting-only config fields (ACTING_FIELDS, e.g. {"shield": True}) set on the loaded policy."""
         from policies.txl.folder import load_policy_folder
         from policies.txl.processor_txl import CleanSensorsProcessorStep
 
         self.policy, self.pre, self.post = load_policy_folder(Path(policy_dir), device=device)
+        if overrides:
+            self.policy.config = acting_config(self.policy.config, overrides, self.post)
         clean = [s for s in self.pre.steps if isinstance(s, CleanSensorsProcessorStep)]
         stats = clean[0].stats if clean else None
         self.sensor_names = list(stats.names_in) if stats is not None else None
@@ -79,6 +83,34 @@ class TXLController:
         batch = self.pre(obs)
         action = self.post(self.policy.select_action(batch))
         return action[0].numpy()
+
+
+ACTING_FIELDS = ("shield", "shield_margin", "shield_topk")  # config fields a saved policy may act with otherwise
+
+
+def acting_config(cfg, overrides: dict, post=None):
+    """A copy of TXLConfig `cfg` with acting-only fields changed (checked like any config). A folder saved before
+    the config kept its command deltas gets them from its postprocessor's codec (`post`)."""
+    import dataclasses
+
+    from armdata.errors import ConfigError
+    from policies.txl.processor_txl import CommandBinsProcessorStep
+
+    bad = sorted(set(overrides) - set(ACTING_FIELDS))
+    if bad:
+        raise ConfigError(f"policy fields {bad} are invalid here: allowed {list(ACTING_FIELDS)} (the others are "
+                          "the trained model's)")
+    changes = dict(overrides)
+    if not cfg.command_deltas and post is not None:
+        codecs = [s.codec for s in post.steps if isinstance(s, CommandBinsProcessorStep) and s.codec]
+        if codecs:
+            changes["command_deltas"] = [float(x) for x in codecs[0]["deltas"]]
+    new = dataclasses.replace(cfg, **changes)
+    if new.shield:
+        problems = new.shield_problems()
+        if problems:
+            raise ConfigError("policy.shield=true is invalid for this policy: " + "; ".join(problems))
+    return new
 
 
 @dataclass
@@ -182,13 +214,15 @@ def held_out_seeds(n: int, start: int = HELD_OUT_SEED, exclude: set[int] | None 
 
 def evaluate_closed_loop(policy_dir: str | Path, env_config=None, seeds: list[int] | None = None,
                          episodes: int = 20, progress: bool = False, threads: int = 1, agreement: bool = False,
-                         expert_steps: int = 0, by_plan: bool = False) -> ClosedLoopResult:
+                         expert_steps: int = 0, by_plan: bool = False, policy_overrides: dict | None = None
+                         ) -> ClosedLoopResult:
     """Run the policy folder in its task's environment on held-out seeds; success = the env's `is_success`.
 
     One decision is tiny: it runs on `threads` torch threads (1: no thread hand-offs, no contention).
     `agreement`: also ask the task's expert what it would command in every state reached (per-joint agreement);
     `expert_steps`: the expert acts for the first K steps, the policy after (it sees every observation);
-    `by_plan`: record how the expert planned each scene (`EpisodeResult.plan`; experts without a `method`: "")."""
+    `by_plan`: record how the expert planned each scene (`EpisodeResult.plan`; experts without a `method`: "");
+    `policy_overrides`: acting-only policy fields (`ACTING_FIELDS`), e.g. {"shield": True}."""
     if not (isinstance(expert_steps, int) and expert_steps >= 0):
         raise ValueError(f"expert_steps={expert_steps!r} is invalid: an integer >= 0")
     import torch
@@ -200,7 +234,7 @@ def evaluate_closed_loop(policy_dir: str | Path, env_config=None, seeds: list[in
 
     env_config = env_config or policy_env_config(policy_dir)
     seeds = seeds if seeds is not None else held_out_seeds(episodes, exclude=training_seeds(policy_dir))
-    ctrl = TXLController(policy_dir)
+    ctrl = TXLController(policy_dir, overrides=policy_overrides)
     env = make_env(env_config)
     expert = None
     if agreement or expert_steps or by_plan:
@@ -264,16 +298,23 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--agreement", action="store_true", help="report per-joint agreement with the task's expert")
     ap.add_argument("--expert_steps", type=int, default=0, help="the expert acts for the first K steps")
     ap.add_argument("--by_plan", action="store_true", help="success rate by how the task's expert plans each scene")
-    args, env_overrides = ap.parse_known_args(argv)
-    bad = [a for a in env_overrides if not a.startswith("--env.")]
+    args, rest = ap.parse_known_args(argv)
+    bad = [a for a in rest if not (a.startswith("--env.") or a.startswith("--policy.")) or "=" not in a]
     if bad:
-        ap.error(f"unknown arguments {bad} (environment overrides are spelled --env.<field>=value)")
+        ap.error(f"unknown arguments {bad} (overrides are spelled --env.<field>=value, or --policy.<field>=value "
+                 f"for the acting-only fields {list(ACTING_FIELDS)})")
+    import yaml
+
+    policy_overrides = {a[len("--policy."):].split("=", 1)[0]: yaml.safe_load(a.split("=", 1)[1])
+                        for a in rest if a.startswith("--policy.")}
+    env_overrides = [a for a in rest if a.startswith("--env.")]
     env_cfg = policy_env_config(args.policy, [a.replace("--env.", "--", 1) for a in env_overrides])
     seeds = held_out_seeds(args.episodes, args.seed, training_seeds(args.policy))
     if args.expert_steps < 0:
         ap.error(f"--expert_steps={args.expert_steps} is invalid: an integer >= 0")
     res = evaluate_closed_loop(args.policy, env_cfg, seeds, progress=True, agreement=args.agreement,
-                               expert_steps=args.expert_steps, by_plan=args.by_plan)
+                               expert_steps=args.expert_steps, by_plan=args.by_plan,
+                               policy_overrides=policy_overrides)
     print(res.summary())
     if args.json:
         Path(args.json).write_text(json.dumps({"task": res.task, "success_rate": res.success_rate,

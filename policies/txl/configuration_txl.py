@@ -107,6 +107,19 @@ class TXLConfig(PreTrainedConfig):
     kin_frame_pairs: list[list[int]] = field(default_factory=list)
     kin_frame_angles: list[int] = field(default_factory=list)
 
+    # --- collision shield (acting only; optional) --------------------------------------------------------------
+    # True: a greedy command whose joint targets bring the arm within shield_margin m of an obstacle is replaced by
+    # the most likely command, among the shield_topk bins of each joint (holding the joint always one of them),
+    # that keeps shield_margin; when none does, by the one that keeps the most room. The check is the policy's own:
+    # the capsules around the simulated arm's geoms (ArmCapsules) at the next joint targets, against the obstacle
+    # spheres of its state. Training ignores it; `python -m policies.txl.closed_loop --policy.shield=true` turns it
+    # on for a folder trained without it. Needs kinematics and an obstacle set with x, y, z, r, the factorised head
+    shield: bool = False
+    shield_margin: float = 0.005
+    shield_topk: int = 3
+    # the joint-target change of each command bin in rad (CommandCodec.deltas), filled by `armdata pretrain`
+    command_deltas: list[float] = field(default_factory=list)
+
     # --- inputs and outputs (filled from the dataset by `armdata pretrain`, or by lerobot's make_policy) -------------
     # Classes per action dimension: K command bins per joint, then 2 for the gripper (CommandCodec.nvec).
     action_nvec: list[int] = field(default_factory=list)
@@ -195,6 +208,14 @@ class TXLConfig(PreTrainedConfig):
                                                             for i in self.kin_goal_index),
               "policy.kin_goal_index", self.kin_goal_index, "the state indices of the kin_goal channels .x .y .z "
               "(filled by armdata pretrain)")
+        check(isinstance(self.shield, bool), "policy.shield", self.shield, "true or false")
+        check(isinstance(self.shield_margin, int | float) and not isinstance(self.shield_margin, bool)
+              and 0 <= self.shield_margin < 1, "policy.shield_margin", self.shield_margin, "a distance in m in [0, 1)")
+        check(isinstance(self.shield_topk, int) and not isinstance(self.shield_topk, bool)
+              and self.shield_topk >= 2, "policy.shield_topk", self.shield_topk,
+              "an integer >= 2 (bins per joint tried; holding is always one)")
+        check(isinstance(self.command_deltas, list) and all(isinstance(x, int | float) for x in self.command_deltas),
+              "policy.command_deltas", self.command_deltas, "a list of rad per bin (filled by armdata pretrain)")
         check(self.optimizer_lr > 0, "policy.optimizer_lr", self.optimizer_lr, "> 0")
         if self.n_obs_steps != 1:
             raise ConfigError(f"policy.n_obs_steps={self.n_obs_steps!r} is invalid: allowed 1 (the policy keeps "
@@ -283,6 +304,8 @@ class TXLConfig(PreTrainedConfig):
             if self.set_inputs and not {"x", "y", "z"} <= set(self.set_fields):
                 problems.append(f"kinematics needs set elements with a centre (fields x, y, z); set_fields are "
                                 f"{self.set_fields}")
+        if self.shield:
+            problems += self.shield_problems()
         if ACTION not in outs:
             problems.append(f"output_features lacks {ACTION!r} (has {sorted(outs)})")
         if not self.action_nvec:
@@ -293,6 +316,22 @@ class TXLConfig(PreTrainedConfig):
                             f"{self.action_nvec} has {len(self.action_nvec)} entries")
         if problems:
             raise ConfigError("TXLConfig features are invalid: " + "; ".join(problems))
+
+    def shield_problems(self) -> list[str]:
+        """What keeps policy.shield from working with this config ([] = nothing)."""
+        out = []
+        if not (self.kinematics and self.set_inputs and {"x", "y", "z", "r"} <= set(self.set_fields)):
+            out.append(f"shield needs policy.kinematics=true and an obstacle set with fields x, y, z, r "
+                       f"(kinematics={self.kinematics}, set_inputs={self.set_inputs}, set_fields={self.set_fields})")
+        if self.action_head != "factorised":
+            out.append(f"shield needs action_head factorised (got {self.action_head!r})")
+        joints = self.action_nvec[:-1]
+        if self.action_nvec and (len(joints) != 6 or len(set(joints)) != 1 or len(self.command_deltas) != joints[0]):
+            out.append(f"shield needs 6 joint heads of K bins and command_deltas of K values (action_nvec "
+                       f"{self.action_nvec}, {len(self.command_deltas)} command_deltas; armdata pretrain fills them)")
+        if joints and self.shield_topk > joints[0]:
+            out.append(f"shield_topk {self.shield_topk} exceeds the {joints[0]} bins per joint")
+        return out
 
     def get_optimizer_preset(self) -> AdamConfig:
         return AdamConfig(lr=self.optimizer_lr)

@@ -39,6 +39,7 @@ from lerobot.policies.pretrained import PreTrainedPolicy
 from torch import Tensor, nn
 
 from armdata.constants import ACTION, OBS_STATE
+from armdata.errors import ConfigError
 from policies.txl.configuration_txl import TXLConfig
 
 # ================================================================================================================
@@ -69,6 +70,7 @@ class TXLPolicy(PreTrainedPolicy):
         self.model = TransformerXL(config)
         self._stepper: TXLStepper | None = None
         self._stepper_version: tuple | None = None
+        self._shield_key: tuple | None = None  # the setting the shield's constants were built for
 
     # --- LeRobot interface -------------------------------------------------------------------------------------
     def get_optim_params(self):
@@ -85,8 +87,11 @@ class TXLPolicy(PreTrainedPolicy):
     def select_action(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
         """One decision per lane: batch[OBS_STATE] (B, D) (and each camera's batch[observation.images.<cam>]
         (B, 3, h, w)) -> command bins (B, A) int64 (argmax per head; with the autoregressive head, each given the
-        bins chosen before it)."""
-        return argmax_commands(self.step_logits(batch[OBS_STATE], self.images_of(batch)), self.config.action_nvec)
+        bins chosen before it; with the shield, `shielded_commands`)."""
+        logits = self.step_logits(batch[OBS_STATE], self.images_of(batch))
+        if self.config.shield:
+            return self.shielded_commands(batch[OBS_STATE], logits)
+        return argmax_commands(logits, self.config.action_nvec)
 
     def images_of(self, batch: dict[str, Tensor]) -> Tensor | None:
         """The cameras' frames of a batch stacked on a camera axis: (..., 3, h, w) each -> (..., N, 3, h, w)."""
@@ -146,6 +151,49 @@ class TXLPolicy(PreTrainedPolicy):
             raise ValueError("min_clearance needs policy.kinematics=true and a set input (policy.set_inputs)")
         _, clear, _ = model.sets.nearest(states, model.kin(states))  # (..., N, S)
         return clear.flatten(-2).amin(-1)
+
+    @torch.no_grad()
+    def shielded_commands(self, states: Tensor, logits: Tensor) -> Tensor:
+        """The collision shield (config.shield): states (B, D), factorised logits (B, C) -> command bins (B, A).
+
+        The greedy command, unless its joint targets bring the arm's capsules within shield_margin of an obstacle.
+        Then, of the k^6 commands made of each joint's k most likely bins (k = shield_topk; holding the joint
+        replaces the k-th when it is not among them, so standing still is always a choice), the most likely one
+        (sum of the joints' log-probabilities) that keeps the margin, or, when none does, the one with the most
+        room. The gripper keeps its greedy bin."""
+        cfg = self.config
+        problems = cfg.shield_problems()
+        if problems:
+            raise ConfigError("policy.shield=true is invalid for this policy: " + "; ".join(problems))
+        model, k, K = self.model, cfg.shield_topk, cfg.action_nvec[0]
+        key = (k, tuple(cfg.command_deltas), states.device, states.dtype)
+        if self._shield_key != key:  # built once per setting
+            self._capsules = ArmCapsules(model.kin, cfg.kin_arm).to(states.device)
+            self._combos = torch.cartesian_prod(*[torch.arange(k, device=states.device)] * 6)  # (M, 6) ranks
+            self._deltas = torch.tensor(cfg.command_deltas, dtype=states.dtype, device=states.device)
+            self._shield_key = key
+        greedy = argmax_commands(logits, cfg.action_nvec)  # (B, A)
+        sets, q = model.sets, model.kin.joint_angles(states)  # (B, 6) rad
+        centres = torch.addcmul(sets.centre_low, states[:, sets.centre], sets.centre_span).unsqueeze(1)  # (B,1,N,3)
+        radii = torch.addcmul(sets.radius_low, states[:, sets.radius], sets.radius_span).unsqueeze(1)  # (B, 1, N)
+        if bool((self._capsules(q + self._deltas[greedy[:, :6]], centres[:, 0], radii[:, 0])
+                 >= cfg.shield_margin).all()):
+            return greedy  # the usual case: one check, not k^6
+        B, combos = states.size(0), self._combos
+        lp = torch.log_softmax(logits[:, :6 * K].view(B, 6, K), -1)  # (B, 6, K)
+        top_bin = lp.topk(k, -1).indices  # (B, 6, k), most likely first
+        held = (top_bin == K // 2).any(-1)  # (B, 6)
+        top_bin[..., -1] = torch.where(held, top_bin[..., -1], K // 2)
+        top_lp = lp.gather(-1, top_bin)
+        joint = torch.arange(6, device=states.device)
+        bins = top_bin[:, joint, combos]  # (B, M, 6); row 0 = the greedy command
+        score = top_lp[:, joint, combos].sum(-1)  # (B, M)
+        room = self._capsules(q.unsqueeze(1) + self._deltas[bins], centres.expand(-1, len(combos), -1, -1),
+                              radii.expand(-1, len(combos), -1))  # (B, M) m at the next joint targets
+        ok = room >= cfg.shield_margin  # (B, M)
+        best = torch.where(ok.any(-1), torch.where(ok, score, -torch.inf).argmax(-1), room.argmax(-1))
+        best = torch.where(ok[:, 0], 0, best)
+        return torch.cat([bins[torch.arange(B), best], greedy[:, 6:]], dim=-1)
 
     @torch.no_grad()
     def step_logits(self, states: Tensor, images: Tensor | None = None) -> Tensor:
@@ -544,10 +592,13 @@ class ArmKinematics(nn.Module):
     def forward(self, states: Tensor) -> Tensor:
         return self.frames(states)[0]
 
+    def joint_angles(self, states: Tensor) -> Tensor:
+        """Normalised states (..., D) -> the joint targets (..., 6) in rad."""
+        return torch.addcmul(self.joint_low, states[..., self.joint], self.joint_span)
+
     def frames(self, states: Tensor) -> tuple[Tensor, Tensor]:
         """-> the points (..., 8, 3) and the joint axes z_0..z_5 (..., 6, 3): joint i turns about z_{i-1}."""
-        q = torch.addcmul(self.joint_low, states[..., self.joint], self.joint_span)[..., None, None]  # (..., 6, 1, 1)
-        A = torch.addcmul(torch.addcmul(self.base, q.cos(), self.kc), q.sin(), self.ks)  # (..., 6, 4, 4)
+        A = self.link_transforms(self.joint_angles(states))  # (..., 6, 4, 4)
         T = A[..., 0, :, :]
         z0 = torch.zeros_like(T[..., :3, 3])
         z0[..., 2] = 1.0  # the base frame is the world's: joint 1 turns about world z
@@ -559,6 +610,11 @@ class ArmKinematics(nn.Module):
                 axes.append(T[..., :3, 2])
         origins.append(T[..., :3, 3] + self.tcp_offset * T[..., :3, 2])  # TCP on the flange's z axis
         return torch.stack(origins, dim=-2), torch.stack(axes, dim=-2)  # (..., 8, 3), (..., 6, 3)
+
+    def link_transforms(self, q: Tensor) -> Tensor:
+        """Joint angles (..., 6) rad -> A_i = Rz(theta_i) Tz(d_i) Tx(a_i) Rx(alpha_i), (..., 6, 4, 4)."""
+        q = q[..., None, None]
+        return torch.addcmul(torch.addcmul(self.base, q.cos(), self.kc), q.sin(), self.ks)
 
     def goal_features(self, states: Tensor, points: Tensor, axes: Tensor) -> Tensor:
         """-> (..., 10 [+ 6]): g = e / (|e| + KIN_GOAL_SOFT) for the TCP's offset e to the goal (a unit vector far
@@ -578,6 +634,56 @@ class ArmKinematics(nn.Module):
             w = torch.linalg.solve(jjt + self.goal_damping_eye.to(J.dtype), v.unsqueeze(-1))  # (..., 3, 1)
             parts.append((J @ w).squeeze(-1) / self.goal_step)  # (..., 6): J^T w
         return torch.cat(parts, dim=-1)
+
+
+class ArmCapsules(nn.Module):
+    """Joint angles (..., 6) rad -> the smallest distance (m) between the arm and a set of spheres, through the
+    capsules that contain every arm geom of the simulated scene (`armdata.sim.scene.collision_capsules`, gripper
+    open). The capsules are conservative: within a few mm of MuJoCo's distance and almost never above it.
+    It is the collision check of the shield (`TXLPolicy.shielded_commands`)."""
+
+    def __init__(self, kin: ArmKinematics, arm: str):
+        super().__init__()
+        from armdata.sim.scene import collision_capsules
+
+        caps = collision_capsules(arm)
+        self.kin = [kin]  # (a list: not a submodule, so its buffers are not registered twice)
+        self.register_buffer("frame", torch.tensor([c[0] for c in caps]), persistent=False)  # (G,)
+        self.register_buffer("p", torch.tensor([c[1] for c in caps], dtype=torch.float32), persistent=False)
+        self.register_buffer("q", torch.tensor([c[2] for c in caps], dtype=torch.float32), persistent=False)
+        self.register_buffer("radius", torch.tensor([c[3] for c in caps], dtype=torch.float32), persistent=False)
+
+    def ends(self, q: Tensor) -> tuple[Tensor, Tensor]:
+        """q (..., 6) rad -> the capsules' ends in the world (..., G, 3) twice."""
+        A = self.kin[0].link_transforms(q)  # (..., 6, 4, 4)
+        T, frames = torch.eye(4, dtype=q.dtype, device=q.device).expand(*q.shape[:-1], 4, 4), []
+        for i in range(6):
+            frames.append(T)
+            T = T @ A[..., i, :, :]
+        frames.append(T)  # the flange {6}
+        F = torch.stack(frames, dim=-3)[..., self.frame, :, :]  # (..., G, 4, 4): D-H frame {i} for body i + 1
+        # body i + 1 is {i} turned by its own joint about z: turn the local ends first (the flange has no joint)
+        c = F.new_ones(*q.shape[:-1], 7)
+        s_ = F.new_zeros(*q.shape[:-1], 7)
+        c[..., :6], s_[..., :6] = q.cos(), q.sin()
+        c, s_ = c[..., self.frame], s_[..., self.frame]  # (..., G)
+
+        def world(v: Tensor) -> Tensor:  # local ends (G, 3) -> (..., G, 3)
+            turned = torch.stack([c * v[:, 0] - s_ * v[:, 1], s_ * v[:, 0] + c * v[:, 1],
+                                  v[:, 2].expand_as(c)], dim=-1)
+            return (F[..., :3, :3] @ turned.unsqueeze(-1)).squeeze(-1) + F[..., :3, 3]
+
+        return world(self.p), world(self.q)
+
+    def forward(self, q: Tensor, centres: Tensor, radii: Tensor) -> Tensor:
+        """q (..., 6) rad, sphere centres (..., N, 3) m and radii (..., N) m (0 = an empty slot) -> (...,) m."""
+        p, e = self.ends(q)  # (..., G, 3)
+        seg = e - p
+        rel = centres.unsqueeze(-2) - p.unsqueeze(-3)  # (..., N, G, 3)
+        t = ((rel * seg.unsqueeze(-3)).sum(-1) / (seg * seg).sum(-1).clamp_min(1e-12).unsqueeze(-2)).clamp(0, 1)
+        dist = (rel - t.unsqueeze(-1) * seg.unsqueeze(-3)).norm(dim=-1) - self.radius - radii.unsqueeze(-1)
+        dist = torch.where((radii > 0).unsqueeze(-1), dist, torch.ones_like(dist))
+        return dist.flatten(-2).amin(-1)
 
 
 class TXLLayer(nn.Module):

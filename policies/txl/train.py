@@ -454,6 +454,7 @@ def pretrain(cfg: PretrainConfig) -> list[dict]:
         raise ConfigError(f"policy.action_nvec={pcfg.action_nvec!r} is invalid: allowed the dataset's command "
                           f"classes {ref.nvec} (or leave it empty)")
     pcfg.action_nvec = ref.nvec
+    pcfg.command_deltas = [float(x) for x in ref.codec.deltas]
     index = set_index_from_names(pcfg.set_inputs, ref.state_names)
     if pcfg.set_index and pcfg.set_index != index:
         raise ConfigError(f"policy.set_index={pcfg.set_index!r} is invalid: allowed the dataset's {index} for "
