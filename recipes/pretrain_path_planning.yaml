@@ -39,3 +39,11 @@ policy:
   kin_goal_step: 0.0          # > 0 (e.g. 0.02 m): also the goal's damped-least-squares step; 597 -> 562 / 800, off
   kin_clearance_gradient: false  # each obstacle's clearance gradient in joint space: 145 -> 154 / 200, within noise
   kin_frame: world              # or base: the scene seen from joint 1's heading; 597 -> 538 / 800, off
+  # acting only: a greedy command that brings the arm's capsules within shield_margin m of an obstacle is replaced
+  # by the most likely command that keeps it (top-k bins per joint, or one joint moved), not back to one of the
+  # last shield_history joint targets; shield_unstick: a hold-still greedy command too. 597 -> 687 / 800
+  shield: true
+  shield_margin: 0.005
+  shield_topk: 3
+  shield_history: 30
+  shield_unstick: true

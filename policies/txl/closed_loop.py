@@ -85,7 +85,7 @@ class TXLController:
         return action[0].numpy()
 
 
-ACTING_FIELDS = ("shield", "shield_margin", "shield_topk")  # config fields a saved policy may act with otherwise
+ACTING_FIELDS = ("shield", "shield_margin", "shield_topk", "shield_history", "shield_unstick")  # config fields a saved policy may act with otherwise
 
 
 def acting_config(cfg, overrides: dict, post=None):

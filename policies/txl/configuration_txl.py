@@ -109,14 +109,19 @@ class TXLConfig(PreTrainedConfig):
 
     # --- collision shield (acting only; optional) --------------------------------------------------------------
     # True: a greedy command whose joint targets bring the arm within shield_margin m of an obstacle is replaced by
-    # the most likely command, among the shield_topk bins of each joint (holding the joint always one of them),
-    # that keeps shield_margin; when none does, by the one that keeps the most room. The check is the policy's own:
-    # the capsules around the simulated arm's geoms (ArmCapsules) at the next joint targets, against the obstacle
-    # spheres of its state. Training ignores it; `python -m policies.txl.closed_loop --policy.shield=true` turns it
-    # on for a folder trained without it. Needs kinematics and an obstacle set with x, y, z, r, the factorised head
+    # the most likely command that keeps the margin, among the shield_topk bins of each joint (holding the joint
+    # always one of them) and the one-joint moves, preferring one that leads to joint targets not among the last
+    # shield_history (TXLPolicy.shielded_commands). The check is the policy's own: the capsules around the
+    # simulated arm's geoms (ArmCapsules) at the next joint targets, against the obstacle spheres of its state.
+    # Training ignores it; `python -m policies.txl.closed_loop --policy.shield=true` turns it on for a folder
+    # trained without it. Needs kinematics, an obstacle set with x, y, z, r and the factorised head
     shield: bool = False
     shield_margin: float = 0.005
     shield_topk: int = 3
+    shield_history: int = 30
+    # True: a greedy command that keeps the margin but leads back to one of those targets (holding still included)
+    # is replaced the same way: a memoryless policy whose state does not change would repeat it for ever
+    shield_unstick: bool = False
     # the joint-target change of each command bin in rad (CommandCodec.deltas), filled by `armdata pretrain`
     command_deltas: list[float] = field(default_factory=list)
 
@@ -214,6 +219,10 @@ class TXLConfig(PreTrainedConfig):
         check(isinstance(self.shield_topk, int) and not isinstance(self.shield_topk, bool)
               and self.shield_topk >= 2, "policy.shield_topk", self.shield_topk,
               "an integer >= 2 (bins per joint tried; holding is always one)")
+        check(isinstance(self.shield_history, int) and not isinstance(self.shield_history, bool)
+              and self.shield_history >= 1, "policy.shield_history", self.shield_history,
+              "an integer >= 1 (joint targets remembered; 1 = only the current one)")
+        check(isinstance(self.shield_unstick, bool), "policy.shield_unstick", self.shield_unstick, "true or false")
         check(isinstance(self.command_deltas, list) and all(isinstance(x, int | float) for x in self.command_deltas),
               "policy.command_deltas", self.command_deltas, "a list of rad per bin (filled by armdata pretrain)")
         check(self.optimizer_lr > 0, "policy.optimizer_lr", self.optimizer_lr, "> 0")

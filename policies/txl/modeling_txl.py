@@ -71,13 +71,16 @@ class TXLPolicy(PreTrainedPolicy):
         self._stepper: TXLStepper | None = None
         self._stepper_version: tuple | None = None
         self._shield_key: tuple | None = None  # the setting the shield's constants were built for
+        self._shield_history: Tensor | None = None  # (B, h, 6) the shield's last joint targets, this episode
 
     # --- LeRobot interface -------------------------------------------------------------------------------------
     def get_optim_params(self):
         return self.parameters()
 
     def reset(self) -> None:
-        """Clear the memory (episode boundary). Cached fused weights are rebuilt if the weights changed."""
+        """Clear the memory (episode boundary) and the shield's history. Cached fused weights are rebuilt if the
+        weights changed."""
+        self._shield_history = None
         if self._stepper is not None and self._stepper_version == self._weights_version():
             self._stepper.reset()
         else:
@@ -157,42 +160,65 @@ class TXLPolicy(PreTrainedPolicy):
         """The collision shield (config.shield): states (B, D), factorised logits (B, C) -> command bins (B, A).
 
         The greedy command, unless its joint targets bring the arm's capsules within shield_margin of an obstacle.
-        Then, of the k^6 commands made of each joint's k most likely bins (k = shield_topk; holding the joint
-        replaces the k-th when it is not among them, so standing still is always a choice), the most likely one
-        (sum of the joints' log-probabilities) that keeps the margin, or, when none does, the one with the most
-        room. The gripper keeps its greedy bin."""
+        Then the most likely (sum of the joints' log-probabilities) of the candidates that keep the margin, taken
+        in this order:
+          1. of the k^6 commands made of each joint's k most likely bins (k = shield_topk; holding the joint
+             replaces the k-th when it is not among them), one that leads to joint targets not among the last
+             shield_history ones (so not holding still: a memoryless policy in an unchanged state would ask for
+             the blocked command again, for ever);
+          2. of the 6 K commands that move one joint by any bin and hold the others, likewise (a way back out when
+             every likely command goes on towards the obstacle);
+          3. of the k^6, any (holding still included);
+          4. none keeps the margin: the k^6 command with the most room.
+        The gripper keeps its greedy bin. `reset()` forgets the history."""
         cfg = self.config
         problems = cfg.shield_problems()
         if problems:
             raise ConfigError("policy.shield=true is invalid for this policy: " + "; ".join(problems))
-        model, k, K = self.model, cfg.shield_topk, cfg.action_nvec[0]
-        key = (k, tuple(cfg.command_deltas), states.device, states.dtype)
+        model, k, K, dev = self.model, cfg.shield_topk, cfg.action_nvec[0], states.device
+        key = (k, tuple(cfg.command_deltas), dev, states.dtype)
         if self._shield_key != key:  # built once per setting
-            self._capsules = ArmCapsules(model.kin, cfg.kin_arm).to(states.device)
-            self._combos = torch.cartesian_prod(*[torch.arange(k, device=states.device)] * 6)  # (M, 6) ranks
-            self._deltas = torch.tensor(cfg.command_deltas, dtype=states.dtype, device=states.device)
+            self._capsules = ArmCapsules(model.kin, cfg.kin_arm).to(dev)
+            self._combos = torch.cartesian_prod(*[torch.arange(k, device=dev)] * 6)  # (M, 6) ranks
+            single = torch.full((6 * K, 6), K // 2, device=dev)  # (S, 6): one joint moves by any bin
+            single[torch.arange(6 * K), torch.arange(6 * K) // K] = torch.arange(6 * K, device=dev) % K
+            self._singles = single
+            self._deltas = torch.tensor(cfg.command_deltas, dtype=states.dtype, device=dev)
             self._shield_key = key
         greedy = argmax_commands(logits, cfg.action_nvec)  # (B, A)
         sets, q = model.sets, model.kin.joint_angles(states)  # (B, 6) rad
+        B = states.size(0)
+        hist = self._shield_history
+        hist = q[:, None] if hist is None or hist.size(0) != B else torch.cat([hist, q[:, None]], 1)
+        self._shield_history = hist = hist[:, -max(cfg.shield_history, 1):]  # (B, h, 6), now included
         centres = torch.addcmul(sets.centre_low, states[:, sets.centre], sets.centre_span).unsqueeze(1)  # (B,1,N,3)
         radii = torch.addcmul(sets.radius_low, states[:, sets.radius], sets.radius_span).unsqueeze(1)  # (B, 1, N)
-        if bool((self._capsules(q + self._deltas[greedy[:, :6]], centres[:, 0], radii[:, 0])
-                 >= cfg.shield_margin).all()):
-            return greedy  # the usual case: one check, not k^6
-        B, combos = states.size(0), self._combos
+        then = q + self._deltas[greedy[:, :6]]  # (B, 6)
+        passes = self._capsules(then, centres[:, 0], radii[:, 0]) >= cfg.shield_margin  # (B,)
+        if cfg.shield_unstick:  # going back to a recent target (holding still included) is a stall
+            passes &= ~((then.unsqueeze(1) - hist).abs().amax(-1) < 1e-5).any(-1)
+        if bool(passes.all()):
+            return greedy  # the usual case: one check, not k^6 + 6 K
         lp = torch.log_softmax(logits[:, :6 * K].view(B, 6, K), -1)  # (B, 6, K)
         top_bin = lp.topk(k, -1).indices  # (B, 6, k), most likely first
         held = (top_bin == K // 2).any(-1)  # (B, 6)
         top_bin[..., -1] = torch.where(held, top_bin[..., -1], K // 2)
-        top_lp = lp.gather(-1, top_bin)
-        joint = torch.arange(6, device=states.device)
-        bins = top_bin[:, joint, combos]  # (B, M, 6); row 0 = the greedy command
-        score = top_lp[:, joint, combos].sum(-1)  # (B, M)
-        room = self._capsules(q.unsqueeze(1) + self._deltas[bins], centres.expand(-1, len(combos), -1, -1),
-                              radii.expand(-1, len(combos), -1))  # (B, M) m at the next joint targets
-        ok = room >= cfg.shield_margin  # (B, M)
-        best = torch.where(ok.any(-1), torch.where(ok, score, -torch.inf).argmax(-1), room.argmax(-1))
-        best = torch.where(ok[:, 0], 0, best)
+        joint = torch.arange(6, device=dev)
+        M = len(self._combos)
+        bins = torch.cat([top_bin[:, joint, self._combos], self._singles.expand(B, -1, -1)], 1)  # (B, M + S, 6)
+        score = lp.gather(-1, bins.transpose(1, 2)).sum(1)  # (B, M + S)
+        nxt = q.unsqueeze(1) + self._deltas[bins]  # (B, M + S, 6) next joint targets
+        n = bins.size(1)
+        room = self._capsules(nxt, centres.expand(-1, n, -1, -1), radii.expand(-1, n, -1))  # (B, M + S) m
+        ok = room >= cfg.shield_margin
+        # (the bins are discrete: a revisited target is equal up to rounding)
+        fresh = ~((nxt.unsqueeze(2) - hist.unsqueeze(1)).abs().amax(-1) < 1e-5).any(-1)  # (B, M + S)
+        top = torch.arange(n, device=dev) < M
+        tiers = torch.stack([ok & fresh & top, ok & fresh & ~top, ok & top], 1)  # (B, 3, M + S)
+        first = tiers.any(-1).float().argmax(-1)  # (B,) the first tier with a candidate
+        pick = tiers[torch.arange(B), first]  # (B, M + S)
+        best = torch.where(pick.any(-1), torch.where(pick, score, -torch.inf).argmax(-1),
+                           torch.where(top, room, -torch.inf).argmax(-1))
         return torch.cat([bins[torch.arange(B), best], greedy[:, 6:]], dim=-1)
 
     @torch.no_grad()

@@ -88,40 +88,146 @@ def test_shield_keeps_the_greedy_command_with_room_and_is_off_by_default():
     assert TXLPolicy(_config()).config.shield is False
 
 
-@pytest.mark.parametrize("radius, inside", [(0.05, -0.02), (0.17, 0.11)])
-def test_shield_takes_the_most_likely_command_with_room_or_else_the_most_room(radius, inside):
-    """A sphere whose surface is 2 cm past where the greedy command takes the TCP (`inside` = -0.02), or which holds where
-    the TCP is now (its surface 11 cm past the greedy target): brute force over the candidate commands (each
-    joint's 3 most likely bins, or 2 and hold) gives the same choice. In the second case no candidate keeps the
-    margin, and the shield takes the one with the most room."""
+def _reference(policy: TXLPolicy, state: torch.Tensor, logits: torch.Tensor, history: list[np.ndarray]):
+    """The shield's rule written out candidate by candidate: -> (command bins (6,), tier 1-4)."""
+    lp = torch.log_softmax(logits[0, :66].view(6, 11), -1)
+    greedy = lp.argmax(-1)
+    q = policy.model.kin.joint_angles(state)[0].numpy()
+    margin = policy.config.shield_margin
+    if float(_room(policy, state, greedy[None])) >= margin:
+        return greedy, 0
+    per_joint = []
+    for j in range(6):
+        top = lp[j].topk(3).indices.tolist()
+        per_joint.append(top if 5 in top else top[:2] + [5])
+    top = [list(c) for c in itertools.product(*per_joint)]
+    singles = [[b if i == j else 5 for i in range(6)] for j in range(6) for b in range(11)]
+    seen = [*history, q][-policy.config.shield_history:]
+
+    def fresh(c):
+        nxt = q + np.array(DELTAS)[c]
+        return all(np.abs(nxt - h).max() >= 1e-5 for h in seen)
+
+    room = dict(zip(map(tuple, top + singles), _room(policy, state, torch.tensor(top + singles)).tolist()))
+    score = {tuple(c): float(lp[torch.arange(6), torch.tensor(c)].sum()) for c in top + singles}
+    for tier, group in ((1, [c for c in top if fresh(c)]), (2, [c for c in singles if fresh(c)]), (3, top)):
+        ok = [c for c in group if room[tuple(c)] >= margin]
+        if ok:
+            return torch.tensor(max(ok, key=lambda c: score[tuple(c)])), tier
+    return torch.tensor(max(top, key=lambda c: room[tuple(c)])), 4
+
+
+def _blocked(radius: float, inside: float):
+    """A policy, a state and logits that push the TCP down (joints 2 and 3 strongly one way) into a sphere whose
+    surface is `-inside` m past the greedy command's TCP target."""
     torch.manual_seed(1)
     policy = TXLPolicy(_config(**SHIELD)).eval()
     q = np.array([0.0, 1.8, -0.9, 0.0, 0.9, 0.0])
     logits = torch.randn(1, 6 * 11 + 2) * 0.1
     for j in (1, 2):
-        logits[0, j * 11] += 5.0  # joints 2 and 3 strongly one way: the TCP goes down
+        logits[0, j * 11] += 5.0
     greedy = argmax_commands(logits, policy.config.action_nvec)
     now = policy.model.kin(_scene(q, []))[0, -1].numpy()
     then = policy.model.kin(_scene(q + np.array(DELTAS)[greedy[0, :6].numpy()], []))[0, -1].numpy()
     u = (then - now) / np.linalg.norm(then - now)
-    state = _scene(q, [(*(then + u * (radius - inside)), radius)])
-    chosen = policy.shielded_commands(state, logits)
+    return policy, q, logits, [(*(then + u * (radius - inside)), radius)]
 
-    lp = torch.log_softmax(logits[0, :66].view(6, 11), -1)
-    cands = []
-    for j in range(6):
-        top = lp[j].topk(3).indices.tolist()
-        cands.append(top if 5 in top else top[:2] + [5])
-    bins = torch.tensor(list(itertools.product(*cands)))
-    score = lp[torch.arange(6), bins].sum(-1)
-    room = _room(policy, state, bins)
+
+@pytest.mark.parametrize("radius, inside, tier", [(0.05, -0.02, 1), (0.17, 0.11, 4)])
+def test_shield_takes_the_most_likely_command_with_room_or_else_the_most_room(radius, inside, tier):
+    """A sphere 2 cm past where the greedy command takes the TCP, or one that holds where the TCP is now (its surface
+    11 cm past the greedy target): the written-out rule gives the same choice, from the top-3 commands in the first
+    case and, in the second, where no candidate keeps the margin, the one with the most room."""
+    policy, q, logits, obstacles = _blocked(radius, inside)
+    state = _scene(q, obstacles)
+    greedy = argmax_commands(logits, policy.config.action_nvec)
     assert float(_room(policy, state, greedy[:, :6])) < 0.01  # the greedy command would come too close
-    ok = room >= 0.01
-    want = bins[torch.where(ok, score, -torch.inf).argmax()] if ok.any() else bins[room.argmax()]
-    assert bool(ok.any()) == (inside < 0)
+    chosen = policy.shielded_commands(state, logits)
+    want, got_tier = _reference(policy, state, logits, [])
+    assert got_tier == tier
     assert torch.equal(chosen[0, :6], want)
     assert chosen[0, 6] == greedy[0, 6]  # the gripper is never overruled
     assert not torch.equal(chosen, greedy)
+
+
+def test_shield_never_stands_still_in_front_of_an_obstacle_and_reset_forgets():
+    """Fed its own next joint targets with the same logits (a policy that always asks for the blocked command), the
+    shield follows the written-out rule with its history step by step, keeps the margin every step, never goes
+    back to a target of the last shield_history steps while another candidate keeps the margin, and does not stand
+    still. After reset() it decides as a fresh policy does."""
+    policy, q, logits, obstacles = _blocked(0.05, -0.02)
+    history, tiers = [], []
+    for _ in range(40):
+        state = _scene(q, obstacles)
+        want, tier = _reference(policy, state, logits, history)
+        chosen = policy.shielded_commands(state, logits)[0, :6]
+        assert torch.equal(chosen, want)
+        tiers.append(tier)
+        history.append(q.copy())
+        q = q + np.array(DELTAS)[chosen.numpy()]
+        assert float(_room(policy, _scene(q, obstacles), torch.full((1, 6), 5))) >= policy.config.shield_margin
+    assert set(tiers) <= {0, 1, 2}  # a fresh candidate with room every step
+    assert 2 in tiers or 1 in tiers
+    visited = np.array(history)
+    assert len({tuple(np.round(v, 6)) for v in visited}) == len(visited)  # never the same targets twice
+    policy.reset()
+    fresh = TXLPolicy(_config(**SHIELD)).eval()
+    fresh.load_state_dict(policy.state_dict())
+    state = _scene(q, obstacles)
+    assert torch.equal(policy.shielded_commands(state, logits), fresh.shielded_commands(state, logits))
+
+
+def test_when_only_holding_still_keeps_the_margin_the_shield_moves_one_joint_out():
+    """The rule's order, with the room given: only raising joint 2 keeps the margin (or holding still, which changes
+    nothing). No top-3 command raises it, so the shield takes the most likely one-joint move that does; without
+    the history it would hold still, and ask again next step."""
+    torch.manual_seed(3)
+    policy = TXLPolicy(_config(**SHIELD)).eval()
+    q = np.array([0.0, 1.8, -0.9, 0.0, 0.9, 0.0])
+    state = _scene(q, [(0.5, 0.0, 0.1, 0.05)])
+    logits = torch.zeros(1, 6 * 11 + 2)
+    logits[0, :66].view(6, 11)[:, 4:7] += 3.0  # every joint: hold or one bin either way
+    logits[0, 11: 14] += 6.0  # joint 2: down, down, down
+    logits[0, 11 + 7] += 4.0  # of the ways up, bin 7 is the most likely (4 against 3)
+    policy.shielded_commands(state, logits)  # builds the shield's constants
+
+    class Room(torch.nn.Module):
+        def forward(self, nxt, centres, radii):  # (B, M, 6) next targets -> (B, M): raise joint 2, or hold still
+            d = nxt - torch.as_tensor(q, dtype=nxt.dtype)
+            return torch.where((d[..., 1] > 1e-6) | (d.abs().amax(-1) < 1e-6), 1.0, -1.0)
+
+    policy._capsules = Room()
+    policy.reset()
+    chosen = policy.shielded_commands(state, logits)[0]
+    assert chosen[:6].tolist() == [5, 7, 5, 5, 5, 5]
+
+
+def test_unstick_moves_a_policy_that_holds_still_and_is_off_by_default():
+    """Far from every obstacle, a policy that asks to hold still: the shield lets it (the margin is kept), unless
+    shield_unstick, which takes the most likely top-3 command that goes somewhere new, step after step."""
+    torch.manual_seed(4)
+    q0 = np.array([0.0, 1.8, -0.9, 0.0, 0.9, 0.0])
+    obstacles = [(0.2, 0.6, 0.3, 0.05)]
+    logits = torch.randn(1, 6 * 11 + 2) * 0.1
+    logits[0, :66].view(6, 11)[:, 5] += 4.0  # hold, every joint
+    for unstick in (False, True):
+        policy = TXLPolicy(_config(**SHIELD, shield_unstick=unstick)).eval()
+        q, history = q0.copy(), []
+        for _ in range(5):
+            chosen = policy.shielded_commands(_scene(q, obstacles), logits)[0, :6]
+            if not unstick:
+                assert chosen.tolist() == [5] * 6
+                continue
+            lp = torch.log_softmax(logits[0, :66].view(6, 11), -1)
+            top = [lp[j].topk(3).indices.tolist() for j in range(6)]
+            seen = [*history, q]
+            fresh = [c for c in itertools.product(*top)
+                     if all(np.abs(q + np.array(DELTAS)[list(c)] - h).max() >= 1e-5 for h in seen)]
+            want = max(fresh, key=lambda c: float(lp[torch.arange(6), torch.tensor(c)].sum()))
+            assert chosen.tolist() == list(want)
+            history.append(q.copy())
+            q = q + np.array(DELTAS)[chosen.numpy()]
+    assert TXLPolicy(_config(**SHIELD)).config.shield_unstick is False
 
 
 def test_select_action_goes_through_the_shield_only_when_it_is_on():
@@ -161,7 +267,9 @@ def test_a_trained_folder_acts_with_the_shield_from_the_command_line(path_planni
     old = copy_folder(path_planning_policy, tmp_path / "old")
     cfg = json.loads((old / "config.json").read_text())
     assert cfg["command_deltas"] == pytest.approx(DELTAS)  # armdata pretrain fills them
-    cfg.pop("command_deltas")
+    assert cfg["shield"] is True and cfg["shield_unstick"] is True  # the PathPlanning recipe acts with it
+    cfg.pop("command_deltas")  # as a folder saved before the shield
+    cfg["shield"] = cfg["shield_unstick"] = False
     (old / "config.json").write_text(json.dumps(cfg))
     policy, _, post = load_policy_folder(old)
     assert policy.config.command_deltas == []
