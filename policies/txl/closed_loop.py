@@ -312,9 +312,14 @@ def main(argv: list[str] | None = None) -> int:
     seeds = held_out_seeds(args.episodes, args.seed, training_seeds(args.policy))
     if args.expert_steps < 0:
         ap.error(f"--expert_steps={args.expert_steps} is invalid: an integer >= 0")
-    res = evaluate_closed_loop(args.policy, env_cfg, seeds, progress=True, agreement=args.agreement,
-                               expert_steps=args.expert_steps, by_plan=args.by_plan,
-                               policy_overrides=policy_overrides)
+    from armdata.errors import ConfigError
+
+    try:  # (a bad --policy. override fails when the folder is loaded, before any episode)
+        res = evaluate_closed_loop(args.policy, env_cfg, seeds, progress=True, agreement=args.agreement,
+                                   expert_steps=args.expert_steps, by_plan=args.by_plan,
+                                   policy_overrides=policy_overrides)
+    except ConfigError as e:
+        ap.error(str(e))
     print(res.summary())
     if args.json:
         Path(args.json).write_text(json.dumps({"task": res.task, "success_rate": res.success_rate,

@@ -259,7 +259,7 @@ def test_bad_shield_configs_are_named():
         TXLPolicy(_config(**{**SHIELD, "shield_topk": 12}))
 
 
-def test_a_trained_folder_acts_with_the_shield_from_the_command_line(path_planning_policy, tmp_path):
+def test_a_trained_folder_acts_with_the_shield_from_the_command_line(path_planning_policy, tmp_path, capsys):
     """`--policy.shield=true` on a folder trained without it: the deltas come from its postprocessor when its
     config predates them; only acting fields may change."""
     from policies.txl.folder import load_policy_folder
@@ -279,6 +279,13 @@ def test_a_trained_folder_acts_with_the_shield_from_the_command_line(path_planni
     with pytest.raises(ConfigError, match="d_model"):
         acting_config(policy.config, {"d_model": 8}, post)
 
+    from policies.txl.closed_loop import main as closed_loop_main
+
+    for bad, named in (("--policy.d_model=8", "d_model"), ("--policy.shield_topk=1", "shield_topk")):
+        with pytest.raises(SystemExit) as e:
+            closed_loop_main([f"--policy={old}", "--episodes=1", bad])
+        assert e.value.code == 2
+        assert named in capsys.readouterr().err
     env_cfg = policy_env_config(old)
     seeds = held_out_seeds(2)
     res = evaluate_closed_loop(old, env_cfg, seeds, policy_overrides={"shield": True})
