@@ -219,6 +219,7 @@ class TXLPolicy(PreTrainedPolicy):
         pick = tiers[torch.arange(B), first]  # (B, M + S)
         best = torch.where(pick.any(-1), torch.where(pick, score, -torch.inf).argmax(-1),
                            torch.where(top, room, -torch.inf).argmax(-1))
+        best = torch.where(passes, 0, best)  # a lane whose greedy command passed keeps it (row 0)
         return torch.cat([bins[torch.arange(B), best], greedy[:, 6:]], dim=-1)
 
     @torch.no_grad()

@@ -230,6 +230,21 @@ def test_unstick_moves_a_policy_that_holds_still_and_is_off_by_default():
     assert TXLPolicy(_config(**SHIELD)).config.shield_unstick is False
 
 
+def test_shield_lanes_decide_as_one_lane_each():
+    """A batch of a blocked lane and a free one: each gets the command it gets alone."""
+    policy, q, logits, obstacles = _blocked(0.05, -0.02)
+    blocked, free = _scene(q, obstacles), _scene(q, [(0.2, 0.6, 0.3, 0.05)])
+    hold = logits.clone()
+    hold[0, :66].view(6, 11)[:, 5] += 20.0  # the free lane asks to hold still (not a stall without unstick)
+    both = policy.shielded_commands(torch.cat([blocked, free]), torch.cat([logits, hold]))
+    policy.reset()
+    one = policy.shielded_commands(blocked, logits)
+    policy.reset()
+    other = policy.shielded_commands(free, hold)
+    assert torch.equal(both, torch.cat([one, other]))
+    assert other[0, :6].tolist() == [5] * 6 and not torch.equal(one, argmax_commands(logits, [11] * 6 + [2]))
+
+
 def test_select_action_goes_through_the_shield_only_when_it_is_on():
     torch.manual_seed(2)
     q = np.array([0.0, 1.8, -0.9, 0.0, 0.9, 0.0])
