@@ -85,15 +85,13 @@ class TXLController:
         return action[0].numpy()
 
 
-ACTING_FIELDS = ("shield", "shield_margin", "shield_topk", "shield_history", "shield_unstick")  # config fields a saved policy may act with otherwise
-
-
 def acting_config(cfg, overrides: dict, post=None):
     """A copy of TXLConfig `cfg` with acting-only fields changed (checked like any config). A folder saved before
     the config kept its command deltas gets them from its postprocessor's codec (`post`)."""
     import dataclasses
 
     from armdata.errors import ConfigError
+    from policies.txl.configuration_txl import ACTING_FIELDS
     from policies.txl.processor_txl import CommandBinsProcessorStep
 
     bad = sorted(set(overrides) - set(ACTING_FIELDS))
@@ -107,9 +105,7 @@ def acting_config(cfg, overrides: dict, post=None):
             changes["command_deltas"] = [float(x) for x in codecs[0]["deltas"]]
     new = dataclasses.replace(cfg, **changes)
     if new.shield:
-        problems = new.shield_problems()
-        if problems:
-            raise ConfigError("policy.shield=true is invalid for this policy: " + "; ".join(problems))
+        new.check_shield()
     return new
 
 
@@ -299,6 +295,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--expert_steps", type=int, default=0, help="the expert acts for the first K steps")
     ap.add_argument("--by_plan", action="store_true", help="success rate by how the task's expert plans each scene")
     args, rest = ap.parse_known_args(argv)
+    from policies.txl.configuration_txl import ACTING_FIELDS
+
     bad = [a for a in rest if not (a.startswith("--env.") or a.startswith("--policy.")) or "=" not in a]
     if bad:
         ap.error(f"unknown arguments {bad} (overrides are spelled --env.<field>=value, or --policy.<field>=value "

@@ -24,6 +24,8 @@ from armdata.sim.dh import TABLES
 
 GATINGS = ("residual", "gru")
 ACTION_HEADS = ("factorised", "autoregressive")  # policy.action_head
+# fields that change how a trained policy acts, not what it learnt: a saved folder may act with other values
+ACTING_FIELDS = ("shield", "shield_margin", "shield_topk", "shield_history", "shield_unstick")
 KIN_FRAMES = ("world", "base")  # policy.kin_frame
 KIN_JOINTS = tuple(f"joint_cmd.j{k}" for k in range(1, 7))  # the joint-target channels policy.kinematics reads
 
@@ -325,6 +327,12 @@ class TXLConfig(PreTrainedConfig):
                             f"{self.action_nvec} has {len(self.action_nvec)} entries")
         if problems:
             raise ConfigError("TXLConfig features are invalid: " + "; ".join(problems))
+
+    def check_shield(self) -> None:
+        """ConfigError naming what keeps policy.shield from working with this config, if anything does."""
+        problems = self.shield_problems()
+        if problems:
+            raise ConfigError("policy.shield=true is invalid for this policy: " + "; ".join(problems))
 
     def shield_problems(self) -> list[str]:
         """What keeps policy.shield from working with this config ([] = nothing)."""

@@ -39,7 +39,6 @@ from lerobot.policies.pretrained import PreTrainedPolicy
 from torch import Tensor, nn
 
 from armdata.constants import ACTION, OBS_STATE
-from armdata.errors import ConfigError
 from policies.txl.configuration_txl import TXLConfig
 
 # ================================================================================================================
@@ -172,9 +171,7 @@ class TXLPolicy(PreTrainedPolicy):
           4. none keeps the margin: the k^6 command with the most room.
         The gripper keeps its greedy bin. `reset()` forgets the history."""
         cfg = self.config
-        problems = cfg.shield_problems()
-        if problems:
-            raise ConfigError("policy.shield=true is invalid for this policy: " + "; ".join(problems))
+        cfg.check_shield()
         model, k, K, dev = self.model, cfg.shield_topk, cfg.action_nvec[0], states.device
         key = (k, tuple(cfg.command_deltas), dev, states.dtype)
         if self._shield_key != key:  # built once per setting
