@@ -22,6 +22,8 @@ KP = (1500, 1500, 800, 200, 200, 100)
 FORCE = (150, 150, 80, 30, 30, 15)
 MASS = (2.5, 3.0, 2.2, 1.2, 1.0, 0.7)
 RADIUS = (0.05, 0.045, 0.04, 0.035, 0.035, 0.03)
+MOTOR_RADIUS, MOTOR_HALF = 1.1, 1.2  # each joint's motor cylinder, in units of its link's radius
+BASE_MOTOR_Z, BASE_MOTOR_HALF = 0.07, 0.02  # motor 1 stands on the base plate (m); link 1 rises from its centre
 JOINT_RANGE_DEG = ((-170, 170), (-10, 190), (-170, 170), (-170, 170), (-170, 170), (-180, 180))
 
 FINGER_OPEN = 0.04  # m per finger (8 cm between the pads)
@@ -55,18 +57,16 @@ def collision_capsules(arm: str) -> list[tuple[int, tuple[float, float, float], 
     """Capsules that contain every arm geom of `build_xml` (gripper open), for a collision check without MuJoCo:
     (frame, p, q, radius) with the ends p, q in the frame's coordinates. Frame i < 6 is body link{i+1}'s after
     its joint turned (D-H frame {i} turned by theta_{i+1} about its z); frame 6 is the flange (D-H {6}), with the
-    fingers open. Links are capsules already; a motor cylinder (radius 1.1 r, half height 1.2 r) gets the capsule
-    of its whole axis, radius 1.1 r (so its rims are inside); a box gets a capsule along its longest axis."""
+    fingers open. Links are capsules already; a motor cylinder gets the capsule of its whole axis, with the
+    cylinder's radius (so its rims are inside); a box gets a capsule along its longest axis."""
     table = TABLES[arm]
     out = []
     for i in range(table.n):
         d, a, r = table.d[i], table.a[i], RADIUS[i]
-        if i == 0:  # motor 1 sits on the base plate (see build_xml)
-            out.append((i, (0.0, 0.0, 0.05), (0.0, 0.0, 0.09), 1.1 * r))
-        else:
-            out.append((i, (0.0, 0.0, -1.2 * r), (0.0, 0.0, 1.2 * r), 1.1 * r))
+        z, half = (BASE_MOTOR_Z, BASE_MOTOR_HALF) if i == 0 else (0.0, MOTOR_HALF * r)
+        out.append((i, (0.0, 0.0, z - half), (0.0, 0.0, z + half), MOTOR_RADIUS * r))
         if d > 1e-9:
-            out.append((i, (0.0, 0.0, 0.07 if i == 0 else 0.0), (0.0, 0.0, d), r))
+            out.append((i, (0.0, 0.0, BASE_MOTOR_Z if i == 0 else 0.0), (0.0, 0.0, d), r))
         if a > 1e-9:
             out.append((i, (0.0, 0.0, d), (a, 0.0, d), r))
     hx, hy, hz = PALM_HALF  # along y, ends hz in from the faces: radius |(hx, hz, hz)| reaches the corners
@@ -105,13 +105,14 @@ def build_xml(arm: str, physics_dt: float, spec: SceneSpec) -> str:
         d, a = table.d[i], table.a[i]
         r = RADIUS[i]
         pad = indent * (i + 2)
-        geoms = [f'<geom name="motor{i + 1}" type="cylinder" size="{r * 1.1:.3f} {r * 1.2:.3f}" '
+        geoms = [f'<geom name="motor{i + 1}" type="cylinder" size="{r * MOTOR_RADIUS:.3f} {r * MOTOR_HALF:.3f}" '
                  f'pos="0 0 0" class="arm"/>']
         if i == 0:
             # the first motor would sit in the base plate: lift it onto the base
-            geoms = [f'<geom name="motor1" type="cylinder" size="{r * 1.1:.3f} 0.02" pos="0 0 0.07" class="arm"/>']
+            geoms = [f'<geom name="motor1" type="cylinder" size="{r * MOTOR_RADIUS:.3f} {BASE_MOTOR_HALF}" '
+                     f'pos="0 0 {BASE_MOTOR_Z}" class="arm"/>']
         if d > 1e-9:
-            z0 = 0.07 if i == 0 else 0.0
+            z0 = BASE_MOTOR_Z if i == 0 else 0.0
             geoms.append(f'<geom name="link{i + 1}_d" type="capsule" fromto="0 0 {z0} 0 0 {d}" size="{r}" class="arm"/>')
         if a > 1e-9:
             geoms.append(f'<geom name="link{i + 1}_a" type="capsule" fromto="0 0 {d} {a} 0 {d}" size="{r}" class="arm"/>')

@@ -171,10 +171,10 @@ class TXLPolicy(PreTrainedPolicy):
           4. none keeps the margin: the k^6 command with the most room.
         The gripper keeps its greedy bin. `reset()` forgets the history."""
         cfg = self.config
-        cfg.check_shield()
         model, k, K, dev = self.model, cfg.shield_topk, cfg.action_nvec[0], states.device
         key = (k, tuple(cfg.command_deltas), dev, states.dtype)
-        if self._shield_key != key:  # built once per setting
+        if self._shield_key != key:  # checked and built once per setting
+            cfg.check_shield()
             self._capsules = ArmCapsules(model.kin, cfg.kin_arm).to(dev)
             self._combos = torch.cartesian_prod(*[torch.arange(k, device=dev)] * 6)  # (M, 6) ranks
             single = torch.full((6 * K, 6), K // 2, device=dev)  # (S, 6): one joint moves by any bin
@@ -183,17 +183,21 @@ class TXLPolicy(PreTrainedPolicy):
             self._deltas = torch.tensor(cfg.command_deltas, dtype=states.dtype, device=dev)
             self._shield_key = key
         greedy = argmax_commands(logits, cfg.action_nvec)  # (B, A)
-        sets, q = model.sets, model.kin.joint_angles(states)  # (B, 6) rad
+        q = model.kin.joint_angles(states)  # (B, 6) rad
         B = states.size(0)
         hist = self._shield_history
         hist = q[:, None] if hist is None or hist.size(0) != B else torch.cat([hist, q[:, None]], 1)
-        self._shield_history = hist = hist[:, -max(cfg.shield_history, 1):]  # (B, h, 6), now included
-        centres = torch.addcmul(sets.centre_low, states[:, sets.centre], sets.centre_span).unsqueeze(1)  # (B,1,N,3)
-        radii = torch.addcmul(sets.radius_low, states[:, sets.radius], sets.radius_span).unsqueeze(1)  # (B, 1, N)
+        self._shield_history = hist = hist[:, -cfg.shield_history:]  # (B, h, 6), now included
+
+        def revisits(targets: Tensor) -> Tensor:  # (B, n, 6) -> (B, n): one of the last targets again
+            # (the bins are discrete: a revisited target is equal up to rounding)
+            return ((targets.unsqueeze(2) - hist.unsqueeze(1)).abs().amax(-1) < 1e-5).any(-1)
+
+        centres, radii = model.sets.spheres(states)  # (B, N, 3), (B, N)
         then = q + self._deltas[greedy[:, :6]]  # (B, 6)
-        passes = self._capsules(then, centres[:, 0], radii[:, 0]) >= cfg.shield_margin  # (B,)
+        passes = self._capsules(then, centres, radii) >= cfg.shield_margin  # (B,)
         if cfg.shield_unstick:  # going back to a recent target (holding still included) is a stall
-            passes &= ~((then.unsqueeze(1) - hist).abs().amax(-1) < 1e-5).any(-1)
+            passes &= ~revisits(then.unsqueeze(1))[:, 0]
         if bool(passes.all()):
             return greedy  # the usual case: one check, not k^6 + 6 K
         lp = torch.log_softmax(logits[:, :6 * K].view(B, 6, K), -1)  # (B, 6, K)
@@ -206,10 +210,10 @@ class TXLPolicy(PreTrainedPolicy):
         score = lp.gather(-1, bins.transpose(1, 2)).sum(1)  # (B, M + S)
         nxt = q.unsqueeze(1) + self._deltas[bins]  # (B, M + S, 6) next joint targets
         n = bins.size(1)
-        room = self._capsules(nxt, centres.expand(-1, n, -1, -1), radii.expand(-1, n, -1))  # (B, M + S) m
+        room = self._capsules(nxt, centres.unsqueeze(1).expand(-1, n, -1, -1),
+                              radii.unsqueeze(1).expand(-1, n, -1))  # (B, M + S) m
         ok = room >= cfg.shield_margin
-        # (the bins are discrete: a revisited target is equal up to rounding)
-        fresh = ~((nxt.unsqueeze(2) - hist.unsqueeze(1)).abs().amax(-1) < 1e-5).any(-1)  # (B, M + S)
+        fresh = ~revisits(nxt)  # (B, M + S)
         top = torch.arange(n, device=dev) < M
         tiers = torch.stack([ok & fresh & top, ok & fresh & ~top, ok & top], 1)  # (B, 3, M + S)
         first = tiers.any(-1).float().argmax(-1)  # (B,) the first tier with a candidate
@@ -489,23 +493,26 @@ class SetEncoder(nn.Module):
         """(..., N, S, 3) offsets and (..., N, S) clearances -> (..., N, 4S), segment by segment."""
         return torch.cat([off, clear.unsqueeze(-1)], dim=-1).flatten(-2)
 
+    def spheres(self, states: Tensor) -> tuple[Tensor, Tensor | None]:
+        """-> each element's centre (..., N, 3) m and radius (..., N) m (None for elements without one)."""
+        centre = torch.addcmul(self.centre_low, states[..., self.centre], self.centre_span)
+        if not self.radius.numel():
+            return centre, None
+        return centre, torch.addcmul(self.radius_low, states[..., self.radius], self.radius_span)
+
     def nearest(self, states: Tensor, points: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """-> per element and link segment, the offset (..., N, S, 3) m from the segment's nearest point to the
         element's centre, the clearance (..., N, S): distance - radius, and that nearest point (..., N, S, 3)."""
-        centre = torch.addcmul(self.centre_low, states[..., self.centre], self.centre_span)  # (..., N, 3) m
+        centre, r = self.spheres(states)  # (..., N, 3), (..., N)
         p, q = points[..., :-1, :], points[..., 1:, :]  # segment ends (..., S, 3)
-        seg = q - p
-        rel = centre.unsqueeze(-2) - p.unsqueeze(-3)  # (..., N, S, 3)
-        t = ((rel * seg.unsqueeze(-3)).sum(-1) / (seg * seg).sum(-1).clamp_min(1e-9).unsqueeze(-2)).clamp(0, 1)
-        off = rel - t.unsqueeze(-1) * seg.unsqueeze(-3)  # nearest point of each segment -> centre
+        off, t = segment_offsets(centre, p, q)  # (..., N, S, 3): nearest point of each segment -> centre
         dist = off.norm(dim=-1)  # (..., N, S)
-        if self.radius.numel():
-            r = torch.addcmul(self.radius_low, states[..., self.radius], self.radius_span)  # (..., N)
+        if r is not None:
             # an empty slot (radius 0, centre at the origin) reads as nothing near: no offset, 1 m clear
             present = (r > 0).unsqueeze(-1)
             off = off * present.unsqueeze(-1)
             dist = torch.where(present, dist - r.unsqueeze(-1), torch.ones_like(dist))
-        return off, dist, p.unsqueeze(-3) + t.unsqueeze(-1) * seg.unsqueeze(-3)
+        return off, dist, p.unsqueeze(-3) + t.unsqueeze(-1) * (q - p).unsqueeze(-3)
 
     def clearance_gradient(self, off: Tensor, clear: Tensor, near: Tensor, points: Tensor, axes: Tensor
                            ) -> Tensor:
@@ -521,6 +528,15 @@ class SetEncoder(nn.Module):
         cols = position_jacobian(points.unsqueeze(-3), axes.unsqueeze(-3), x)  # (..., N, 6, 3)
         moves = torch.arange(6, device=s.device) <= s  # (..., N, 6): joints 1..s+1 move segment s
         return (cols * n.unsqueeze(-2)).sum(-1) * moves
+
+
+def segment_offsets(points: Tensor, p: Tensor, q: Tensor) -> tuple[Tensor, Tensor]:
+    """points (..., N, 3) and segments p -> q (..., S, 3) -> the offset from each segment's nearest point to each
+    point (..., N, S, 3), and where along the segment that nearest point lies, t in [0, 1] (..., N, S)."""
+    seg = q - p
+    rel = points.unsqueeze(-2) - p.unsqueeze(-3)  # (..., N, S, 3)
+    t = ((rel * seg.unsqueeze(-3)).sum(-1) / (seg * seg).sum(-1).clamp_min(1e-9).unsqueeze(-2)).clamp(0, 1)
+    return rel - t.unsqueeze(-1) * seg.unsqueeze(-3), t
 
 
 def register_metric(module: nn.Module, name: str, index: Tensor, state_range: list[list[float]]) -> None:
@@ -622,23 +638,23 @@ class ArmKinematics(nn.Module):
 
     def frames(self, states: Tensor) -> tuple[Tensor, Tensor]:
         """-> the points (..., 8, 3) and the joint axes z_0..z_5 (..., 6, 3): joint i turns about z_{i-1}."""
-        A = self.link_transforms(self.joint_angles(states))  # (..., 6, 4, 4)
-        T = A[..., 0, :, :]
-        z0 = torch.zeros_like(T[..., :3, 3])
+        T = self.transforms(self.joint_angles(states))  # T_1..T_6, (..., 4, 4) each
+        z0 = torch.zeros_like(T[0][..., :3, 3])
         z0[..., 2] = 1.0  # the base frame is the world's: joint 1 turns about world z
-        origins, axes = [torch.zeros_like(z0), T[..., :3, 3]], [z0, T[..., :3, 2]]
-        for i in range(1, 6):
-            T = T @ A[..., i, :, :]
-            origins.append(T[..., :3, 3])
-            if i < 5:
-                axes.append(T[..., :3, 2])
-        origins.append(T[..., :3, 3] + self.tcp_offset * T[..., :3, 2])  # TCP on the flange's z axis
+        origins = [torch.zeros_like(z0), *(t[..., :3, 3] for t in T)]
+        origins.append(T[5][..., :3, 3] + self.tcp_offset * T[5][..., :3, 2])  # TCP on the flange's z axis
+        axes = [z0, *(t[..., :3, 2] for t in T[:5])]
         return torch.stack(origins, dim=-2), torch.stack(axes, dim=-2)  # (..., 8, 3), (..., 6, 3)
 
-    def link_transforms(self, q: Tensor) -> Tensor:
-        """Joint angles (..., 6) rad -> A_i = Rz(theta_i) Tz(d_i) Tx(a_i) Rx(alpha_i), (..., 6, 4, 4)."""
+    def transforms(self, q: Tensor) -> list[Tensor]:
+        """Joint angles (..., 6) rad -> the D-H frames T_1..T_6 in the world, (..., 4, 4) each: T_i = A_1 ... A_i
+        with A_i = Rz(theta_i) Tz(d_i) Tx(a_i) Rx(alpha_i)."""
         q = q[..., None, None]
-        return torch.addcmul(torch.addcmul(self.base, q.cos(), self.kc), q.sin(), self.ks)
+        A = torch.addcmul(torch.addcmul(self.base, q.cos(), self.kc), q.sin(), self.ks)  # (..., 6, 4, 4)
+        T = [A[..., 0, :, :]]
+        for i in range(1, 6):
+            T.append(T[-1] @ A[..., i, :, :])
+        return T
 
     def goal_features(self, states: Tensor, points: Tensor, axes: Tensor) -> Tensor:
         """-> (..., 10 [+ 6]): g = e / (|e| + KIN_GOAL_SOFT) for the TCP's offset e to the goal (a unit vector far
@@ -679,13 +695,9 @@ class ArmCapsules(nn.Module):
 
     def ends(self, q: Tensor) -> tuple[Tensor, Tensor]:
         """q (..., 6) rad -> the capsules' ends in the world (..., G, 3) twice."""
-        A = self.kin[0].link_transforms(q)  # (..., 6, 4, 4)
-        T, frames = torch.eye(4, dtype=q.dtype, device=q.device).expand(*q.shape[:-1], 4, 4), []
-        for i in range(6):
-            frames.append(T)
-            T = T @ A[..., i, :, :]
-        frames.append(T)  # the flange {6}
-        F = torch.stack(frames, dim=-3)[..., self.frame, :, :]  # (..., G, 4, 4): D-H frame {i} for body i + 1
+        base = torch.eye(4, dtype=q.dtype, device=q.device).expand(*q.shape[:-1], 4, 4)  # {0}
+        frames = torch.stack([base, *self.kin[0].transforms(q)], dim=-3)  # (..., 7, 4, 4): {0}..{6}
+        F = frames[..., self.frame, :, :]  # (..., G, 4, 4): D-H frame {i} for body i + 1, {6} for the gripper
         # body i + 1 is {i} turned by its own joint about z: turn the local ends first (the flange has no joint)
         c = F.new_ones(*q.shape[:-1], 7)
         s_ = F.new_zeros(*q.shape[:-1], 7)
@@ -701,11 +713,8 @@ class ArmCapsules(nn.Module):
 
     def forward(self, q: Tensor, centres: Tensor, radii: Tensor) -> Tensor:
         """q (..., 6) rad, sphere centres (..., N, 3) m and radii (..., N) m (0 = an empty slot) -> (...,) m."""
-        p, e = self.ends(q)  # (..., G, 3)
-        seg = e - p
-        rel = centres.unsqueeze(-2) - p.unsqueeze(-3)  # (..., N, G, 3)
-        t = ((rel * seg.unsqueeze(-3)).sum(-1) / (seg * seg).sum(-1).clamp_min(1e-12).unsqueeze(-2)).clamp(0, 1)
-        dist = (rel - t.unsqueeze(-1) * seg.unsqueeze(-3)).norm(dim=-1) - self.radius - radii.unsqueeze(-1)
+        off, _ = segment_offsets(centres, *self.ends(q))  # (..., N, G, 3)
+        dist = off.norm(dim=-1) - self.radius - radii.unsqueeze(-1)
         dist = torch.where((radii > 0).unsqueeze(-1), dist, torch.ones_like(dist))
         return dist.flatten(-2).amin(-1)
 

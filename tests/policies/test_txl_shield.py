@@ -71,9 +71,7 @@ def _room(policy: TXLPolicy, state: torch.Tensor, bins: torch.Tensor) -> torch.T
     """Room (m) at the joint targets that joint bins (M, 6) lead to from `state` (1, D)."""
     model = policy.model
     q = model.kin.joint_angles(state) + torch.tensor(DELTAS)[bins]
-    sets = model.sets
-    centres = torch.addcmul(sets.centre_low, state[:, sets.centre], sets.centre_span)
-    radii = torch.addcmul(sets.radius_low, state[:, sets.radius], sets.radius_span)
+    centres, radii = model.sets.spheres(state)
     caps = ArmCapsules(model.kin, "spherical_wrist")
     return caps(q, centres.expand(len(bins), -1, -1), radii.expand(len(bins), -1))
 
