@@ -46,9 +46,15 @@ def episode_seed(base_seed: int, index: int) -> int:
     return int(np.random.SeedSequence([base_seed, index]).generate_state(1, np.uint32)[0])
 
 
+def _ask(controller, obs, env):
+    """A driver's or teacher's command, with the frames of the cameras it sees."""
+    return controller(obs, controller.render(env)) if getattr(controller, "cameras", None) else controller(obs)
+
+
 def run_expert_episode(env_cfg: EnvConfig, seed: int, cameras: tuple[str, ...] = (),
                        image_size: tuple[int, int] = (96, 96), env=None, expert_noise: float = 0.0,
-                       driver=None, expert_prob: float = 1.0, replan: bool = True) -> Episode:
+                       driver=None, expert_prob: float = 1.0, replan: bool = True,
+                       label: str = "expert", teacher=None) -> Episode:
     """`expert_noise`: chance per joint and step that the executed command is one bin off the expert's (DART);
     `Episode.action` keeps the expert's label. Drawn from its own stream of `seed`.
 
@@ -56,13 +62,18 @@ def run_expert_episode(env_cfg: EnvConfig, seed: int, cameras: tuple[str, ...] =
     policy folder's `TXLController`) that sees every observation and whose command is executed on each step
     except with chance `expert_prob`, when the expert's is. The expert answers every state (with its `replan` set
     to `replan`, where it has one: False answers by the plan made at reset) and `Episode.action` is always its
-    answer: the labels of the states the driver leads to."""
+    answer: the labels of the states the driver leads to. `label="driver"` (self-imitation): `Episode.action` is
+    the executed command instead, and the expert is only asked on the steps it drives. `label="teacher"`: it is
+    the answer of `teacher` (a controller like the driver's, e.g. the same policy with its shield), which sees
+    every observation."""
     from armdata.envs import make_env
     from armdata.experts import make_expert
 
     for c in cameras:
         if c not in CAMERAS:
             raise ValueError(f"camera {c!r} is invalid: choose from {CAMERAS}")
+    if (label == "teacher") != (teacher is not None):
+        raise ValueError(f"label={label!r} with teacher={teacher!r}: a teacher labels exactly when label='teacher'")
     own = env is None
     env = make_env(env_cfg) if own else env
     try:
@@ -73,9 +84,13 @@ def run_expert_episode(env_cfg: EnvConfig, seed: int, cameras: tuple[str, ...] =
             if hasattr(expert, "replan"):
                 expert.replan = replan
             driver.reset()
+        if teacher is not None:
+            teacher.reset()
         n_joints, n_bins = env.codec.n_joints, env.config.actions.bins
         obs, _ = env.reset(seed=seed)
-        expert.reset()
+        asks_expert = label == "expert" or expert_prob > 0.0
+        if asks_expert:
+            expert.reset()
         d = env.physics.data
         rec: dict[str, list] = {k: [] for k in ("sensors", "qpos", "qvel", "mocap", "action", "target", "reward",
                                                 "terms", "success")}
@@ -89,19 +104,22 @@ def run_expert_episode(env_cfg: EnvConfig, seed: int, cameras: tuple[str, ...] =
             rec["mocap"].append(d.mocap_pos.ravel().copy())
             for c in cameras:
                 images[c].append(env.render_camera(c, w, h))
-            action = expert.act()
+            by_expert = driver is None or (asks_expert and mix_rng.random() < expert_prob)
+            # a plan-keeping expert must see every step; a self-imitation build asks it only when it drives
+            action = expert.act() if label == "expert" or by_expert else None
             executed = action
             if driver is not None:
                 # every step: the driver's memory must hold every observation (and frames, if it sees cameras)
-                driven = driver(obs, driver.render(env)) if getattr(driver, "cameras", None) else driver(obs)
-                if mix_rng.random() >= expert_prob:
+                driven = _ask(driver, obs, env)
+                if not by_expert:
                     executed = np.asarray(driven, dtype=np.int64)
+            taught = None if teacher is None else np.asarray(_ask(teacher, obs, env), dtype=np.int64)
             if expert_noise > 0.0 and executed is action:
                 off = np.where(noise_rng.random(n_joints) < expert_noise, noise_rng.choice([-1, 1], n_joints), 0)
                 executed = action.copy()
                 executed[:n_joints] = np.clip(action[:n_joints] + off, 0, n_bins - 1)
             obs, reward, terminated, truncated, info = env.step(executed)
-            rec["action"].append(action)
+            rec["action"].append({"expert": action, "driver": executed, "teacher": taught}[label])
             rec["target"].append(info["joint_target"])
             rec["reward"].append(reward)
             rec["terms"].append(info["reward_terms_vec"])

@@ -51,6 +51,7 @@ Build the LeRobot v3 dataset(s) a recipe describes (recipes/*.yaml). Any recipe 
   --episodes=4 --root=out/grasp --workers=2 --seed=1 --keep_failed=true --overwrite=true
   --env.task.delay_s=60 --env.sensors.noise_std=0.02 --cleaning.outliers=drop --camera.enabled=true
   --expert_noise=0.1 (DART)   --dagger.policy=out/policy --dagger.expert_prob=0.3 (DAgger: the policy drives)
+  --dagger.label=driver --dagger.acting='{shield: true}' (self-imitation: its own successful episodes, shielded)
 The default output is datasets/<name>/. An interrupted build resumes when rerun with the same command."""
 
 
@@ -104,27 +105,32 @@ def _worker_init() -> None:
 _DRIVERS: dict = {}  # per worker process: policy folder -> loaded controller (DAgger)
 
 
-def _driver(policy: str):
-    """The DAgger policy as a controller, loaded once per process; one torch thread (the workers fill the cores)."""
-    if policy not in _DRIVERS:
+def _controller(policy: str, acting: dict):
+    """A policy folder as a controller with its `acting` fields (a DAgger driver or teacher), loaded once per
+    process; one torch thread (the workers fill the cores)."""
+    key = (str(policy), json.dumps(acting, sort_keys=True))
+    if key not in _DRIVERS:
         import torch
 
         from policies.txl.closed_loop import TXLController
 
         torch.set_num_threads(1)
-        _DRIVERS[policy] = TXLController(policy)
-    return _DRIVERS[policy]
+        _DRIVERS[key] = TXLController(str(policy), overrides=dict(acting))
+    return _DRIVERS[key]
 
 
 def simulate_attempt(store_dir: str, env_cfg, seed_base: int, expert_noise: float, dagger: DaggerConfig | None,
                      attempt: int, cameras: tuple[str, ...], image_size: tuple[int, int], fps: int,
                      video: dict | None) -> tuple[int, bool, int]:
     """Simulate and stage one attempt (the expert's, or with an active `dagger` the policy's, labelled by the
-    expert); returns (attempt, success, length)."""
+    expert or by itself); returns (attempt, success, length)."""
     from armdata.rollout import episode_seed, run_expert_episode
 
-    dagger_kw = dict(driver=_driver(str(dagger.policy)), expert_prob=float(dagger.expert_prob),
-                     replan=dagger.replan) if dagger else {}
+    dagger_kw = {}
+    if dagger:
+        teacher = _controller(dagger.teacher_folder, dagger.teacher_acting) if dagger.teacher_folder else None
+        dagger_kw = dict(driver=_controller(dagger.policy, dagger.acting), expert_prob=float(dagger.expert_prob),
+                         replan=dagger.replan, label=dagger.label, teacher=teacher)
     ep = run_expert_episode(env_cfg, episode_seed(seed_base, attempt), cameras=cameras, image_size=image_size,
                             expert_noise=expert_noise, **dagger_kw)
     staged = EpisodeStore(Path(store_dir)).save(attempt, ep, fps, video)
@@ -176,7 +182,7 @@ def simulate(recipe: RecipeConfig, store: EpisodeStore, *, progress: bool = True
     target, limit = recipe.episodes, recipe.attempts_limit
 
     def kept(a: int) -> bool:
-        return recipe.keep_failed or recipe.dagger.active or done[a].success
+        return recipe.keep_failed or (recipe.dagger.active and recipe.dagger.label != "driver") or done[a].success
 
     def selection() -> list[int] | None:
         sel = []
@@ -218,8 +224,9 @@ def simulate(recipe: RecipeConfig, store: EpisodeStore, *, progress: bool = True
             if not pending:
                 n_ok = sum(done[a].success for a in done)
                 why = Counter(done[a].reason for a in done if not done[a].success).most_common()
+                who = "the driver" if recipe.dagger.active else "the expert"
                 raise BuildError(
-                    f"only {len(sel or [])} of the {target} episodes asked for: the expert succeeded in {n_ok} of "
+                    f"only {len(sel or [])} of the {target} episodes asked for: {who} succeeded in {n_ok} of "
                     f"{len(done)} attempts (max_attempts={limit}; failures: "
                     f"{', '.join(f'{r} x{n}' for r, n in why)}). Raise --max_attempts, or pass "
                     "--keep_failed=true to keep failed episodes (marked as failed)")
@@ -276,10 +283,22 @@ def dataset_card(recipe: RecipeConfig, episodes: list[StagedEpisode], attempts: 
     cams = ", ".join(recipe.camera.active) or "none"
     driver = "the scripted expert" + (f" (DART noise {recipe.expert_noise})" if recipe.expert_noise else "")
     if recipe.dagger.active:
-        driver = (f"DAgger: policy `{recipe.dagger.policy}` drives (the expert's command with chance "
-                  f"{recipe.dagger.expert_prob}); `action` is the expert's answer in every state"
-                  f"{'' if recipe.dagger.replan else ' by the plan it made at reset'}; \"expert success\" "
-                  "below is the driven episodes' success")
+        acting = f" acting with {recipe.dagger.acting}" if recipe.dagger.acting else ""
+        if recipe.dagger.label == "teacher":
+            teacher_acting = f" acting with {recipe.dagger.teacher_acting}" if recipe.dagger.teacher_acting else ""
+            driver = (f"DAgger with a policy teacher: policy `{recipe.dagger.policy}`{acting} drives (the expert's "
+                      f"command with chance {recipe.dagger.expert_prob}); `action` is the answer of policy "
+                      f"`{recipe.dagger.teacher_folder}`{teacher_acting} in every state; \"expert success\" "
+                      "below is the driven episodes' success")
+        elif recipe.dagger.label == "driver":
+            driver = (f"self-imitation: policy `{recipe.dagger.policy}`{acting} drives (the expert's command with "
+                      f"chance {recipe.dagger.expert_prob}); `action` is the executed command and only successful "
+                      "episodes are kept; \"expert success\" below is the driven episodes' success")
+        else:
+            driver = (f"DAgger: policy `{recipe.dagger.policy}`{acting} drives (the expert's command with chance "
+                      f"{recipe.dagger.expert_prob}); `action` is the expert's answer in every state"
+                      f"{'' if recipe.dagger.replan else ' by the plan it made at reset'}; \"expert success\" "
+                      "below is the driven episodes' success")
     dropped = ", ".join(report.dropped) or "none"
     return f"""Scripted-expert demonstrations of the **{recipe.task}** task ("{episodes[0].task}") for a 6-joint \
 arm simulated in MuJoCo, built by `armdata build` from a recipe.
@@ -328,28 +347,46 @@ def behaviour_key(recipe: RecipeConfig) -> dict:
                          "expert_prob": float(recipe.dagger.expert_prob)}
         if not recipe.dagger.replan:
             out["dagger"]["replan"] = False
+        if recipe.dagger.label != "expert":
+            out["dagger"]["label"] = recipe.dagger.label
+        if recipe.dagger.acting:
+            out["dagger"]["acting"] = dict(sorted(recipe.dagger.acting.items()))
+        if recipe.dagger.teacher_folder:
+            out["dagger"]["teacher"] = policy_fingerprint(recipe.dagger.teacher_folder)
+            out["dagger"]["teacher_acting"] = dict(sorted(recipe.dagger.teacher_acting.items()))
     return out
 
 
 def check_dagger_policy(recipe: RecipeConfig) -> None:
-    """The DAgger policy folder loads and reads this recipe's sensor channels; ConfigError naming what is wrong."""
+    """The DAgger policy folder (and a teacher's) loads, takes its acting fields and reads this recipe's sensor
+    channels; ConfigError naming what is wrong."""
     from armdata.envs import make_env
-    from policies.txl.closed_loop import TXLController
+    from policies.txl.closed_loop import TXLController, acting_config
 
-    path = recipe.dagger.policy
-    try:
-        ctrl = TXLController(path)
-    except Exception as e:  # noqa: BLE001 - reported as a recipe error, with the loader's reason
-        raise ConfigError(f"dagger.policy={path!r} is invalid: allowed a policy folder written by "
-                          f"`armdata pretrain` ({type(e).__name__}: {e})") from None
+    dagger = recipe.dagger
+    roles = [("policy", dagger.policy, "acting", dagger.acting)]
+    if dagger.teacher_folder:
+        roles.append(("teacher", dagger.teacher_folder, "teacher_acting", dagger.teacher_acting))
     env = make_env(recipe.env)
     try:
-        ctrl.check_channels(env.unwrapped.sensor_names)
-    except ValueError as e:
-        raise ConfigError(f"dagger.policy={path!r} is invalid for the recipe's {recipe.task} environment: {e}") from None
+        for role, path, acting_name, acting in roles:
+            try:
+                ctrl = TXLController(path)
+            except Exception as e:  # noqa: BLE001 - reported as a recipe error, with the loader's reason
+                raise ConfigError(f"dagger.{role}={path!r} is invalid: allowed a policy folder written by "
+                                  f"`armdata pretrain` ({type(e).__name__}: {e})") from None
+            if acting:
+                try:
+                    acting_config(ctrl.policy.config, dict(acting), ctrl.post)
+                except ConfigError as e:
+                    raise ConfigError(f"dagger.{acting_name}={acting!r} is invalid for {path!r}: {e}") from None
+            try:
+                ctrl.check_channels(env.unwrapped.sensor_names)
+            except ValueError as e:
+                raise ConfigError(f"dagger.{role}={path!r} is invalid for the recipe's {recipe.task} "
+                                  f"environment: {e}") from None
     finally:
         env.close()
-
 
 
 @contextlib.contextmanager

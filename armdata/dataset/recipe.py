@@ -62,6 +62,9 @@ class CameraConfig:
         return tuple(self.names) if self.enabled else ()
 
 
+LABELS = ("expert", "driver", "teacher")
+
+
 @dataclass
 class DaggerConfig:
     """DAgger (Ross et al. 2011): a policy drives the episodes and the expert labels every state it reaches."""
@@ -71,6 +74,17 @@ class DaggerConfig:
     # the expert plans again wherever the rest of its plan no longer holds from the state the policy reached (its
     # `replan`); false: it answers by the plan it made at reset, from wherever the arm is (its feedback along it)
     replan: bool = True
+    # who labels: "expert" (DAgger: `action` is the expert's answer in every state, every attempt is kept),
+    # "driver" (filtered self-imitation, as in expert iteration: `action` is the executed command and only the
+    # successful attempts are kept, so a policy acting with its shield teaches its own weights what the shield did)
+    # or "teacher" (a policy folder, acting with teacher_acting, answers every state and every attempt is kept:
+    # e.g. the same policy with its shield labels the states its unshielded self drives into)
+    label: str = "expert"
+    # acting-only fields set on the driver (policies.txl.configuration_txl.ACTING_FIELDS), e.g.
+    # --dagger.acting='{shield: true, shield_unstick: true}'; {} acts as the folder was saved
+    acting: dict[str, bool | int | float] = field(default_factory=dict)
+    teacher: str | None = None  # label=teacher: the labelling policy folder (None: the driving policy's)
+    teacher_acting: dict[str, bool | int | float] = field(default_factory=dict)  # its acting fields
 
     def __post_init__(self):
         check(self.policy is None or (isinstance(self.policy, str) and self.policy.strip() != ""), "dagger.policy",
@@ -78,6 +92,19 @@ class DaggerConfig:
         check(isinstance(self.expert_prob, (int, float)) and not isinstance(self.expert_prob, bool)
               and 0.0 <= self.expert_prob <= 1.0, "dagger.expert_prob", self.expert_prob, "a probability in 0..1")
         check(isinstance(self.replan, bool), "dagger.replan", self.replan, "true or false")
+        check(self.label in LABELS, "dagger.label", self.label, " or ".join(repr(c) for c in LABELS))
+        for name in ("acting", "teacher_acting"):
+            check(isinstance(getattr(self, name), dict), f"dagger.{name}", getattr(self, name),
+                  "a mapping of acting fields to values")
+        check(self.teacher is None or (isinstance(self.teacher, str) and self.teacher.strip() != ""),
+              "dagger.teacher", self.teacher, "a policy folder path, or null")
+        check(self.teacher is None or self.label == "teacher", "dagger.teacher", self.teacher,
+              "only with dagger.label=teacher")
+
+    @property
+    def teacher_folder(self) -> str | None:
+        """The labelling policy of label=teacher (None for the other labels)."""
+        return (self.teacher or self.policy) if self.label == "teacher" else None
 
     @property
     def active(self) -> bool:
@@ -187,10 +214,15 @@ def recipe_hash(cfg: RecipeConfig | dict) -> str:
     d = recipe_to_dict(cfg) if isinstance(cfg, RecipeConfig) else cfg
     d = {k: v for k, v in d.items() if k not in _NOT_HASHED}
     dagger = d.pop("dagger", None) or {}
-    if dagger.get("replan", True):  # the default: hashes of DAgger datasets from before the option stay the same
-        dagger.pop("replan", None)
+    # defaults are left out: hashes of DAgger datasets from before these options stay the same
+    for key, default in (("replan", True), ("label", "expert"), ("acting", {}), ("teacher", None),
+                         ("teacher_acting", {})):
+        if dagger.get(key, default) == default:
+            dagger.pop(key, None)
     if dagger.get("policy") is not None:
         d["dagger"] = {**dagger, "policy": policy_fingerprint(dagger["policy"])}
+        if dagger.get("teacher") is not None:
+            d["dagger"]["teacher"] = policy_fingerprint(dagger["teacher"])
     return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:16]
 
 

@@ -52,10 +52,13 @@ def test_the_hash_ignores_where_and_how_fast_but_not_what():
     # replan's default leaves DAgger hashes as they were; turning it off makes another dataset
     p = parse_recipe(RECIPES / "grasp.yaml", ["--dagger.policy=out/p"])
     old = recipe_to_dict(p)
-    old["dagger"].pop("replan")
+    for key in ("replan", "label", "acting", "teacher", "teacher_acting"):  # the options added since
+        old["dagger"].pop(key)
     assert recipe_hash(old) == recipe_hash(p)
-    assert recipe_hash(parse_recipe(RECIPES / "grasp.yaml", ["--dagger.policy=out/p", "--dagger.replan=false"])) != \
-        recipe_hash(p)
+    for other in (["--dagger.replan=false"], ["--dagger.label=driver"], ["--dagger.acting={shield: true}"],
+                  ["--dagger.label=teacher"], ["--dagger.label=teacher", "--dagger.teacher_acting={shield: true}"]):
+        assert recipe_hash(parse_recipe(RECIPES / "grasp.yaml", ["--dagger.policy=out/p", *other])) != \
+            recipe_hash(p), other
 
 
 def test_a_dagger_policy_counts_by_its_weights_not_its_path(tmp_path):

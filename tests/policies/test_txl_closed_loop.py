@@ -58,7 +58,8 @@ def test_dagger_build_is_driven_by_the_policy_and_labelled_by_the_expert(trained
     args = ["--episodes=2", "--workers=1", "--env.task.max_seconds=1.5", "--dagger.expert_prob=0.25"]
     assert armdata_main(["build", recipe, *args, f"--root={root}", f"--dagger.policy={trained_policy}"]) == 0
     meta = json.loads((root / "meta/armdata.json").read_text())
-    assert meta["recipe"]["dagger"] == {"policy": str(trained_policy), "expert_prob": 0.25, "replan": True}
+    assert meta["recipe"]["dagger"] == {"policy": str(trained_policy), "expert_prob": 0.25, "replan": True,
+                                        "label": "expert", "acting": {}, "teacher": None, "teacher_acting": {}}
     assert [e["attempt"] for e in meta["episodes"]] == [0, 1]  # every attempt is kept, whatever its outcome
     assert "DAgger: policy" in (root / "README.md").read_text()
     table = pq.read_table(sorted((root / "data").glob("**/*.parquet")), columns=["episode_index", "action"])
@@ -71,6 +72,78 @@ def test_dagger_build_is_driven_by_the_policy_and_labelled_by_the_expert(trained
     assert armdata_main(["build", recipe, *args, f"--root={tmp_path / 'x'}",
                          f"--dagger.policy={tmp_path / 'missing'}"]) != 0
     assert "dagger.policy=" in capsys.readouterr().err and not (tmp_path / "x").exists()
+
+
+def test_self_imitation_build_keeps_the_shielded_policys_own_commands(path_planning_policy, tmp_path, capsys):
+    """`--dagger.label=driver`: `action` is what the driver (acting with `dagger.acting`) executed, and only its
+    successful episodes are kept."""
+    from pathlib import Path
+
+    import pyarrow.parquet as pq
+
+    from armdata.cli import main as armdata_main
+    from armdata.dataset.recipe import parse_recipe
+    from armdata.rollout import run_expert_episode
+    from policies.txl.closed_loop import TXLController
+
+    recipe = str(Path(__file__).resolve().parents[2] / "recipes/path_planning.yaml")
+    args = ["--episodes=2", "--workers=1", "--env.task.max_seconds=1.5", "--dagger.expert_prob=0",
+            f"--dagger.policy={path_planning_policy}", "--dagger.label=driver", "--dagger.acting={shield: true}"]
+    root = tmp_path / "self"
+    assert armdata_main(["build", recipe, *args, "--keep_failed=true", f"--root={root}"]) == 0
+    meta = json.loads((root / "meta/armdata.json").read_text())
+    assert meta["recipe"]["dagger"]["label"] == "driver" and meta["recipe"]["dagger"]["acting"] == {"shield": True}
+    assert "self-imitation: policy" in (root / "README.md").read_text()
+    table = pq.read_table(sorted((root / "data").glob("**/*.parquet")), columns=["episode_index", "action"])
+    env_cfg = parse_recipe(recipe, args).env
+    for e in meta["episodes"]:
+        shielded = TXLController(path_planning_policy, overrides={"shield": True})
+        ref = run_expert_episode(env_cfg, e["seed"], driver=shielded, expert_prob=0.0, label="driver")
+        expert_labelled = run_expert_episode(env_cfg, e["seed"], driver=shielded, expert_prob=0.0)
+        rows = np.array(table.column("episode_index").to_pylist()) == e["episode_index"]
+        assert np.array_equal(np.array(table.column("action").to_pylist())[rows], ref.action)
+        assert ref.qpos.tobytes() == expert_labelled.qpos.tobytes()  # the same drive, other labels
+        assert not np.array_equal(ref.action, expert_labelled.action)
+    # a tiny policy never reaches the goal in 1.5 s: without keep_failed nothing is kept, and the error says who failed
+    capsys.readouterr()
+    assert armdata_main(["build", recipe, *args, "--max_attempts=2", f"--root={tmp_path / 'x'}"]) != 0
+    err = capsys.readouterr().err
+    assert "the driver succeeded in 0 of 2 attempts" in err and not (tmp_path / "x").exists()
+    assert armdata_main(["build", recipe, *args, "--dagger.acting={d_model: 8}", f"--root={tmp_path / 'y'}"]) != 0
+    assert "dagger.acting={'d_model': 8} is invalid" in capsys.readouterr().err
+
+
+def test_a_shielded_teacher_labels_the_states_its_unshielded_self_drives_into(path_planning_policy, tmp_path):
+    from pathlib import Path
+
+    import pyarrow.parquet as pq
+
+    from armdata.cli import main as armdata_main
+    from armdata.dataset.recipe import parse_recipe
+    from armdata.rollout import run_expert_episode
+    from policies.txl.closed_loop import TXLController
+
+    recipe = str(Path(__file__).resolve().parents[2] / "recipes/path_planning.yaml")
+    # a 0.5 m margin: the shield searches on every step, so its labels differ from what the driver ran
+    acting = {"shield": True, "shield_margin": 0.5}
+    args = ["--episodes=2", "--workers=1", "--env.task.max_seconds=1.5", "--dagger.expert_prob=0",
+            f"--dagger.policy={path_planning_policy}", "--dagger.label=teacher",
+            "--dagger.teacher_acting={shield: true, shield_margin: 0.5}"]
+    root = tmp_path / "taught"
+    assert armdata_main(["build", recipe, *args, f"--root={root}"]) == 0  # failed attempts are kept
+    meta = json.loads((root / "meta/armdata.json").read_text())
+    assert [e["attempt"] for e in meta["episodes"]] == [0, 1]
+    assert "DAgger with a policy teacher" in (root / "README.md").read_text()
+    table = pq.read_table(sorted((root / "data").glob("**/*.parquet")), columns=["episode_index", "action"])
+    env_cfg = parse_recipe(recipe, args).env
+    for e in meta["episodes"]:
+        ref = run_expert_episode(env_cfg, e["seed"], driver=TXLController(path_planning_policy), expert_prob=0.0,
+                                 label="teacher", teacher=TXLController(path_planning_policy, overrides=acting))
+        own = run_expert_episode(env_cfg, e["seed"], driver=TXLController(path_planning_policy), expert_prob=0.0,
+                                 label="driver")
+        rows = np.array(table.column("episode_index").to_pylist()) == e["episode_index"]
+        assert np.array_equal(np.array(table.column("action").to_pylist())[rows], ref.action)
+        assert ref.qpos.tobytes() == own.qpos.tobytes() and not np.array_equal(ref.action, own.action)
 
 
 def test_by_plan_names_how_the_expert_planned_each_scene_and_changes_nothing_else(path_planning_policy):

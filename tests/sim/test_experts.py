@@ -147,3 +147,31 @@ def test_dagger_driver_executes_and_the_expert_labels():
     step = half.joint_target[:, :6] - np.vstack([half.qpos[:1, :6], half.joint_target[:-1, :6]])
     expert_ran = np.abs(step - codec.deltas[half.action[:, :6]]).max(axis=1) < 1e-5
     assert 0.2 < expert_ran.mean() < 0.8
+
+
+def test_self_imitation_labels_are_the_executed_commands():
+    """label="driver": `action` is the command that ran on every step, the driver's or, with chance expert_prob,
+    the expert's; with expert_prob 0 the drive is the same as DAgger's."""
+    from armdata.actions import CommandCodec
+
+    cfg = EnvConfig(task=task_config("grasp", max_seconds=2.0))
+    codec = CommandCodec(cfg.actions)
+    own = run_expert_episode(cfg, 3, driver=_Scripted(), expert_prob=0.0, label="driver")
+    dagger = run_expert_episode(cfg, 3, driver=_Scripted(), expert_prob=0.0)
+    assert own.qpos.tobytes() == dagger.qpos.tobytes()
+    for ep in (own, run_expert_episode(cfg, 3, driver=_Scripted(), expert_prob=0.5, label="driver")):
+        step = ep.joint_target[:, :6] - np.vstack([ep.qpos[:1, :6], ep.joint_target[:-1, :6]])
+        np.testing.assert_allclose(step, codec.deltas[ep.action[:, :6]], atol=1e-5)
+    assert (own.action[4:, 1] == 6).all() and not (own.action == dagger.action).all()
+
+
+def test_a_teacher_labels_every_state_the_driver_leads_to():
+    cfg = EnvConfig(task=task_config("grasp", max_seconds=2.0))
+    teacher = _Scripted(hold=2)
+    ep = run_expert_episode(cfg, 3, driver=_Scripted(), expert_prob=0.0, label="teacher", teacher=teacher)
+    drive = run_expert_episode(cfg, 3, driver=_Scripted(), expert_prob=0.0, label="driver")
+    assert ep.qpos.tobytes() == drive.qpos.tobytes()  # the driver drives
+    assert teacher.resets == 1 and teacher.calls == ep.length
+    assert (ep.action[:2, 1] == 5).all() and (ep.action[2:, 1] == 6).all()  # the teacher's answers
+    with pytest.raises(ValueError, match="teacher"):
+        run_expert_episode(cfg, 3, driver=_Scripted(), label="teacher")
