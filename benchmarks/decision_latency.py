@@ -32,7 +32,7 @@ state width of the DelayedReach environment. Prints four tables:
    heading (`policy.kin_frame=base`: the state's points turned by -q1 first), and with the goal features and the
    autoregressive action head (`policy.action_head=autoregressive`: the 7 dimensions decided one after another),
    and with the goal features and the collision shield (`policy.shield`): when the greedy command keeps the margin
-   (one capsule check) and when it does not (all 3^6 candidates checked).
+   (one capsule check) and when it does not (all 3^6 candidates checked), with the recipe's shield settings.
 """
 
 from __future__ import annotations
@@ -59,16 +59,29 @@ def _state_dim() -> int:
         return 40
 
 
+def recipe_shield() -> dict:
+    """The shield's settings in recipes/pretrain_path_planning.yaml (its acting fields but `shield`)."""
+    from pathlib import Path
+
+    import yaml
+
+    from policies.txl.configuration_txl import ACTING_FIELDS
+
+    recipe = Path(__file__).resolve().parents[1] / "recipes/pretrain_path_planning.yaml"
+    policy = yaml.safe_load(recipe.read_text())["policy"]
+    return {k: policy[k] for k in ACTING_FIELDS if k in policy and k != "shield"}
+
+
 def make_policy(state_dim: int, mem_len: int, camera_px: int = 0, sets: list[str] | None = None,
                 names: list[str] | None = None, kinematics: bool = False, goal: str = "",
                 gradient: bool = False, goal_step: float = 0.0, frame: str = "world",
-                head: str = "factorised", shield_margin: float | None = None) -> TXLPolicy:
+                head: str = "factorised", shield: dict | None = None) -> TXLPolicy:
     """The default-size policy on random weights (seed 0); `sets` (with the state's channel `names`) adds the set
     encoder over those channel groups, `kinematics` the arm geometry of the joint targets (unit state ranges: the
     cost does not depend on them), `goal` its goal features for that channel prefix (policy.kin_goal), `gradient`
     the obstacles' clearance gradients (policy.kin_clearance_gradient), `goal_step` the goal's damped-least-squares
     step (policy.kin_goal_step), `frame` the frame its inputs are seen from (policy.kin_frame), `head` the action
-    head (policy.action_head), `shield_margin` the collision shield's margin (policy.shield; None = off)."""
+    head (policy.action_head), `shield` the collision shield's fields over the recipe's (policy.shield; None = off)."""
     from lerobot.configs.types import FeatureType, PolicyFeature
 
     from policies.txl.configuration_txl import (
@@ -88,11 +101,11 @@ def make_policy(state_dim: int, mem_len: int, camera_px: int = 0, sets: list[str
                kin_joint_index=[names.index(n) for n in KIN_JOINTS], kin_goal=goal,
                kin_goal_index=[names.index(f"{goal}.{c}") for c in "xyz"] if goal else [],
                kin_goal_step=goal_step, kin_clearance_gradient=gradient) if kinematics else {}
-    if shield_margin is not None:
+    if shield is not None:
         from armdata.actions import ActionConfig, CommandCodec
 
-        kin.update(shield=True, shield_margin=shield_margin,
-                   command_deltas=[float(x) for x in CommandCodec(ActionConfig()).deltas])
+        kin.update({**recipe_shield(), **shield, "shield": True,
+                    "command_deltas": [float(x) for x in CommandCodec(ActionConfig()).deltas]})
     if frame == "base":
         pairs, angles = frame_channels_from_names(names)
         kin.update(kin_frame="base", kin_frame_pairs=pairs, kin_frame_angles=angles)
@@ -174,10 +187,12 @@ def set_table(episodes: int, steps: int = 150) -> None:
                 # a 1 m margin nothing keeps, searches all 3^6 candidates every step
                 ("goal features + shield, pass", ["obstacle"], True, "goal_pos", False, 0.0, "world", fact),
                 ("goal features + shield, search", ["obstacle"], True, "goal_pos", False, 0.0, "world", fact))
-    margins = {"goal features + shield, pass": 0.005, "goal features + shield, search": 0.99}
+    # pass: the margin alone decides (unstick off), so every decision is one check; search: the recipe's shield
+    shields = {"goal features + shield, pass": {"shield_unstick": False},
+               "goal features + shield, search": {"shield_margin": 0.99}}
     policies = {label: make_policy(len(names), TXLConfig.mem_len, sets=sets, names=names, kinematics=kin, goal=goal,
                                    gradient=grad, goal_step=step, frame=frame, head=head,
-                                   shield_margin=margins.get(label))
+                                   shield=shields.get(label))
                 for label, sets, kin, goal, grad, step, frame, head in variants}
     xs = torch.rand(1, steps, len(names), generator=torch.Generator().manual_seed(3))
     batches = [{OBS_STATE: xs[:, t]} for t in range(steps)]

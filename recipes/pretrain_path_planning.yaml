@@ -41,9 +41,12 @@ policy:
   kin_frame: world              # or base: the scene seen from joint 1's heading; 597 -> 538 / 800, off
   # acting only: a greedy command that brings the arm's capsules within shield_margin m of an obstacle is replaced
   # by the most likely command that keeps it (top-k bins per joint, or one joint moved), not back to one of the
-  # last shield_history joint targets; shield_unstick: a hold-still greedy command too. 597 -> 687 / 800
+  # last shield_history joint targets; shield_unstick: a hold-still greedy command too. 597 -> 687 / 800.
+  # shield_fresh: a command that leaves the TCP within that many m of a recent one counts as going back too
+  # (a wrist turning about the TCP's axis gets nowhere): 1034 -> 1070 / 1200 over three training seeds
   shield: true
   shield_margin: 0.005
   shield_topk: 3
   shield_history: 30
   shield_unstick: true
+  shield_fresh: 0.005

@@ -25,7 +25,7 @@ from armdata.sim.dh import TABLES
 GATINGS = ("residual", "gru")
 ACTION_HEADS = ("factorised", "autoregressive")  # policy.action_head
 # fields that change how a trained policy acts, not what it learnt: a saved folder may act with other values
-ACTING_FIELDS = ("shield", "shield_margin", "shield_topk", "shield_history", "shield_unstick")
+ACTING_FIELDS = ("shield", "shield_margin", "shield_topk", "shield_history", "shield_unstick", "shield_fresh")
 KIN_FRAMES = ("world", "base")  # policy.kin_frame
 KIN_JOINTS = tuple(f"joint_cmd.j{k}" for k in range(1, 7))  # the joint-target channels policy.kinematics reads
 
@@ -124,6 +124,10 @@ class TXLConfig(PreTrainedConfig):
     # True: a greedy command that keeps the margin but leads back to one of those targets (holding still included)
     # is replaced the same way: a memoryless policy whose state does not change would repeat it for ever
     shield_unstick: bool = False
+    # > 0: a candidate whose TCP stays within shield_fresh m of the TCP of one of those targets also counts as going
+    # back (a wrist turning about the TCP's own axis, or a swing back and forth, changes the joint targets but
+    # gets nowhere); 0: the joint targets alone decide
+    shield_fresh: float = 0.0
     # the joint-target change of each command bin in rad (CommandCodec.deltas), filled by `armdata pretrain`
     command_deltas: list[float] = field(default_factory=list)
 
@@ -225,6 +229,8 @@ class TXLConfig(PreTrainedConfig):
               and self.shield_history >= 1, "policy.shield_history", self.shield_history,
               "an integer >= 1 (joint targets remembered; 1 = only the current one)")
         check(isinstance(self.shield_unstick, bool), "policy.shield_unstick", self.shield_unstick, "true or false")
+        check(isinstance(self.shield_fresh, int | float) and not isinstance(self.shield_fresh, bool)
+              and 0 <= self.shield_fresh < 1, "policy.shield_fresh", self.shield_fresh, "a distance in m in [0, 1)")
         check(isinstance(self.command_deltas, list) and all(isinstance(x, int | float) for x in self.command_deltas),
               "policy.command_deltas", self.command_deltas, "a list of rad per bin (filled by armdata pretrain)")
         check(self.optimizer_lr > 0, "policy.optimizer_lr", self.optimizer_lr, "> 0")

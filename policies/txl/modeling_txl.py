@@ -169,7 +169,9 @@ class TXLPolicy(PreTrainedPolicy):
              every likely command goes on towards the obstacle);
           3. of the k^6, any (holding still included);
           4. none keeps the margin: the k^6 command with the most room.
-        The gripper keeps its greedy bin. `reset()` forgets the history."""
+        Joint targets are clipped to the joints' ranges, as the env clips them, so a command past a limit is
+        checked (and counted as a revisit) where it really leaves the arm. The gripper keeps its greedy bin.
+        `reset()` forgets the history."""
         cfg = self.config
         model, k, K, dev = self.model, cfg.shield_topk, cfg.action_nvec[0], states.device
         key = (k, tuple(cfg.command_deltas), dev, states.dtype)
@@ -181,6 +183,10 @@ class TXLPolicy(PreTrainedPolicy):
             single[torch.arange(6 * K), torch.arange(6 * K) // K] = torch.arange(6 * K, device=dev) % K
             self._singles = single
             self._deltas = torch.tensor(cfg.command_deltas, dtype=states.dtype, device=dev)
+            # the env clips joint targets to the joints' ranges: a command past a limit moves nothing there
+            from armdata.sim.scene import JOINT_RANGE_DEG
+
+            self._joint_range = torch.tensor(JOINT_RANGE_DEG, dtype=states.dtype, device=dev).deg2rad().T  # (2, 6)
             self._shield_key = key
         greedy = argmax_commands(logits, cfg.action_nvec)  # (B, A)
         q = model.kin.joint_angles(states)  # (B, 6) rad
@@ -191,10 +197,15 @@ class TXLPolicy(PreTrainedPolicy):
 
         def revisits(targets: Tensor) -> Tensor:  # (B, n, 6) -> (B, n): one of the last targets again
             # (the bins are discrete: a revisited target is equal up to rounding)
-            return ((targets.unsqueeze(2) - hist.unsqueeze(1)).abs().amax(-1) < 1e-5).any(-1)
+            back = ((targets.unsqueeze(2) - hist.unsqueeze(1)).abs().amax(-1) < 1e-5).any(-1)
+            if cfg.shield_fresh > 0:  # or the TCP back near where one of them had it
+                near = (model.kin.tcp(targets).unsqueeze(2) - model.kin.tcp(hist).unsqueeze(1)).norm(dim=-1)
+                back |= (near < cfg.shield_fresh).any(-1)
+            return back
 
         centres, radii = model.sets.spheres(states)  # (B, N, 3), (B, N)
-        then = q + self._deltas[greedy[:, :6]]  # (B, 6)
+        lo, hi = self._joint_range
+        then = torch.clamp(q + self._deltas[greedy[:, :6]], lo, hi)  # (B, 6)
         passes = self._capsules(then, centres, radii) >= cfg.shield_margin  # (B,)
         if cfg.shield_unstick:  # going back to a recent target (holding still included) is a stall
             passes &= ~revisits(then.unsqueeze(1))[:, 0]
@@ -208,7 +219,7 @@ class TXLPolicy(PreTrainedPolicy):
         M = len(self._combos)
         bins = torch.cat([top_bin[:, joint, self._combos], self._singles.expand(B, -1, -1)], 1)  # (B, M + S, 6)
         score = lp.gather(-1, bins.transpose(1, 2)).sum(1)  # (B, M + S)
-        nxt = q.unsqueeze(1) + self._deltas[bins]  # (B, M + S, 6) next joint targets
+        nxt = torch.clamp(q.unsqueeze(1) + self._deltas[bins], lo, hi)  # (B, M + S, 6) next joint targets
         n = bins.size(1)
         room = self._capsules(nxt, centres.unsqueeze(1).expand(-1, n, -1, -1),
                               radii.unsqueeze(1).expand(-1, n, -1))  # (B, M + S) m
@@ -655,6 +666,11 @@ class ArmKinematics(nn.Module):
         for i in range(1, 6):
             T.append(T[-1] @ A[..., i, :, :])
         return T
+
+    def tcp(self, q: Tensor) -> Tensor:
+        """Joint angles (..., 6) rad -> the TCP (..., 3) m."""
+        t6 = self.transforms(q)[-1]
+        return t6[..., :3, 3] + self.tcp_offset * t6[..., :3, 2]
 
     def goal_features(self, states: Tensor, points: Tensor, axes: Tensor) -> Tensor:
         """-> (..., 10 [+ 6]): g = e / (|e| + KIN_GOAL_SOFT) for the TCP's offset e to the goal (a unit vector far

@@ -16,13 +16,19 @@ from test_txl_kinematics import NAMES, _config, _normalise
 from armdata.actions import ActionConfig, CommandCodec
 from armdata.errors import ConfigError
 from armdata.sim.physics import ArmPhysics
-from armdata.sim.scene import SceneSpec
+from armdata.sim.scene import JOINT_RANGE_DEG, SceneSpec
 from policies.txl import TXLPolicy
 from policies.txl.closed_loop import acting_config, evaluate_closed_loop, held_out_seeds, policy_env_config
 from policies.txl.modeling_txl import ArmCapsules, ArmKinematics, argmax_commands
 
 DELTAS = [float(x) for x in CommandCodec(ActionConfig()).deltas]
 SHIELD = dict(shield=True, command_deltas=DELTAS, shield_margin=0.01, shield_topk=3)
+LOW, HIGH = np.deg2rad(np.array(JOINT_RANGE_DEG, dtype=np.float32)).T  # the env clips joint targets to these
+
+
+def _next(q, bins):
+    """The joint targets that command bins lead to from targets q, clipped as the env clips them."""
+    return np.clip(q + np.array(DELTAS)[bins], LOW, HIGH)
 
 
 @pytest.mark.parametrize("arm", ["spherical_wrist", "paper"])
@@ -70,7 +76,7 @@ def _scene(q: np.ndarray, obstacles: list[tuple[float, float, float, float]]) ->
 def _room(policy: TXLPolicy, state: torch.Tensor, bins: torch.Tensor) -> torch.Tensor:
     """Room (m) at the joint targets that joint bins (M, 6) lead to from `state` (1, D)."""
     model = policy.model
-    q = model.kin.joint_angles(state) + torch.tensor(DELTAS)[bins]
+    q = torch.as_tensor(_next(model.kin.joint_angles(state).numpy(), bins.numpy()), dtype=torch.float32)
     centres, radii = model.sets.spheres(state)
     caps = ArmCapsules(model.kin, "spherical_wrist")
     return caps(q, centres.expand(len(bins), -1, -1), radii.expand(len(bins), -1))
@@ -103,8 +109,7 @@ def _reference(policy: TXLPolicy, state: torch.Tensor, logits: torch.Tensor, his
     seen = [*history, q][-policy.config.shield_history:]
 
     def fresh(c):
-        nxt = q + np.array(DELTAS)[c]
-        return all(np.abs(nxt - h).max() >= 1e-5 for h in seen)
+        return all(np.abs(_next(q, c) - h).max() >= 1e-5 for h in seen)
 
     room = dict(zip(map(tuple, top + singles), _room(policy, state, torch.tensor(top + singles)).tolist()))
     score = {tuple(c): float(lp[torch.arange(6), torch.tensor(c)].sum()) for c in top + singles}
@@ -228,6 +233,50 @@ def test_unstick_moves_a_policy_that_holds_still_and_is_off_by_default():
     assert TXLPolicy(_config(**SHIELD)).config.shield_unstick is False
 
 
+def test_a_command_past_a_joint_limit_counts_as_holding_still():
+    """At joint 1's upper limit the env clips a command that turns it further to no move at all: with
+    shield_unstick the shield sees that as holding still and takes a command that moves."""
+    q = np.array([HIGH[0], 1.8, -0.9, 0.0, 0.9, 0.0])
+    torch.manual_seed(5)
+    logits = torch.randn(1, 6 * 11 + 2) * 0.1  # no ties
+    logits[0, :66].view(6, 11)[:, 5] += 4.0  # hold, every joint ...
+    logits[0, 10] += 8.0  # ... but joint 1 at its largest step up, past its limit
+    policy = TXLPolicy(_config(**SHIELD, shield_unstick=True)).eval()
+    state = _scene(q, [(0.2, 0.6, 0.3, 0.05)])  # far to the side: the margin is kept whatever is chosen
+    greedy = argmax_commands(logits, policy.config.action_nvec)
+    assert greedy[0, 0] == 10 and np.abs(_next(q, greedy[0, :6].numpy()) - q).max() < 1e-6  # a no-op
+    chosen = policy.shielded_commands(state, logits)[0, :6].numpy()
+    assert np.abs(_next(q, chosen) - q).max() > 1e-3
+    lp = torch.log_softmax(logits[0, :66].view(6, 11), -1)
+    fresh = [c for c in itertools.product(*[lp[j].topk(3).indices.tolist() for j in range(6)])
+             if np.abs(_next(q, list(c)) - q).max() >= 1e-5]
+    assert list(chosen) == list(max(fresh, key=lambda c: float(lp[torch.arange(6), torch.tensor(c)].sum())))
+
+
+def test_shield_fresh_counts_a_turn_about_the_tcp_as_standing_still():
+    """Joint 6 turns the gripper about the TCP's own axis: new joint targets, but the TCP stays where it is. With
+    shield_fresh the shield takes a command that moves the TCP instead (without it, the turn passes)."""
+    torch.manual_seed(6)
+    q = np.array([0.0, 1.8, -0.9, 0.0, 0.9, 0.0])
+    logits = torch.randn(1, 6 * 11 + 2) * 0.1
+    logits[0, :66].view(6, 11)[:5, 5] += 4.0  # hold joints 1-5 ...
+    logits[0, 5 * 11 + 7] += 4.0  # ... and turn joint 6
+    state = _scene(q, [(0.2, 0.6, 0.3, 0.05)])  # far to the side: the margin is kept whatever is chosen
+    greedy = argmax_commands(logits, TXLPolicy(_config(**SHIELD)).config.action_nvec)[0, :6]
+    kin = TXLPolicy(_config(**SHIELD)).model.kin
+    tcp = lambda bins: kin.tcp(torch.tensor(_next(q, bins), dtype=torch.float32))  # noqa: E731
+    assert float((tcp(greedy.numpy()) - tcp(np.full(6, 5))).norm()) < 1e-6  # the turn leaves the TCP in place
+    loose = TXLPolicy(_config(**SHIELD, shield_unstick=True)).eval()
+    assert torch.equal(loose.shielded_commands(state, logits)[0, :6], greedy)
+    strict = TXLPolicy(_config(**SHIELD, shield_unstick=True, shield_fresh=0.001)).eval()
+    chosen = strict.shielded_commands(state, logits)[0, :6].numpy()
+    assert float((tcp(chosen) - tcp(np.full(6, 5))).norm()) >= 0.001
+    lp = torch.log_softmax(logits[0, :66].view(6, 11), -1)
+    fresh = [c for c in itertools.product(*[lp[j].topk(3).indices.tolist() for j in range(6)])
+             if float((tcp(list(c)) - tcp(np.full(6, 5))).norm()) >= 0.001]
+    assert list(chosen) == list(max(fresh, key=lambda c: float(lp[torch.arange(6), torch.tensor(c)].sum())))
+
+
 def test_shield_lanes_decide_as_one_lane_each():
     """A batch of a blocked lane and a free one: each gets the command it gets alone."""
     policy, q, logits, obstacles = _blocked(0.05, -0.02)
@@ -268,6 +317,8 @@ def test_bad_shield_configs_are_named():
         _config(**{**SHIELD, "shield_topk": 1})
     with pytest.raises(ConfigError, match="shield_margin"):
         _config(**{**SHIELD, "shield_margin": -0.01})
+    with pytest.raises(ConfigError, match="shield_fresh"):
+        _config(**{**SHIELD, "shield_fresh": -0.001})
     with pytest.raises(ConfigError, match="exceeds"):
         TXLPolicy(_config(**{**SHIELD, "shield_topk": 12}))
 
