@@ -653,7 +653,7 @@ class ArmKinematics(nn.Module):
         z0 = torch.zeros_like(T[0][..., :3, 3])
         z0[..., 2] = 1.0  # the base frame is the world's: joint 1 turns about world z
         origins = [torch.zeros_like(z0), *(t[..., :3, 3] for t in T)]
-        origins.append(T[5][..., :3, 3] + self.tcp_offset * T[5][..., :3, 2])  # TCP on the flange's z axis
+        origins.append(self.flange_tcp(T[5]))
         axes = [z0, *(t[..., :3, 2] for t in T[:5])]
         return torch.stack(origins, dim=-2), torch.stack(axes, dim=-2)  # (..., 8, 3), (..., 6, 3)
 
@@ -669,7 +669,10 @@ class ArmKinematics(nn.Module):
 
     def tcp(self, q: Tensor) -> Tensor:
         """Joint angles (..., 6) rad -> the TCP (..., 3) m."""
-        t6 = self.transforms(q)[-1]
+        return self.flange_tcp(self.transforms(q)[-1])
+
+    def flange_tcp(self, t6: Tensor) -> Tensor:
+        """The flange's frame T_6 (..., 4, 4) -> the TCP (..., 3), TCP_OFFSET along its z axis."""
         return t6[..., :3, 3] + self.tcp_offset * t6[..., :3, 2]
 
     def goal_features(self, states: Tensor, points: Tensor, axes: Tensor) -> Tensor:
