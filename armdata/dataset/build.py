@@ -283,22 +283,17 @@ def dataset_card(recipe: RecipeConfig, episodes: list[StagedEpisode], attempts: 
     cams = ", ".join(recipe.camera.active) or "none"
     driver = "the scripted expert" + (f" (DART noise {recipe.expert_noise})" if recipe.expert_noise else "")
     if recipe.dagger.active:
-        acting = f" acting with {recipe.dagger.acting}" if recipe.dagger.acting else ""
-        if recipe.dagger.label == "teacher":
-            teacher_acting = f" acting with {recipe.dagger.teacher_acting}" if recipe.dagger.teacher_acting else ""
-            driver = (f"DAgger with a policy teacher: policy `{recipe.dagger.policy}`{acting} drives (the expert's "
-                      f"command with chance {recipe.dagger.expert_prob}); `action` is the answer of policy "
-                      f"`{recipe.dagger.teacher_folder}`{teacher_acting} in every state; \"expert success\" "
-                      "below is the driven episodes' success")
-        elif recipe.dagger.label == "driver":
-            driver = (f"self-imitation: policy `{recipe.dagger.policy}`{acting} drives (the expert's command with "
-                      f"chance {recipe.dagger.expert_prob}); `action` is the executed command and only successful "
-                      "episodes are kept; \"expert success\" below is the driven episodes' success")
-        else:
-            driver = (f"DAgger: policy `{recipe.dagger.policy}`{acting} drives (the expert's command with chance "
-                      f"{recipe.dagger.expert_prob}); `action` is the expert's answer in every state"
-                      f"{'' if recipe.dagger.replan else ' by the plan it made at reset'}; \"expert success\" "
-                      "below is the driven episodes' success")
+        dg = recipe.dagger
+        acting = f" acting with {dg.acting}" if dg.acting else ""
+        kind, labels = {
+            "expert": ("DAgger", "the expert's answer in every state"
+                       + ("" if dg.replan else " by the plan it made at reset")),
+            "driver": ("self-imitation", "the executed command and only successful episodes are kept"),
+            "teacher": ("DAgger with a policy teacher", f"the answer of policy `{dg.teacher_folder}`"
+                        + (f" acting with {dg.teacher_acting}" if dg.teacher_acting else "") + " in every state"),
+        }[dg.label]
+        driver = (f"{kind}: policy `{dg.policy}`{acting} drives (the expert's command with chance {dg.expert_prob}); "
+                  f"`action` is {labels}; \"expert success\" below is the driven episodes' success")
     dropped = ", ".join(report.dropped) or "none"
     return f"""Scripted-expert demonstrations of the **{recipe.task}** task ("{episodes[0].task}") for a 6-joint \
 arm simulated in MuJoCo, built by `armdata build` from a recipe.
