@@ -195,20 +195,22 @@ class TXLPolicy(PreTrainedPolicy):
         hist = q[:, None] if hist is None or hist.size(0) != B else torch.cat([hist, q[:, None]], 1)
         self._shield_history = hist = hist[:, -cfg.shield_history:]  # (B, h, 6), now included
 
-        def revisits(targets: Tensor) -> Tensor:  # (B, n, 6) -> (B, n): one of the last targets again
-            # (the bins are discrete: a revisited target is equal up to rounding)
+        def revisits(targets: Tensor, T: list[Tensor]) -> Tensor:  # (B, n, 6) -> (B, n): one of the last again
+            # (the bins are discrete: a revisited target is equal up to rounding); T: the targets' transforms
             back = ((targets.unsqueeze(2) - hist.unsqueeze(1)).abs().amax(-1) < 1e-5).any(-1)
             if cfg.shield_fresh > 0:  # or the TCP back near where one of them had it
-                near = (model.kin.tcp(targets).unsqueeze(2) - model.kin.tcp(hist).unsqueeze(1)).norm(dim=-1)
+                tcp = model.kin.flange_tcp(T[-1])  # (B, n, 3)
+                near = (tcp.unsqueeze(2) - model.kin.tcp(hist).unsqueeze(1)).norm(dim=-1)
                 back |= (near < cfg.shield_fresh).any(-1)
             return back
 
         centres, radii = model.sets.spheres(states)  # (B, N, 3), (B, N)
         lo, hi = self._joint_range
         then = torch.clamp(q + self._deltas[greedy[:, :6]], lo, hi)  # (B, 6)
-        passes = self._capsules(then, centres, radii) >= cfg.shield_margin  # (B,)
+        T_then = model.kin.transforms(then)  # posed once, for the capsules and the TCP
+        passes = self._capsules(then, centres, radii, T_then) >= cfg.shield_margin  # (B,)
         if cfg.shield_unstick:  # going back to a recent target (holding still included) is a stall
-            passes &= ~revisits(then.unsqueeze(1))[:, 0]
+            passes &= ~revisits(then.unsqueeze(1), [t.unsqueeze(1) for t in T_then])[:, 0]
         if bool(passes.all()):
             return greedy  # the usual case: one check, not k^6 + 6 K
         lp = torch.log_softmax(logits[:, :6 * K].view(B, 6, K), -1)  # (B, 6, K)
@@ -221,10 +223,11 @@ class TXLPolicy(PreTrainedPolicy):
         score = lp.gather(-1, bins.transpose(1, 2)).sum(1)  # (B, M + S)
         nxt = torch.clamp(q.unsqueeze(1) + self._deltas[bins], lo, hi)  # (B, M + S, 6) next joint targets
         n = bins.size(1)
+        T_nxt = model.kin.transforms(nxt)
         room = self._capsules(nxt, centres.unsqueeze(1).expand(-1, n, -1, -1),
-                              radii.unsqueeze(1).expand(-1, n, -1))  # (B, M + S) m
+                              radii.unsqueeze(1).expand(-1, n, -1), T_nxt)  # (B, M + S) m
         ok = room >= cfg.shield_margin
-        fresh = ~revisits(nxt)  # (B, M + S)
+        fresh = ~revisits(nxt, T_nxt)  # (B, M + S)
         top = torch.arange(n, device=dev) < M
         tiers = torch.stack([ok & fresh & top, ok & fresh & ~top, ok & top], 1)  # (B, 3, M + S)
         first = tiers.any(-1).float().argmax(-1)  # (B,) the first tier with a candidate
@@ -712,10 +715,12 @@ class ArmCapsules(nn.Module):
         self.register_buffer("q", torch.tensor([c[2] for c in caps], dtype=torch.float32), persistent=False)
         self.register_buffer("radius", torch.tensor([c[3] for c in caps], dtype=torch.float32), persistent=False)
 
-    def ends(self, q: Tensor) -> tuple[Tensor, Tensor]:
-        """q (..., 6) rad -> the capsules' ends in the world (..., G, 3) twice."""
+    def ends(self, q: Tensor, transforms: list[Tensor] | None = None) -> tuple[Tensor, Tensor]:
+        """q (..., 6) rad (and its `ArmKinematics.transforms`, if already made) -> the capsules' ends in the world
+        (..., G, 3) twice."""
         base = torch.eye(4, dtype=q.dtype, device=q.device).expand(*q.shape[:-1], 4, 4)  # {0}
-        frames = torch.stack([base, *self.kin[0].transforms(q)], dim=-3)  # (..., 7, 4, 4): {0}..{6}
+        T = self.kin[0].transforms(q) if transforms is None else transforms
+        frames = torch.stack([base, *T], dim=-3)  # (..., 7, 4, 4): {0}..{6}
         F = frames[..., self.frame, :, :]  # (..., G, 4, 4): D-H frame {i} for body i + 1, {6} for the gripper
         # body i + 1 is {i} turned by its own joint about z: turn the local ends first (the flange has no joint)
         c = F.new_ones(*q.shape[:-1], 7)
@@ -730,9 +735,9 @@ class ArmCapsules(nn.Module):
 
         return world(self.p), world(self.q)
 
-    def forward(self, q: Tensor, centres: Tensor, radii: Tensor) -> Tensor:
+    def forward(self, q: Tensor, centres: Tensor, radii: Tensor, transforms: list[Tensor] | None = None) -> Tensor:
         """q (..., 6) rad, sphere centres (..., N, 3) m and radii (..., N) m (0 = an empty slot) -> (...,) m."""
-        off, _ = segment_offsets(centres, *self.ends(q))  # (..., N, G, 3)
+        off, _ = segment_offsets(centres, *self.ends(q, transforms))  # (..., N, G, 3)
         dist = off.norm(dim=-1) - self.radius - radii.unsqueeze(-1)
         dist = torch.where((radii > 0).unsqueeze(-1), dist, torch.ones_like(dist))
         return dist.flatten(-2).amin(-1)

@@ -195,7 +195,8 @@ def test_when_only_holding_still_keeps_the_margin_the_shield_moves_one_joint_out
     policy.shielded_commands(state, logits)  # builds the shield's constants
 
     class Room(torch.nn.Module):
-        def forward(self, nxt, centres, radii):  # (B, M, 6) next targets -> (B, M): raise joint 2, or hold still
+        def forward(self, nxt, centres, radii, transforms=None):  # (B, M, 6) next targets -> (B, M): raise joint 2,
+            # or hold still
             d = nxt - torch.as_tensor(q, dtype=nxt.dtype)
             return torch.where((d[..., 1] > 1e-6) | (d.abs().amax(-1) < 1e-6), 1.0, -1.0)
 
