@@ -31,7 +31,8 @@ state width of the DelayedReach environment. Prints four tables:
    instead (`policy.kin_goal_step`: one 3 x 3 solve per decision), and with the goal features seen from joint 1's
    heading (`policy.kin_frame=base`: the state's points turned by -q1 first), and with the goal features and the
    autoregressive action head (`policy.action_head=autoregressive`: the 7 dimensions decided one after another),
-   and with the goal features and the collision shield (`policy.shield`): when the greedy command keeps the margin
+   and with the goal features and chunks of 8 commands (`policy.chunk=8`: an 8x wider head, acting on the temporal
+   ensemble of the last 8 steps' predictions), and with the goal features and the collision shield (`policy.shield`): when the greedy command keeps the margin
    (one capsule check) and when it does not (all 3^6 candidates checked), with the recipe's shield settings.
 """
 
@@ -75,13 +76,14 @@ def recipe_shield() -> dict:
 def make_policy(state_dim: int, mem_len: int, camera_px: int = 0, sets: list[str] | None = None,
                 names: list[str] | None = None, kinematics: bool = False, goal: str = "",
                 gradient: bool = False, goal_step: float = 0.0, frame: str = "world",
-                head: str = "factorised", shield: dict | None = None) -> TXLPolicy:
+                head: str = "factorised", shield: dict | None = None, chunk: int = 1) -> TXLPolicy:
     """The default-size policy on random weights (seed 0); `sets` (with the state's channel `names`) adds the set
     encoder over those channel groups, `kinematics` the arm geometry of the joint targets (unit state ranges: the
     cost does not depend on them), `goal` its goal features for that channel prefix (policy.kin_goal), `gradient`
     the obstacles' clearance gradients (policy.kin_clearance_gradient), `goal_step` the goal's damped-least-squares
     step (policy.kin_goal_step), `frame` the frame its inputs are seen from (policy.kin_frame), `head` the action
-    head (policy.action_head), `shield` the collision shield's fields over the recipe's (policy.shield; None = off)."""
+    head (policy.action_head), `shield` the collision shield's fields over the recipe's (policy.shield; None = off),
+    `chunk` the commands predicted per step (policy.chunk, acting on their temporal ensemble)."""
     from lerobot.configs.types import FeatureType, PolicyFeature
 
     from policies.txl.configuration_txl import (
@@ -109,7 +111,7 @@ def make_policy(state_dim: int, mem_len: int, camera_px: int = 0, sets: list[str
     if frame == "base":
         pairs, angles = frame_channels_from_names(names)
         kin.update(kin_frame="base", kin_frame_pairs=pairs, kin_frame_angles=angles)
-    cfg = TXLConfig(mem_len=mem_len, action_nvec=[11] * 6 + [2], action_head=head, cameras=["front"] if camera_px else [],
+    cfg = TXLConfig(mem_len=mem_len, action_nvec=[11] * 6 + [2], action_head=head, chunk=chunk, cameras=["front"] if camera_px else [],
                     set_inputs=sets, set_index=index, set_fields=set_fields_from_names(index, names), **kin,
                     input_features=feats, output_features={ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(7,))})
     return TXLPolicy(cfg).eval()
@@ -183,6 +185,7 @@ def set_table(episodes: int, steps: int = 150) -> None:
                 ("goal features + DLS step", ["obstacle"], True, "goal_pos", False, 0.02, "world", fact),
                 ("goal features, base frame", ["obstacle"], True, "goal_pos", False, 0.0, "base", fact),
                 ("goal features, AR head", ["obstacle"], True, "goal_pos", False, 0.0, "world", ar),
+                ("goal features, chunks of 8", ["obstacle"], True, "goal_pos", False, 0.0, "world", fact),
                 # the shield checks the greedy command (the state's obstacles are empty: it always passes), or, with
                 # a 1 m margin nothing keeps, searches all 3^6 candidates every step
                 ("goal features + shield, pass", ["obstacle"], True, "goal_pos", False, 0.0, "world", fact),
@@ -190,9 +193,10 @@ def set_table(episodes: int, steps: int = 150) -> None:
     # pass: the margin alone decides (unstick off), so every decision is one check; search: the recipe's shield
     shields = {"goal features + shield, pass": {"shield_unstick": False},
                "goal features + shield, search": {"shield_margin": 0.99}}
+    chunks = {"goal features, chunks of 8": 8}  # 8 commands per step, acting on their temporal ensemble
     policies = {label: make_policy(len(names), TXLConfig.mem_len, sets=sets, names=names, kinematics=kin, goal=goal,
                                    gradient=grad, goal_step=step, frame=frame, head=head,
-                                   shield=shields.get(label))
+                                   shield=shields.get(label), chunk=chunks.get(label, 1))
                 for label, sets, kin, goal, grad, step, frame, head in variants}
     xs = torch.rand(1, steps, len(names), generator=torch.Generator().manual_seed(3))
     batches = [{OBS_STATE: xs[:, t]} for t in range(steps)]

@@ -17,6 +17,7 @@ change_weight: 1.0             # > 1 weights the steps where a command changes (
 clearance_weight: 1.0          # > 1 weights the steps within clearance_near m of an obstacle: 310 -> 286 / 400, off
 clearance_near: 0.06
 ema_decay: 0.0                 # > 0 (e.g. 0.999): validate and save a moving average of the weights: 597 -> 593 / 800, off
+chunk_weight: 1.0              # the later commands' loss weight (policy.chunk > 1), against 1 for the current one
 policy:
   d_model: 128
   n_layers: 4
@@ -29,6 +30,11 @@ policy:
   gating: residual            # or gru (GTrXL, gate_bias 2)
   action_head: factorised     # or autoregressive: each joint also sees the bins chosen before it; 597 -> 482 / 800, off
   ar_dim: 64
+  # each step also predicts the next 7 commands (ACT); acting on their temporal ensemble, the newer weighed
+  # exp(-0.5 age) more: alone 880 -> 896 / 1200 (within noise), with the shield 1598 -> 1645 / 1800 (p ~ 0.002)
+  chunk: 8
+  chunk_ensemble: true
+  chunk_decay: 0.5
   cameras: []                 # dataset cameras whose frames the policy sees, e.g. [front] (datasets built with
                               # --camera.enabled=true); each passes a small CNN into image_dim features
   image_dim: 32
@@ -38,6 +44,7 @@ policy:
   kin_goal: goal_pos          # the goal's offset from the TCP and its Jacobian-transpose step: 93 -> 145 / 200
   kin_goal_step: 0.0          # > 0 (e.g. 0.02 m): also the goal's damped-least-squares step; 597 -> 562 / 800, off
   kin_clearance_gradient: false  # each obstacle's clearance gradient in joint space: 145 -> 154 / 200, within noise
+  kin_capsules: false           # each obstacle's clearance to each arm capsule (palm, pads...): 597 -> 560 / 800, off
   kin_frame: world              # or base: the scene seen from joint 1's heading; 597 -> 538 / 800, off
   # acting only: a greedy command that brings the arm's capsules within shield_margin m of an obstacle is replaced
   # by the most likely command that keeps it (top-k bins per joint, or one joint moved), not back to one of the

@@ -25,7 +25,8 @@ from armdata.sim.dh import TABLES
 GATINGS = ("residual", "gru")
 ACTION_HEADS = ("factorised", "autoregressive")  # policy.action_head
 # fields that change how a trained policy acts, not what it learnt: a saved folder may act with other values
-ACTING_FIELDS = ("shield", "shield_margin", "shield_topk", "shield_history", "shield_unstick", "shield_fresh")
+ACTING_FIELDS = ("shield", "shield_margin", "shield_topk", "shield_history", "shield_unstick", "shield_fresh",
+                 "chunk_ensemble", "chunk_decay")
 KIN_FRAMES = ("world", "base")  # policy.kin_frame
 KIN_JOINTS = tuple(f"joint_cmd.j{k}" for k in range(1, 7))  # the joint-target channels policy.kinematics reads
 
@@ -54,6 +55,15 @@ class TXLConfig(PreTrainedConfig):
     # acting), so the joints of one command are chosen together instead of each from its own marginal
     action_head: str = "factorised"
     ar_dim: int = 64  # width of the autoregressive head's hidden layer
+    # > 1: action chunks (ACT, Zhao et al. 2023). Each step also predicts the episode's next chunk - 1 commands (one
+    # more factorised head per offset, trained on the later commands; the reported loss is the current step's
+    # alone). Acting with chunk_ensemble, step t's command is the per-joint argmax of the mean of the probabilities
+    # that steps t - chunk + 1 .. t predicted for it, weighted exp(-chunk_decay * age) (temporal ensembling): a way
+    # round an obstacle chosen a few steps ago keeps its say, without the policy reading its own past commands.
+    # chunk_ensemble false: each step acts on its own current-step head
+    chunk: int = 1
+    chunk_ensemble: bool = True
+    chunk_decay: float = 0.0  # > 0 trusts the newer predictions more, < 0 the older (ACT weighs the oldest most)
 
     # --- camera input (optional) -----------------------------------------------------------------------------------
     # dataset cameras whose frames the policy sees, e.g. [front]: each frame passes a small CNN (`ImageEncoder`)
@@ -99,6 +109,11 @@ class TXLConfig(PreTrainedConfig):
     # with kinematics and a set encoder: each element also gets the joint-space gradient of its clearance to the
     # nearest link (d clearance / d q_i, m/rad): which way each joint turns the arm away from it
     kin_clearance_gradient: bool = False
+    # with kinematics and a set of spheres (fields x, y, z, r): each element also gets its clearance (m) to each of
+    # the simulated arm's collision capsules (ArmCapsules: links, motors, palm and finger pads, the shield's check).
+    # The D-H segments show the gripper only as its axis; its palm and pads are centimetres wide and turn with
+    # joint 6, and they make most of the collisions
+    kin_capsules: bool = False
     # with kinematics, the frame every Cartesian input is expressed in. "world": as the sensors give it. "base": the
     # frame turned with joint 1's target q1 (Rz(-q1)): each channel pair P.x/P.y (and P.vx/P.vy) rotated, the yaw
     # pair object_yaw.cos4/sin4 by 4 q1, and joint 1's angle channels shifted by -q1, before anything else reads the
@@ -165,6 +180,15 @@ class TXLConfig(PreTrainedConfig):
         check_choice("policy.action_head", self.action_head, ACTION_HEADS)
         check(isinstance(self.ar_dim, int) and not isinstance(self.ar_dim, bool) and self.ar_dim >= 1,
               "policy.ar_dim", self.ar_dim, "an integer >= 1")
+        check(isinstance(self.chunk, int) and not isinstance(self.chunk, bool) and self.chunk >= 1, "policy.chunk",
+              self.chunk, "an integer >= 1 (1: the current command only)")
+        if self.chunk > 1 and self.action_head != "factorised":
+            raise ConfigError(f"policy.chunk={self.chunk} is invalid with policy.action_head="
+                              f"{self.action_head!r}: allowed only with 'factorised' (or chunk 1)")
+        check(isinstance(self.chunk_ensemble, bool), "policy.chunk_ensemble", self.chunk_ensemble, "true or false")
+        check(isinstance(self.chunk_decay, int | float) and not isinstance(self.chunk_decay, bool)
+              and abs(self.chunk_decay) < 1e3, "policy.chunk_decay", self.chunk_decay,
+              "a number (0: equal weights; > 0 favours newer predictions)")
         check(isinstance(self.action_nvec, list) and all(isinstance(k, int) and k >= 2 for k in self.action_nvec),
               "policy.action_nvec", self.action_nvec, "a list of class counts >= 2 (e.g. [11]*6 + [2])")
         check(isinstance(self.cameras, list) and all(isinstance(c, str) and c for c in self.cameras)
@@ -204,6 +228,9 @@ class TXLConfig(PreTrainedConfig):
               and self.kin_goal_damping > 0, "policy.kin_goal_damping", self.kin_goal_damping, "> 0 (m)")
         check(isinstance(self.kin_clearance_gradient, bool) and (not self.kin_clearance_gradient or (
             self.kinematics and bool(self.set_inputs))), "policy.kin_clearance_gradient", self.kin_clearance_gradient,
+              "true or false; true only with policy.kinematics and policy.set_inputs")
+        check(isinstance(self.kin_capsules, bool) and (not self.kin_capsules or (
+            self.kinematics and bool(self.set_inputs))), "policy.kin_capsules", self.kin_capsules,
               "true or false; true only with policy.kinematics and policy.set_inputs")
         check_choice("policy.kin_frame", self.kin_frame, KIN_FRAMES)
         check(self.kin_frame == "world" or self.kinematics, "policy.kin_frame", self.kin_frame,
@@ -320,6 +347,9 @@ class TXLConfig(PreTrainedConfig):
                 problems.append("kin_frame_pairs / kin_frame_angles are given with kin_frame world")
             if self.set_inputs and not {"x", "y", "z"} <= set(self.set_fields):
                 problems.append(f"kinematics needs set elements with a centre (fields x, y, z); set_fields are "
+                                f"{self.set_fields}")
+            if self.kin_capsules and self.set_fields and "r" not in self.set_fields:
+                problems.append(f"kin_capsules needs set elements with a radius (field r); set_fields are "
                                 f"{self.set_fields}")
         if self.shield:
             problems += self.shield_problems()

@@ -260,6 +260,9 @@ class SegmentBatch:
     reset: np.ndarray  # (B,) bool: the lane starts a new episode (or has run dry): clear its memory first
     changes: np.ndarray | None = None  # (B, S, A) bool: the command differs from the episode's previous one
     images: np.ndarray | None = None  # (B, S, N, 3, h, w) uint8, when the episodes have camera frames
+    # with ahead = n > 0: each step's next n commands in its episode (B, S, n, A) int64, past the segment's end
+    # too, and which of them exist (B, S, n) bool (none after the episode's last step)
+    ahead: tuple[np.ndarray, np.ndarray] | None = None
 
     @property
     def n_valid(self) -> int:
@@ -289,10 +292,11 @@ def plan_lanes(lengths: list[int], n_lanes: int, seg_len: int, order: np.ndarray
 
 
 def iterate_segments(episodes: list[Episode], n_lanes: int, seg_len: int, order: np.ndarray | None = None,
-                     with_changes: bool = False):
+                     with_changes: bool = False, ahead: int = 0):
     """Yield `SegmentBatch`es: each lane plays its episodes' segments in time order; an episode always starts at a
     segment boundary (with its lane's memory reset), so a segment never mixes two episodes. `with_changes`: also
-    fill `SegmentBatch.changes` (`change_points` of each episode)."""
+    fill `SegmentBatch.changes` (`change_points` of each episode); `ahead` > 0: `SegmentBatch.ahead` (the targets
+    of an action-chunk policy's later heads)."""
     if not episodes:
         return
     order = np.arange(len(episodes)) if order is None else order
@@ -308,6 +312,8 @@ def iterate_segments(episodes: list[Episode], n_lanes: int, seg_len: int, order:
         changes = np.zeros((B, seg_len, A), dtype=bool) if with_changes else None
         im0 = episodes[0].images
         images = None if im0 is None else np.zeros((B, seg_len, *im0.shape[1:]), dtype=np.uint8)
+        later = np.zeros((B, seg_len, ahead, A), dtype=np.int64) if ahead else None
+        later_ok = np.zeros((B, seg_len, ahead), dtype=bool) if ahead else None
         live = False
         for b in range(B):
             if current[b] < len(lanes[b]) and cursor[b] >= len(episodes[lanes[b][current[b]]]):
@@ -326,9 +332,14 @@ def iterate_segments(episodes: list[Episode], n_lanes: int, seg_len: int, order:
                 images[b, :n] = e.images[t:t + n]
             if changes is not None:
                 changes[b, :n] = change_points(e.actions[max(t - 1, 0):t + n])[-n:]  # (one step of context)
+            if later is not None:
+                idx = np.arange(t, t + n)[:, None] + np.arange(1, ahead + 1)  # (n, ahead) steps of the episode
+                later[b, :n] = e.actions[np.minimum(idx, len(e) - 1)]
+                later_ok[b, :n] = idx < len(e)
             valid[b, :n] = True
             cursor[b] = t + n
             live = True
         if not live:
             return
-        yield SegmentBatch(states, actions, valid, reset, changes, images)
+        yield SegmentBatch(states, actions, valid, reset, changes, images,
+                           None if later is None else (later, later_ok))

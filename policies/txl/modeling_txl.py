@@ -71,6 +71,7 @@ class TXLPolicy(PreTrainedPolicy):
         self._stepper_version: tuple | None = None
         self._shield_key: tuple | None = None  # the setting the shield's constants were built for
         self._shield_history: Tensor | None = None  # (B, h, 6) the shield's last joint targets, this episode
+        self._chunk_votes: tuple[Tensor, Tensor] | None = None  # (B, chunk, C) weighted probabilities, (B, chunk)
 
     # --- LeRobot interface -------------------------------------------------------------------------------------
     def get_optim_params(self):
@@ -80,6 +81,7 @@ class TXLPolicy(PreTrainedPolicy):
         """Clear the memory (episode boundary) and the shield's history. Cached fused weights are rebuilt if the
         weights changed."""
         self._shield_history = None
+        self._chunk_votes = None
         if self._stepper is not None and self._stepper_version == self._weights_version():
             self._stepper.reset()
         else:
@@ -89,8 +91,11 @@ class TXLPolicy(PreTrainedPolicy):
     def select_action(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
         """One decision per lane: batch[OBS_STATE] (B, D) (and each camera's batch[observation.images.<cam>]
         (B, 3, h, w)) -> command bins (B, A) int64 (argmax per head; with the autoregressive head, each given the
-        bins chosen before it; with the shield, `shielded_commands`)."""
+        bins chosen before it; with action chunks, of the ensembled probabilities, `chunk_logits`; with the shield,
+        `shielded_commands`)."""
         logits = self.step_logits(batch[OBS_STATE], self.images_of(batch))
+        if self.config.chunk > 1:
+            logits = self.chunk_logits(logits)
         if self.config.shield:
             return self.shielded_commands(batch[OBS_STATE], logits)
         return argmax_commands(logits, self.config.action_nvec)
@@ -123,25 +128,83 @@ class TXLPolicy(PreTrainedPolicy):
         if valid is not None and valid.dim() == 1:
             valid = valid[:, None]
         logits, _ = self.model(states, images=images, actions=actions)
-        loss, per_head = txl_cross_entropy(logits, actions, self.config.action_nvec, valid)
-        return loss, {"ce": loss.item(), **{f"ce_{i}": v for i, v in enumerate(per_head.tolist())}}
+        ahead = None
+        if self.config.chunk > 1:  # the later commands of the same sequence, shifted in
+            T, n = actions.size(1), self.config.chunk - 1
+            idx = torch.arange(T, device=actions.device)[:, None] + torch.arange(1, n + 1, device=actions.device)
+            ok = (idx < T).expand(actions.size(0), -1, -1)  # (B, T, n)
+            idx = idx.clamp(max=T - 1)
+            if valid is not None:
+                ok = ok & valid[:, idx]
+            ahead = (actions[:, idx], ok)
+        loss, per_head = self.chunk_loss(logits, actions, valid, None, ahead)
+        return loss, {"ce": per_head.sum().item(), **{f"ce_{i}": v for i, v in enumerate(per_head.tolist())}}
 
     # --- Transformer-XL training and inference -----------------------------------------------------------------
     def forward_segment(self, states: Tensor, actions: Tensor, valid: Tensor, memory: TXLMemory | None,
-                        weight: Tensor | None = None, images: Tensor | None = None
+                        weight: Tensor | None = None, images: Tensor | None = None,
+                        ahead: tuple[Tensor, Tensor] | None = None, ahead_weight: float = 1.0
                         ) -> tuple[Tensor, Tensor, TXLMemory]:
-        """One training segment with recurrence: (loss, per-head CE (A,), memory for the next segment).
+        """One training segment with recurrence: (loss, per-head CE (A,) of the current step, memory for the next
+        segment).
 
         states (B, T, D) float; actions (B, T, A) int64; valid (B, T) bool (False = padding after an episode end);
         memory from the previous segment (lanes reset by the caller at episode starts), or None for a fresh one;
         weight (B, T, A) per-step, per-head loss weights (see `txl_cross_entropy`); images (B, T, N, 3, h, w) when
-        the policy has cameras.
+        the policy has cameras; ahead, with chunk > 1: the episode's next chunk - 1 commands (B, T, chunk - 1, A)
+        and which of them exist (B, T, chunk - 1) (`data.SegmentBatch.ahead`), their mean CE added to the loss
+        times ahead_weight.
         """
         if memory is None:
             memory = TXLMemory.empty(self.config, states.size(0), states.device, states.dtype)
         logits, memory = self.model(states, memory, valid, images, actions)
-        loss, per_head = txl_cross_entropy(logits, actions, self.config.action_nvec, valid, weight)
+        loss, per_head = self.chunk_loss(logits, actions, valid, weight, ahead, ahead_weight)
         return loss, per_head, memory
+
+    def chunk_loss(self, logits: Tensor, actions: Tensor, valid: Tensor | None, weight: Tensor | None,
+                   ahead: tuple[Tensor, Tensor] | None, ahead_weight: float = 1.0) -> tuple[Tensor, Tensor]:
+        """logits (B, T, chunk * C) -> (loss, per-head CE (A,) of the current step): formula 17 on the current
+        command, plus ahead_weight times the mean CE of the later ones over every (step, offset) that exists."""
+        nvec, n = self.config.action_nvec, self.config.chunk - 1
+        C = sum(nvec)
+        loss, per_head = txl_cross_entropy(logits[..., :C], actions, nvec, valid, weight)
+        if n == 0:
+            return loss, per_head
+        if ahead is None:
+            raise ValueError(f"policy.chunk={self.config.chunk}: training needs the next {n} commands of each step "
+                             "(ahead=(commands (B, T, chunk - 1, A), exist (B, T, chunk - 1)))")
+        later, ok = ahead
+        if valid is not None:
+            ok = ok & valid[..., None]
+        if bool(ok.any()):
+            B, T = actions.shape[:2]
+            later_logits = logits[..., C:].reshape(B, T * n, C)  # (B, T * n, C): each step's offsets 1..n in turn
+            aux, _ = txl_cross_entropy(later_logits, later.reshape(B, T * n, -1), nvec, ok.reshape(B, T * n))
+            loss = loss + ahead_weight * aux
+        return loss, per_head
+
+    @torch.no_grad()
+    def chunk_logits(self, logits: Tensor) -> Tensor:
+        """Temporal ensembling of action chunks: this step's logits (B, chunk * C) -> (B, C) log-probabilities.
+
+        Step t's command is chosen from sum_a w_a p_{t-a}(offset a) / sum_a w_a over the steps t - a of this
+        episode that predicted it (a < chunk), w_a = exp(-chunk_decay * a), per head. Without chunk_ensemble, this
+        step's current-command logits. `reset()` forgets the votes."""
+        cfg = self.config
+        nvec, k = cfg.action_nvec, cfg.chunk
+        C, B = sum(nvec), logits.size(0)
+        if not cfg.chunk_ensemble:
+            return logits[:, :C]
+        p = head_log_probs(logits.view(B, k, C), nvec).exp()  # (B, k, C): what this step says of steps t .. t+k-1
+        w = torch.exp(-cfg.chunk_decay * torch.arange(k, device=logits.device, dtype=logits.dtype))  # (k,) by age
+        votes = self._chunk_votes
+        if votes is None or votes[0].size(0) != B:
+            votes = (torch.zeros_like(p), torch.zeros(B, k, device=p.device, dtype=p.dtype))
+        acc, wsum = votes[0] + w[:, None] * p, votes[1] + w  # offset a of this step is a steps old when used
+        now = acc[:, 0] / wsum[:, :1]  # (B, C)
+        self._chunk_votes = (torch.cat([acc[:, 1:], torch.zeros_like(acc[:, :1])], 1),
+                             torch.cat([wsum[:, 1:], torch.zeros_like(wsum[:, :1])], 1))
+        return now.clamp_min(1e-30).log()
 
     @torch.no_grad()
     def min_clearance(self, states: Tensor) -> Tensor:
@@ -239,8 +302,8 @@ class TXLPolicy(PreTrainedPolicy):
 
     @torch.no_grad()
     def step_logits(self, states: Tensor, images: Tensor | None = None) -> Tensor:
-        """One step with the cached memory: states (B, D) (and images (B, N, 3, h, w)) -> logits (B, C). Lanes =
-        rows of `states`."""
+        """One step with the cached memory: states (B, D) (and images (B, N, 3, h, w)) -> logits (B, chunk * C),
+        the current command's first. Lanes = rows of `states`."""
         if states.dim() != 2:
             raise ValueError(f"select_action takes one observation per lane, {OBS_STATE} of shape (B, D); "
                              f"got {tuple(states.shape)}")
@@ -298,6 +361,7 @@ class TransformerXL(nn.Module):
         self.frame = BaseFrame(config) if config.kin_frame == "base" else None
         self.kin = ArmKinematics(config) if config.kinematics else None
         self.sets = SetEncoder(config) if config.set_inputs else None
+        self.capsules = ArmCapsules(self.kin, config.kin_arm) if config.kin_capsules else None
         n_in = (config.state_dim + len(config.cameras) * config.image_dim
                 + (3 * ArmKinematics.n_points if config.kinematics else 0)
                 + ArmKinematics.goal_width(config)
@@ -311,7 +375,8 @@ class TransformerXL(nn.Module):
         self.drop = nn.Dropout(config.dropout)
         # GTrXL's reordering leaves the residual stream un-normalised: normalise it once before the heads
         self.out_norm = nn.LayerNorm(d) if config.gating == "gru" else nn.Identity()
-        self.head = nn.Linear(d, sum(config.action_nvec))  # all factorised heads in one matmul, split by nvec
+        # all factorised heads in one matmul, split by nvec; with chunks, offset 0 (this step) first, then 1 .. chunk-1
+        self.head = nn.Linear(d, config.chunk * sum(config.action_nvec))
         self.ar = AutoregressiveHead(config) if config.action_head == "autoregressive" else None
 
     def inputs(self, states: Tensor, images: Tensor | None = None) -> Tensor:
@@ -338,13 +403,17 @@ class TransformerXL(nn.Module):
                 if self.config.kin_goal:
                     parts.append(self.kin.goal_features(states, points, axes))  # (..., goal_width)
         if self.sets is not None:
-            parts.append(self.sets(states, points, axes))
+            caps = None
+            if self.capsules is not None:
+                with torch.no_grad():
+                    caps = self.capsules.clearances(self.kin.joint_angles(states), *self.sets.spheres(states))
+            parts.append(self.sets(states, points, axes, caps))
         return parts[0] if len(parts) == 1 else torch.cat(parts, dim=-1)
 
     def forward(self, states: Tensor, memory: TXLMemory | None = None, valid: Tensor | None = None,
                 images: Tensor | None = None, actions: Tensor | None = None) -> tuple[Tensor, TXLMemory | None]:
-        """states (B, T, D) (and images (B, T, N, 3, h, w) with cameras) -> logits (B, T, C) and the next segment's
-        memory (None when memory is None).
+        """states (B, T, D) (and images (B, T, N, 3, h, w) with cameras) -> logits (B, T, chunk * C) and the next
+        segment's memory (None when memory is None).
 
         With the autoregressive head, dimension j's logits are conditioned on actions (B, T, A) (the expert's bins:
         teacher forcing), or without them on the greedy choice of each dimension before j, as when acting.
@@ -373,7 +442,7 @@ class TransformerXL(nn.Module):
             hids.append(h)  # memory of layer i = its input (Dai et al. 3.2: h^{n-1})
             h = layer(h, None if memory is None else memory.hids[i], r, self.u, self.v, allowed)
         h = self.drop(self.out_norm(h))
-        logits = self.head(h)  # (B, T, C)
+        logits = self.head(h)  # (B, T, chunk * C)
         if self.ar is not None:
             logits = self.ar(h, logits, actions)
         if memory is None:
@@ -480,12 +549,18 @@ class SetEncoder(nn.Module):
         self.gradient = config.kin_clearance_gradient
         if self.gradient:
             E += 6
+        if config.kin_capsules:
+            from armdata.sim.scene import collision_capsules
+
+            E += len(collision_capsules(config.kin_arm))
         self.elem = nn.Linear(E, n)
         self.ctx = nn.Linear(len(config.set_context_index), n, bias=False)  # once per step, not per element
         self.out = nn.Linear(n, n)
 
-    def forward(self, states: Tensor, points: Tensor | None = None, axes: Tensor | None = None) -> Tensor:
-        """states (..., D) [, points (..., 8, 3) m [, joint axes (..., 6, 3)]] -> (..., 2 * set_dim)."""
+    def forward(self, states: Tensor, points: Tensor | None = None, axes: Tensor | None = None,
+                capsules: Tensor | None = None) -> Tensor:
+        """states (..., D) [, points (..., 8, 3) m [, joint axes (..., 6, 3) [, each element's clearance to each
+        arm capsule (..., N, G) m (`ArmCapsules.clearances`)]]] -> (..., 2 * set_dim)."""
         elems = states[..., self.index]  # (..., N, E)
         if self.geometry:
             with torch.no_grad():
@@ -493,7 +568,9 @@ class SetEncoder(nn.Module):
                 geometry = [self.packed(off, clear)]  # (..., N, 4S)
                 if self.gradient:
                     geometry.append(self.clearance_gradient(off, clear, near, points, axes))  # (..., N, 6)
-            elems = torch.cat([elems, *geometry], dim=-1)  # (..., N, E + 4S [+ 6])
+                if capsules is not None:
+                    geometry.append(capsules)  # (..., N, G)
+            elems = torch.cat([elems, *geometry], dim=-1)  # (..., N, E + 4S [+ 6] [+ G])
         h = F.relu(self.elem(elems) + self.ctx(states[..., self.context]).unsqueeze(-2))  # (..., N, n)
         h = F.relu(self.out(h))
         return torch.cat([h.mean(-2), h.amax(-2)], dim=-1)
@@ -737,10 +814,14 @@ class ArmCapsules(nn.Module):
 
     def forward(self, q: Tensor, centres: Tensor, radii: Tensor, transforms: list[Tensor] | None = None) -> Tensor:
         """q (..., 6) rad, sphere centres (..., N, 3) m and radii (..., N) m (0 = an empty slot) -> (...,) m."""
+        return self.clearances(q, centres, radii, transforms).flatten(-2).amin(-1)
+
+    def clearances(self, q: Tensor, centres: Tensor, radii: Tensor, transforms: list[Tensor] | None = None
+                   ) -> Tensor:
+        """-> (..., N, G) m: each sphere's distance to each capsule's surface; an empty slot reads 1 m."""
         off, _ = segment_offsets(centres, *self.ends(q, transforms))  # (..., N, G, 3)
         dist = off.norm(dim=-1) - self.radius - radii.unsqueeze(-1)
-        dist = torch.where((radii > 0).unsqueeze(-1), dist, torch.ones_like(dist))
-        return dist.flatten(-2).amin(-1)
+        return torch.where((radii > 0).unsqueeze(-1), dist, torch.ones_like(dist))
 
 
 class TXLLayer(nn.Module):
@@ -980,8 +1061,8 @@ class TXLStepper:
         self.t = 0  # stale buffer entries stay finite and are masked until overwritten
 
     def step(self, x: Tensor, images: Tensor | None = None) -> Tensor:
-        """x (B, D) (and images (B, N, 3, h, w) with cameras) -> logits (B, C) of this step; appends the step to
-        every layer's key/value buffer."""
+        """x (B, D) (and images (B, N, 3, h, w) with cameras) -> logits (B, chunk * C) of this step; appends the
+        step to every layer's key/value buffer."""
         B, H, dh, W, d = self.batch_size, self.H, self.dh, self.W, self.d
         HD = H * dh
         s = self.t % W
@@ -1022,7 +1103,7 @@ class TXLStepper:
         if self.out_norm is not None:
             h = F.layer_norm(h, (d,), *self.out_norm)
         self.t += 1
-        logits = torch.addmm(self.b_head, h, self.w_head)  # (B, C)
+        logits = torch.addmm(self.b_head, h, self.w_head)  # (B, chunk * C)
         return logits if self.ar is None else self.ar(h, logits)
 
 
@@ -1086,6 +1167,19 @@ def txl_cross_entropy(logits: Tensor, target: Tensor, nvec: list[int], valid: Te
     per_head = ce.mean(0)
     loss = per_head.sum() if w is None else ((w * ce).sum(0) / w.sum(0).clamp_min(1e-12)).sum()
     return loss, per_head.detach()
+
+
+def head_log_probs(logits: Tensor, nvec: list[int]) -> Tensor:
+    """(..., C) logits -> (..., C) log-probabilities, normalised within each head."""
+    k0 = nvec[0]
+    n_eq = next((i for i, k in enumerate(nvec) if k != k0), len(nvec))
+    lead = logits.shape[:-1]
+    out = [torch.log_softmax(logits[..., :n_eq * k0].reshape(*lead, n_eq, k0), -1).reshape(*lead, n_eq * k0)]
+    off = n_eq * k0
+    for k in nvec[n_eq:]:
+        out.append(torch.log_softmax(logits[..., off:off + k], -1))
+        off += k
+    return torch.cat(out, dim=-1)
 
 
 def argmax_commands(logits: Tensor, nvec: list[int]) -> Tensor:

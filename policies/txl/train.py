@@ -74,6 +74,8 @@ class PretrainConfig:
     # within clearance_near m of an obstacle's surface, against 1 for the rest: the rare steps where a command
     # decides a collision. Needs policy.kinematics and an obstacle set (policy.set_inputs); multiplies change_weight
     clearance_weight: float = 1.0
+    # with policy.chunk > 1: the weight of the later commands' mean cross-entropy against 1 for the current one's
+    chunk_weight: float = 1.0
     clearance_near: float = 0.06
     # start from this policy folder's weights (fine-tuning, e.g. on DAgger data); `policy` must describe the same
     # model. List the folder's own training datasets first, so the normalisation it learned stays the same
@@ -104,6 +106,9 @@ class PretrainConfig:
               self.change_weight, "> 0 (1 = plain cross-entropy)")
         check(isinstance(self.clearance_weight, (int, float)) and self.clearance_weight > 0, "clearance_weight",
               self.clearance_weight, "> 0 (1 = plain cross-entropy)")
+        check(isinstance(self.chunk_weight, (int, float)) and not isinstance(self.chunk_weight, bool)
+              and self.chunk_weight >= 0, "chunk_weight", self.chunk_weight,
+              ">= 0 (the later commands' loss weight with policy.chunk > 1)")
         check(isinstance(self.clearance_near, (int, float)) and self.clearance_near > 0, "clearance_near",
               self.clearance_near, "> 0 (metres)")
         check(isinstance(self.threads, int) and self.threads >= 0, "threads", self.threads, "an integer >= 0")
@@ -167,11 +172,12 @@ class LRSchedule:
 def run_epoch(policy, episodes, *, lanes: int, seg_len: int, optimizer=None, grad_clip: float = 0.0,
               order: np.ndarray | None = None, epoch: int = 0, progress: bool = False, desc: str = "",
               change_weight: float = 1.0, clearance_weight: float = 1.0, clearance_near: float = 0.06,
-              ema=None) -> dict:
+              ema=None, chunk_weight: float = 1.0) -> dict:
     """One pass over `episodes` in lanes of consecutive segments; trains when `optimizer` is given, with the
     change points' loss weighted by `change_weight` and the steps within `clearance_near` m of an obstacle by
     `clearance_weight` (`TXLPolicy.min_clearance`; the reported losses are unweighted), and updates the weight
-    average `ema` (a torch.optim.swa_utils.AveragedModel of `policy`) after every step when given.
+    average `ema` (a torch.optim.swa_utils.AveragedModel of `policy`) after every step when given. An
+    action-chunk policy (policy.chunk > 1) also trains on each step's later commands, weighted by `chunk_weight`.
 
     Returns {"loss": mean CE over valid steps, "per_head": [...], "samples": valid steps, "seconds": wall time}.
     """
@@ -199,7 +205,9 @@ def run_epoch(policy, episodes, *, lanes: int, seg_len: int, optimizer=None, gra
     with torch.set_grad_enabled(train):
         by_change = train and change_weight != 1.0
         by_clearance = train and clearance_weight != 1.0
-        for i, batch in enumerate(iterate_segments(episodes, lanes, seg_len, order, with_changes=by_change)):
+        ahead = policy.config.chunk - 1  # action chunks: the later commands' targets (reported: the current's alone)
+        for i, batch in enumerate(iterate_segments(episodes, lanes, seg_len, order, with_changes=by_change,
+                                                   ahead=ahead)):
             memory.reset_lanes(torch.from_numpy(batch.reset))
             n = batch.n_valid
             if n:
@@ -214,7 +222,9 @@ def run_epoch(policy, episodes, *, lanes: int, seg_len: int, optimizer=None, gra
                     w = torch.where(near, clearance_weight, 1.0).unsqueeze(-1).expand_as(actions)  # (B, S, A)
                     weight = w if weight is None else weight * w
                 images = None if batch.images is None else torch.from_numpy(batch.images)
-                loss, per_head, memory = policy.forward_segment(states, actions, valid, memory, weight, images)
+                later = None if batch.ahead is None else tuple(torch.from_numpy(a) for a in batch.ahead)
+                loss, per_head, memory = policy.forward_segment(states, actions, valid, memory, weight, images,
+                                                                later, chunk_weight)
                 if not torch.isfinite(loss):
                     lr = optimizer.param_groups[0]["lr"] if train else None
                     raise TrainingDivergedError(
@@ -372,8 +382,8 @@ def init_weights(policy, folder: Path) -> None:
         raise ConfigError(f"init_policy={str(folder)!r} is invalid: allowed a policy folder ({e})") from None
     arch = ("d_model", "n_layers", "n_heads", "d_head", "d_inner", "gating", "action_nvec", "cameras", "image_dim",
             "set_inputs", "set_dim", "set_index", "kinematics", "kin_arm", "kin_goal",
-            "kin_goal_step", "kin_goal_damping", "kin_clearance_gradient", "kin_frame",
-            "action_head", "ar_dim")
+            "kin_goal_step", "kin_goal_damping", "kin_clearance_gradient", "kin_capsules", "kin_frame",
+            "action_head", "ar_dim", "chunk")
     diff = [f"{k}: folder {getattr(init_cfg, k)!r}, recipe {getattr(policy.config, k)!r}" for k in arch
             if getattr(init_cfg, k) != getattr(policy.config, k)]
     ours, theirs = policy.config.input_features, init_cfg.input_features
@@ -538,7 +548,7 @@ def pretrain(cfg: PretrainConfig) -> list[dict]:
         tr = run_epoch(policy, train_eps, lanes=cfg.lanes, seg_len=cfg.segment_len, optimizer=optimizer,
                        grad_clip=cfg.grad_clip, order=order, epoch=epoch, progress=cfg.progress,
                        change_weight=cfg.change_weight, clearance_weight=cfg.clearance_weight,
-                       clearance_near=cfg.clearance_near, ema=ema,
+                       clearance_near=cfg.clearance_near, ema=ema, chunk_weight=cfg.chunk_weight,
                        desc=f"epoch {epoch + 1}/{cfg.epochs}")
         va = run_epoch(deploy, val_eps, lanes=cfg.lanes, seg_len=cfg.segment_len, epoch=epoch)
         val_loss = va["loss"] if val_eps else tr["loss"]  # no validation split: the schedule follows training

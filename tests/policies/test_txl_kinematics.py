@@ -166,10 +166,48 @@ def test_set_features_with_geometry_do_not_depend_on_the_slot_but_on_the_arm():
         assert not torch.allclose(model.sets(turned, model.kin(turned)), out, atol=1e-4)
 
 
+def _element_features(model, x: torch.Tensor) -> torch.Tensor:
+    """What the set encoder's shared layer reads for each element: (..., N, E)."""
+    seen = []
+    hook = model.sets.elem.register_forward_hook(lambda mod, args, out: seen.append(args[0]))
+    with torch.no_grad():
+        model.inputs(x)
+    hook.remove()
+    return seen[0]
+
+
+def test_capsule_features_are_each_obstacles_clearance_to_each_arm_capsule_and_see_the_gripper_turn():
+    from armdata.sim.scene import collision_capsules
+
+    G = len(collision_capsules("spherical_wrist"))
+    torch.manual_seed(0)
+    plain, caps = (TXLPolicy(_config(kin_capsules=on)).eval().model for on in (False, True))
+    rng = np.random.default_rng(4)
+    state = np.concatenate([rng.uniform(-1, 1, 6), [0.5, 0.0, 0.3],
+                            [0.45, 0.1, 0.35, 0.05], [0.3, -0.3, 0.25, 0.08], [0, 0, 0, 0]])  # slot 2 empty
+    x = _normalise(state)
+    feats = _element_features(caps, x)  # (3, E + 4S + G)
+    assert feats.shape[-1] == _element_features(plain, x).shape[-1] + G
+    q = caps.kin.joint_angles(x)
+    centres, radii = caps.sets.spheres(x)
+    expected = caps.capsules.clearances(q, centres, radii)  # (3, G)
+    torch.testing.assert_close(feats[:, -G:], expected, rtol=0, atol=0)
+    assert (feats[2, -G:] == 1.0).all()  # the empty slot: nothing near
+    # the shield's check is their minimum over the obstacles that exist
+    assert caps.capsules(q, centres, radii).item() == pytest.approx(expected[:2].min().item())
+    # joint 6 turns the gripper about the TCP's axis: the D-H segments do not move, the palm and pads do
+    turned = state.copy()
+    turned[5] += np.pi / 2
+    y = _normalise(turned)
+    old, new = feats, _element_features(caps, y)
+    torch.testing.assert_close(new[:2, :-G], old[:2, :-G], rtol=0, atol=1e-5)
+    assert (new[:2, -G:] - old[:2, -G:]).abs().max() > 5e-3
+
+
 @pytest.mark.parametrize("mem_len,goal", [(64, False), (0, False), (0, True)])
 def test_one_step_cache_equals_the_full_forward_with_kinematics(mem_len, goal):
     torch.manual_seed(0)
-    extra = dict(**GOAL, kin_goal_step=0.02, kin_clearance_gradient=True, **FRAME) if goal else {}
+    extra = dict(**GOAL, kin_goal_step=0.02, kin_clearance_gradient=True, kin_capsules=True, **FRAME) if goal else {}
     p = TXLPolicy(_config(mem_len=mem_len, **extra)).eval()
     x = torch.rand(3, 30, len(NAMES))
     with torch.no_grad():
@@ -181,13 +219,14 @@ def test_one_step_cache_equals_the_full_forward_with_kinematics(mem_len, goal):
 
 def test_kinematics_folder_round_trip(tmp_path):
     torch.manual_seed(0)
-    p = TXLPolicy(_config(**GOAL, kin_goal_step=0.02, kin_goal_damping=0.04, **FRAME)).eval()
+    p = TXLPolicy(_config(**GOAL, kin_goal_step=0.02, kin_goal_damping=0.04, kin_capsules=True, **FRAME)).eval()
     p.save_pretrained(tmp_path / "policy")
     loaded = TXLPolicy.from_pretrained(tmp_path / "policy")
     assert loaded.config.state_range == RANGE and loaded.config.kin_arm == "spherical_wrist"
     assert loaded.config.kin_goal == "goal_pos" and loaded.config.kin_goal_index == [6, 7, 8]
     assert (loaded.config.kin_goal_step, loaded.config.kin_goal_damping) == (0.02, 0.04)
     assert (loaded.config.kin_frame, loaded.config.kin_frame_pairs) == ("base", FRAME["kin_frame_pairs"])
+    assert loaded.config.kin_capsules
     x = torch.rand(2, 10, len(NAMES))
     with torch.no_grad():
         torch.testing.assert_close(loaded.model(x)[0], p.model(x)[0], rtol=0, atol=0)
@@ -309,6 +348,10 @@ def test_bad_kinematics_configs_are_named():
         _config(kin_goal="goal_pos", kin_goal_index=[6]).validate_features()
     with pytest.raises(ConfigError, match=r"kin_clearance_gradient.*only with policy.kinematics"):
         _config(kin_clearance_gradient=True, set_inputs=[], set_index=[], set_fields=[])
+    with pytest.raises(ConfigError, match=r"kin_capsules.*only with policy.kinematics"):
+        _config(kin_capsules=True, kinematics=False)
+    with pytest.raises(ConfigError, match=r"kin_capsules needs set elements with a radius.*\['x', 'y', 'z', 'w'\]"):
+        _config(kin_capsules=True, set_fields=["x", "y", "z", "w"]).validate_features()
     with pytest.raises(ConfigError, match="given without kin_goal"):
         _config(kin_goal_index=[6, 7, 8]).validate_features()
     with pytest.raises(ConfigError, match=r"policy.kin_goal_step=0.02.*only with policy.kin_goal"):
