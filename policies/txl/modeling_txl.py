@@ -1155,8 +1155,7 @@ def txl_cross_entropy(logits: Tensor, target: Tensor, nvec: list[int], valid: Te
     if N == 0:
         raise ValueError("txl_cross_entropy: no valid steps in the batch")
     # equal-sized leading heads (the joints) in one call, the rest (the gripper) one by one: ce (N, A)
-    k0 = nvec[0]
-    n_eq = next((i for i, k in enumerate(nvec) if k != k0), len(nvec))
+    k0, n_eq = equal_heads(nvec)
     ce = [F.cross_entropy(flat[:, :n_eq * k0].reshape(N, n_eq, k0).transpose(1, 2), tgt[:, :n_eq],
                           reduction="none")]
     off = n_eq * k0
@@ -1169,10 +1168,15 @@ def txl_cross_entropy(logits: Tensor, target: Tensor, nvec: list[int], valid: Te
     return loss, per_head.detach()
 
 
+def equal_heads(nvec: list[int]) -> tuple[int, int]:
+    """(K, n): the first n heads all have K classes (the joints), so one reshaped op serves them all."""
+    k0 = nvec[0]
+    return k0, next((i for i, k in enumerate(nvec) if k != k0), len(nvec))
+
+
 def head_log_probs(logits: Tensor, nvec: list[int]) -> Tensor:
     """(..., C) logits -> (..., C) log-probabilities, normalised within each head."""
-    k0 = nvec[0]
-    n_eq = next((i for i, k in enumerate(nvec) if k != k0), len(nvec))
+    k0, n_eq = equal_heads(nvec)
     lead = logits.shape[:-1]
     out = [torch.log_softmax(logits[..., :n_eq * k0].reshape(*lead, n_eq, k0), -1).reshape(*lead, n_eq * k0)]
     off = n_eq * k0
@@ -1185,8 +1189,7 @@ def head_log_probs(logits: Tensor, nvec: list[int]) -> Tensor:
 def argmax_commands(logits: Tensor, nvec: list[int]) -> Tensor:
     """(..., C) logits -> (..., A) int64: the most likely class of each head."""
     out, off = [], 0
-    k0 = nvec[0]
-    n_eq = next((i for i, k in enumerate(nvec) if k != k0), len(nvec))
+    k0, n_eq = equal_heads(nvec)
     lead = logits.shape[:-1]
     out.append(logits[..., :n_eq * k0].reshape(*lead, n_eq, k0).argmax(-1))
     off = n_eq * k0
