@@ -164,11 +164,12 @@ class TXLPolicy(PreTrainedPolicy):
     def chunk_loss(self, logits: Tensor, actions: Tensor, valid: Tensor | None, weight: Tensor | None,
                    ahead: tuple[Tensor, Tensor] | None, ahead_weight: float = 1.0) -> tuple[Tensor, Tensor]:
         """logits (B, T, chunk * C) -> (loss, per-head CE (A,) of the current step): formula 17 on the current
-        command, plus ahead_weight times the mean CE of the later ones over every (step, offset) that exists."""
+        command, plus ahead_weight times the mean CE of the later ones over every (step, offset) that exists. In
+        eval mode without `ahead` (validation, which reports the current command's CE alone) that term is skipped."""
         nvec, n = self.config.action_nvec, self.config.chunk - 1
         C = sum(nvec)
         loss, per_head = txl_cross_entropy(logits[..., :C], actions, nvec, valid, weight)
-        if n == 0:
+        if n == 0 or (ahead is None and not self.training):
             return loss, per_head
         if ahead is None:
             raise ValueError(f"policy.chunk={self.config.chunk}: training needs the next {n} commands of each step "

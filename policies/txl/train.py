@@ -205,7 +205,8 @@ def run_epoch(policy, episodes, *, lanes: int, seg_len: int, optimizer=None, gra
     with torch.set_grad_enabled(train):
         by_change = train and change_weight != 1.0
         by_clearance = train and clearance_weight != 1.0
-        ahead = policy.config.chunk - 1  # action chunks: the later commands' targets (reported: the current's alone)
+        # action chunks: the later commands' targets, for training only (the reported loss is the current command's)
+        ahead = policy.config.chunk - 1 if train else 0
         for i, batch in enumerate(iterate_segments(episodes, lanes, seg_len, order, with_changes=by_change,
                                                    ahead=ahead)):
             memory.reset_lanes(torch.from_numpy(batch.reset))

@@ -65,6 +65,9 @@ def test_loss_is_the_current_commands_plus_the_weighted_mean_of_the_later_ones()
     torch.testing.assert_close(per_head, now_heads)  # the reported loss: the current command's alone
     loss0, _, _ = p.forward_segment(states, actions, valid, None, ahead=(later, ok), ahead_weight=0.0)
     torch.testing.assert_close(loss0, now)
+    evaluated, _, _ = p.forward_segment(states, actions, valid, None)  # eval mode (validation): the current CE
+    torch.testing.assert_close(evaluated, now)
+    p.train()  # training must have the later commands
     with pytest.raises(ValueError, match="next 2 commands"):
         p.forward_segment(states, actions, valid, None)
 
