@@ -18,6 +18,11 @@ clearance_weight: 1.0          # > 1 weights the steps within clearance_near m o
 clearance_near: 0.06
 ema_decay: 0.0                 # > 0 (e.g. 0.999): validate and save a moving average of the weights: 597 -> 593 / 800, off
 chunk_weight: 1.0              # the later commands' loss weight (policy.chunk > 1), against 1 for the current one
+avoid_weight: 0.0              # > 0: unlikelihood of the single-joint bins that would collide: 604 -> 598 / 800, off
+avoid_margin: 0.02
+veto_weight: 0.0               # > 0: the shield's veto trained in, on veto_datasets' states too: 604 -> 577 (1), 588 (10) / 800, off
+veto_margin: 0.005
+veto_datasets: []
 policy:
   d_model: 128
   n_layers: 4

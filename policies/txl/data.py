@@ -102,6 +102,8 @@ class Episode:
     dataset: int  # index of its dataset in the list given to pretraining
     index: int  # episode_index within its dataset
     images: np.ndarray | None = None  # (T, N, 3, h, w) uint8: the policy's cameras, in policy.cameras order
+    avoid: np.ndarray | None = None  # (T, 6, K) bool: the collision loss's negatives (`TXLPolicy.colliding_bins`)
+    imitate: bool = True  # False: its commands are not imitated (states for the veto loss only, `veto_datasets`)
 
     def __len__(self) -> int:
         return len(self.states)
@@ -263,6 +265,8 @@ class SegmentBatch:
     # with ahead = n > 0: each step's next n commands in its episode (B, S, n, A) int64, past the segment's end
     # too, and which of them exist (B, S, n) bool (none after the episode's last step)
     ahead: tuple[np.ndarray, np.ndarray] | None = None
+    avoid: np.ndarray | None = None  # (B, S, 6, K) bool, when the episodes have `Episode.avoid` (False padded)
+    imitate: np.ndarray | None = None  # (B, S) bool: the steps of imitated episodes, when some are not
 
     @property
     def n_valid(self) -> int:
@@ -314,6 +318,9 @@ def iterate_segments(episodes: list[Episode], n_lanes: int, seg_len: int, order:
         images = None if im0 is None else np.zeros((B, seg_len, *im0.shape[1:]), dtype=np.uint8)
         later = np.zeros((B, seg_len, ahead, A), dtype=np.int64) if ahead else None
         later_ok = np.zeros((B, seg_len, ahead), dtype=bool) if ahead else None
+        av0 = episodes[0].avoid
+        imitate = None if all(e.imitate for e in episodes) else np.zeros((B, seg_len), dtype=bool)
+        avoid = None if av0 is None else np.zeros((B, seg_len, *av0.shape[1:]), dtype=bool)
         live = False
         for b in range(B):
             if current[b] < len(lanes[b]) and cursor[b] >= len(episodes[lanes[b][current[b]]]):
@@ -330,6 +337,10 @@ def iterate_segments(episodes: list[Episode], n_lanes: int, seg_len: int, order:
             actions[b, :n] = e.actions[t:t + n]
             if images is not None:
                 images[b, :n] = e.images[t:t + n]
+            if avoid is not None:
+                avoid[b, :n] = e.avoid[t:t + n]
+            if imitate is not None:
+                imitate[b, :n] = e.imitate
             if changes is not None:
                 changes[b, :n] = change_points(e.actions[max(t - 1, 0):t + n])[-n:]  # (one step of context)
             if later is not None:
@@ -342,4 +353,4 @@ def iterate_segments(episodes: list[Episode], n_lanes: int, seg_len: int, order:
         if not live:
             return
         yield SegmentBatch(states, actions, valid, reset, changes, images,
-                           None if later is None else (later, later_ok))
+                           None if later is None else (later, later_ok), avoid, imitate)

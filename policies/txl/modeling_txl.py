@@ -39,6 +39,7 @@ from lerobot.policies.pretrained import PreTrainedPolicy
 from torch import Tensor, nn
 
 from armdata.constants import ACTION, OBS_STATE
+from armdata.errors import ConfigError
 from policies.txl.configuration_txl import TXLConfig
 
 # ================================================================================================================
@@ -70,6 +71,7 @@ class TXLPolicy(PreTrainedPolicy):
         self._stepper: TXLStepper | None = None
         self._stepper_version: tuple | None = None
         self._shield_key: tuple | None = None  # the setting the shield's constants were built for
+        self._tools_key: tuple | None = None  # the setting the collision check's constants were built for
         self._shield_history: Tensor | None = None  # (B, h, 6) the shield's last joint targets, this episode
         self._chunk_votes: tuple[Tensor, Tensor] | None = None  # (B, chunk, C) weighted probabilities, (B, chunk)
 
@@ -143,7 +145,9 @@ class TXLPolicy(PreTrainedPolicy):
     # --- Transformer-XL training and inference -----------------------------------------------------------------
     def forward_segment(self, states: Tensor, actions: Tensor, valid: Tensor, memory: TXLMemory | None,
                         weight: Tensor | None = None, images: Tensor | None = None,
-                        ahead: tuple[Tensor, Tensor] | None = None, ahead_weight: float = 1.0
+                        ahead: tuple[Tensor, Tensor] | None = None, ahead_weight: float = 1.0,
+                        avoid: Tensor | None = None, avoid_weight: float = 0.0,
+                        veto_weight: float = 0.0, veto_margin: float = 0.005, imitate: Tensor | None = None
                         ) -> tuple[Tensor, Tensor, TXLMemory]:
         """One training segment with recurrence: (loss, per-head CE (A,) of the current step, memory for the next
         segment).
@@ -153,13 +157,70 @@ class TXLPolicy(PreTrainedPolicy):
         weight (B, T, A) per-step, per-head loss weights (see `txl_cross_entropy`); images (B, T, N, 3, h, w) when
         the policy has cameras; ahead, with chunk > 1: the episode's next chunk - 1 commands (B, T, chunk - 1, A)
         and which of them exist (B, T, chunk - 1) (`data.SegmentBatch.ahead`), their mean CE added to the loss
-        times ahead_weight.
+        times ahead_weight; avoid (B, T, 6, K) bool, the joint bins that would collide (`colliding_bins`), their
+        `avoid_loss` added times avoid_weight; veto_weight > 0: `veto_loss` at veto_margin added times it;
+        imitate (B, T) bool: the steps whose commands the cross-entropy (and per_head) counts, of the valid ones
+        (the others train the veto alone; with none, per_head is zeros).
         """
         if memory is None:
             memory = TXLMemory.empty(self.config, states.size(0), states.device, states.dtype)
         logits, memory = self.model(states, memory, valid, images, actions)
-        loss, per_head = self.chunk_loss(logits, actions, valid, weight, ahead, ahead_weight)
+        ce_valid = valid
+        if imitate is not None:
+            ce_valid = imitate if valid is None else valid & imitate
+            if ahead is not None:
+                ahead = (ahead[0], ahead[1] & ce_valid[..., None])
+        if ce_valid is None or bool(ce_valid.any()):
+            loss, per_head = self.chunk_loss(logits, actions, ce_valid, weight, ahead, ahead_weight)
+        else:  # nothing imitated here: the veto alone
+            loss, per_head = logits.sum() * 0.0, logits.new_zeros(len(self.config.action_nvec))
+        if avoid is not None and avoid_weight > 0:
+            loss = loss + avoid_weight * self.avoid_loss(logits, avoid, valid)
+        if veto_weight > 0:
+            loss = loss + veto_weight * self.veto_loss(states, logits, valid, veto_margin)
         return loss, per_head, memory
+
+    def veto_loss(self, states: Tensor, logits: Tensor, valid: Tensor | None, margin: float) -> Tensor:
+        """The shield's corrections as a loss: states (B, T, D), logits (B, T, >= C) -> the cross-entropy towards the
+        command the shield would pick instead (`_shield_choose` at `margin`, as on an episode's first step: no
+        history, no unstick), on the joints it changes, summed over the steps whose greedy joint command (the argmax
+        per joint, as the policy acts) brings the arm's capsules within `margin` m of an obstacle, per valid step.
+        What the shield does at acting time, trained into the weights on the states given (the policy's own, from
+        `veto_datasets`, are where it acts)."""
+        self.check_collision_loss("the veto loss (veto_weight > 0)")
+        self._shield_tools(states)
+        cfg = self.config
+        nvec, K = cfg.action_nvec, cfg.action_nvec[0]
+        B, T = logits.shape[:2]
+        flat_s, flat_l = states.reshape(B * T, -1), logits[..., :sum(nvec)].reshape(B * T, -1).detach()
+        with torch.no_grad():
+            q = self.model.kin.joint_angles(flat_s)  # (BT, 6) rad
+            greedy = argmax_commands(flat_l, nvec)[:, :6]
+            lo, hi = self._joint_range
+            centres, radii = self.model.sets.spheres(flat_s)
+            vetoed = self._capsules(torch.clamp(q + self._deltas[greedy], lo, hi), centres, radii) < margin  # (BT,)
+            if valid is not None:
+                vetoed &= valid.reshape(-1)
+            idx = vetoed.nonzero()[:, 0]  # (V,)
+            target = self._shield_choose(flat_s[idx], flat_l[idx], q[idx], q[idx, None], False, margin)[:, :6]
+            changed = target != greedy[idx]  # (V, 6): the joints the shield moves otherwise
+        n = valid.sum() if valid is not None else torch.tensor(B * T)
+        lp = torch.log_softmax(logits[..., :6 * K].reshape(B * T, 6, K)[idx], -1)  # (V, 6, K)
+        nll = -lp.gather(-1, target[..., None])[..., 0]  # (V, 6)
+        return torch.where(changed, nll, 0.0).sum() / n.clamp_min(1)
+
+    def avoid_loss(self, logits: Tensor, avoid: Tensor, valid: Tensor | None) -> Tensor:
+        """Unlikelihood of the colliding bins: logits (B, T, >= 6K) (the current command's joint heads first),
+        avoid (B, T, 6, K) bool -> sum of -log(1 - p_j(b)) over the avoided (j, b), per valid step. The labels
+        only say which command is right; this says which neighbours of it are wrong, where a bin's step decides
+        a collision (the demonstrations keep clear of obstacles, so they never show it)."""
+        B, T, _, K = avoid.shape
+        lp = torch.log_softmax(logits[..., :6 * K].reshape(B, T, 6, K), -1)
+        nll = -torch.log1p(-lp.exp().clamp(max=1 - 1e-6))  # (B, T, 6, K) -log(1 - p)
+        if valid is not None:
+            avoid = avoid & valid[..., None, None]
+        n = valid.sum() if valid is not None else torch.tensor(B * T)
+        return torch.where(avoid, nll, 0.0).sum() / n.clamp_min(1)
 
     def chunk_loss(self, logits: Tensor, actions: Tensor, valid: Tensor | None, weight: Tensor | None,
                    ahead: tuple[Tensor, Tensor] | None, ahead_weight: float = 1.0) -> tuple[Tensor, Tensor]:
@@ -218,6 +279,50 @@ class TXLPolicy(PreTrainedPolicy):
         _, clear, _ = model.sets.nearest(states, model.kin(states))  # (..., N, S)
         return clear.flatten(-2).amin(-1)
 
+    def check_collision_loss(self, what: str) -> None:
+        """ConfigError naming what keeps a collision-based loss (`what`) from working with this policy."""
+        problems = [p for p in self.config.shield_problems() if "shield_topk" not in p]  # the shield's needs, but k
+        if problems:
+            raise ConfigError(f"{what} is invalid for this policy: "
+                              + "; ".join(p.replace("shield needs", "it needs") for p in problems))
+
+    def _collision_tools(self, states: Tensor) -> None:
+        """Build the capsules, the bins' joint steps and the joint ranges (the shield's and `colliding_bins`'
+        check) for states' device and dtype, once per setting."""
+        cfg, dev = self.config, states.device
+        key = (tuple(cfg.command_deltas), dev, states.dtype)
+        if self._tools_key == key:
+            return
+        self._tools_key = key
+        self._capsules = ArmCapsules(self.model.kin, cfg.kin_arm).to(dev)
+        self._deltas = torch.tensor(cfg.command_deltas, dtype=states.dtype, device=dev)
+        # the env clips joint targets to the joints' ranges: a command past a limit moves nothing there
+        from armdata.sim.scene import JOINT_RANGE_DEG
+
+        self._joint_range = torch.tensor(JOINT_RANGE_DEG, dtype=states.dtype, device=dev).deg2rad().T  # (2, 6)
+
+    @torch.no_grad()
+    def colliding_bins(self, states: Tensor, actions: Tensor, margin: float) -> Tensor:
+        """The negatives of the collision loss (`avoid_loss`): states (T, D) normalised, commands (T, A) ->
+        (T, 6, K) bool, True where setting joint j of the command to bin b (the other joints as commanded)
+        brings the arm's capsules within `margin` m of an obstacle while the command itself keeps it. Steps
+        whose own command breaks the margin have none (the demonstration is not told it collides)."""
+        self.check_collision_loss("the collision loss (avoid_weight > 0)")
+        K = self.config.action_nvec[0]
+        self._collision_tools(states)
+        T, dev = states.size(0), states.device
+        q = self.model.kin.joint_angles(states)  # (T, 6) rad
+        centres, radii = self.model.sets.spheres(states)  # (T, N, 3), (T, N)
+        j = torch.arange(6 * K, device=dev) // K
+        cand = actions[:, None, :6].repeat(1, 1 + 6 * K, 1)  # (T, 1 + 6K, 6): the command, then each change
+        cand[:, 1 + torch.arange(6 * K, device=dev), j] = torch.arange(6 * K, device=dev) % K
+        lo, hi = self._joint_range
+        nxt = torch.clamp(q[:, None] + self._deltas[cand], lo, hi)  # (T, 1 + 6K, 6) next joint targets
+        n = cand.size(1)
+        room = self._capsules(nxt, centres[:, None].expand(-1, n, -1, -1), radii[:, None].expand(-1, n, -1))
+        bad = (room[:, 1:] < margin) & (room[:, :1] >= margin)  # (T, 6K)
+        return bad.view(T, 6, K)
+
     @torch.no_grad()
     def shielded_commands(self, states: Tensor, logits: Tensor) -> Tensor:
         """The collision shield (config.shield): states (B, D), factorised logits (B, C) -> command bins (B, A).
@@ -237,27 +342,36 @@ class TXLPolicy(PreTrainedPolicy):
         checked (and counted as a revisit) where it really leaves the arm. The gripper keeps its greedy bin.
         `reset()` forgets the history."""
         cfg = self.config
-        model, k, K, dev = self.model, cfg.shield_topk, cfg.action_nvec[0], states.device
-        key = (k, tuple(cfg.command_deltas), dev, states.dtype)
-        if self._shield_key != key:  # checked and built once per setting
-            cfg.check_shield()
-            self._capsules = ArmCapsules(model.kin, cfg.kin_arm).to(dev)
-            self._combos = torch.cartesian_prod(*[torch.arange(k, device=dev)] * 6)  # (M, 6) ranks
-            single = torch.full((6 * K, 6), K // 2, device=dev)  # (S, 6): one joint moves by any bin
-            single[torch.arange(6 * K), torch.arange(6 * K) // K] = torch.arange(6 * K, device=dev) % K
-            self._singles = single
-            self._deltas = torch.tensor(cfg.command_deltas, dtype=states.dtype, device=dev)
-            # the env clips joint targets to the joints' ranges: a command past a limit moves nothing there
-            from armdata.sim.scene import JOINT_RANGE_DEG
-
-            self._joint_range = torch.tensor(JOINT_RANGE_DEG, dtype=states.dtype, device=dev).deg2rad().T  # (2, 6)
-            self._shield_key = key
-        greedy = argmax_commands(logits, cfg.action_nvec)  # (B, A)
-        q = model.kin.joint_angles(states)  # (B, 6) rad
+        self._shield_tools(states)
+        q = self.model.kin.joint_angles(states)  # (B, 6) rad
         B = states.size(0)
         hist = self._shield_history
         hist = q[:, None] if hist is None or hist.size(0) != B else torch.cat([hist, q[:, None]], 1)
         self._shield_history = hist = hist[:, -cfg.shield_history:]  # (B, h, 6), now included
+        return self._shield_choose(states, logits, q, hist, cfg.shield_unstick, cfg.shield_margin)
+
+    def _shield_tools(self, states: Tensor) -> None:
+        """The shield's constants for states' device and dtype, checked and built once per setting."""
+        cfg = self.config
+        k, K, dev = cfg.shield_topk, cfg.action_nvec[0] if cfg.action_nvec else 0, states.device
+        key = (k, tuple(cfg.command_deltas), dev, states.dtype)
+        if self._shield_key == key:
+            return
+        cfg.check_shield()
+        self._collision_tools(states)
+        self._combos = torch.cartesian_prod(*[torch.arange(k, device=dev)] * 6)  # (M, 6) ranks
+        single = torch.full((6 * K, 6), K // 2, device=dev)  # (S, 6): one joint moves by any bin
+        single[torch.arange(6 * K), torch.arange(6 * K) // K] = torch.arange(6 * K, device=dev) % K
+        self._singles = single
+        self._shield_key = key
+
+    def _shield_choose(self, states: Tensor, logits: Tensor, q: Tensor, hist: Tensor, unstick: bool,
+                       margin: float) -> Tensor:
+        """The shield's rule (`shielded_commands`) for states (B, D), logits (B, C), their joint targets q (B, 6) and
+        the last joint targets hist (B, h, 6) (q included), at `margin` m -> command bins (B, A)."""
+        cfg, model, dev = self.config, self.model, states.device
+        k, K, B = cfg.shield_topk, cfg.action_nvec[0], states.size(0)
+        greedy = argmax_commands(logits, cfg.action_nvec)  # (B, A)
 
         def revisits(targets: Tensor, T: list[Tensor]) -> Tensor:  # (B, n, 6) -> (B, n): one of the last again
             # (the bins are discrete: a revisited target is equal up to rounding); T: the targets' transforms
@@ -272,8 +386,8 @@ class TXLPolicy(PreTrainedPolicy):
         lo, hi = self._joint_range
         then = torch.clamp(q + self._deltas[greedy[:, :6]], lo, hi)  # (B, 6)
         T_then = model.kin.transforms(then)  # posed once, for the capsules and the TCP
-        passes = self._capsules(then, centres, radii, T_then) >= cfg.shield_margin  # (B,)
-        if cfg.shield_unstick:  # going back to a recent target (holding still included) is a stall
+        passes = self._capsules(then, centres, radii, T_then) >= margin  # (B,)
+        if unstick:  # going back to a recent target (holding still included) is a stall
             passes &= ~revisits(then.unsqueeze(1), [t.unsqueeze(1) for t in T_then])[:, 0]
         if bool(passes.all()):
             return greedy  # the usual case: one check, not k^6 + 6 K
@@ -290,7 +404,7 @@ class TXLPolicy(PreTrainedPolicy):
         T_nxt = model.kin.transforms(nxt)
         room = self._capsules(nxt, centres.unsqueeze(1).expand(-1, n, -1, -1),
                               radii.unsqueeze(1).expand(-1, n, -1), T_nxt)  # (B, M + S) m
-        ok = room >= cfg.shield_margin
+        ok = room >= margin
         fresh = ~revisits(nxt, T_nxt)  # (B, M + S)
         top = torch.arange(n, device=dev) < M
         tiers = torch.stack([ok & fresh & top, ok & fresh & ~top, ok & top], 1)  # (B, 3, M + S)

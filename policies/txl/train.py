@@ -77,6 +77,20 @@ class PretrainConfig:
     # with policy.chunk > 1: the weight of the later commands' mean cross-entropy against 1 for the current one's
     chunk_weight: float = 1.0
     clearance_near: float = 0.06
+    # > 0: the collision loss, an unlikelihood term (`TXLPolicy.avoid_loss`) with this weight on the joint bins that,
+    # changed alone from the demonstrated command, bring the arm's capsules within avoid_margin m of an obstacle
+    # (`TXLPolicy.colliding_bins`, computed once per training episode). Needs what the shield needs. 0 = off
+    avoid_weight: float = 0.0
+    avoid_margin: float = 0.02
+    # > 0: the veto loss (`TXLPolicy.veto_loss`) with this weight: where the policy's own greedy joint command would
+    # bring the arm's capsules within veto_margin m of an obstacle (the shield's check), the command the shield would
+    # send instead is imitated on the joints it changes. Computed on the fly from the current weights, on every
+    # training step. Needs what the shield needs
+    veto_weight: float = 0.0
+    veto_margin: float = 0.005
+    # datasets whose states train the veto loss only (their commands are not imitated and none are validated on):
+    # the states a policy reaches by itself, e.g. built with --dagger.policy. Needs veto_weight > 0
+    veto_datasets: list[str] = field(default_factory=list)
     # start from this policy folder's weights (fine-tuning, e.g. on DAgger data); `policy` must describe the same
     # model. List the folder's own training datasets first, so the normalisation it learned stays the same
     init_policy: str | None = None
@@ -111,6 +125,20 @@ class PretrainConfig:
               ">= 0 (the later commands' loss weight with policy.chunk > 1)")
         check(isinstance(self.clearance_near, (int, float)) and self.clearance_near > 0, "clearance_near",
               self.clearance_near, "> 0 (metres)")
+        check(isinstance(self.avoid_weight, (int, float)) and not isinstance(self.avoid_weight, bool)
+              and self.avoid_weight >= 0, "avoid_weight", self.avoid_weight, ">= 0 (0 = off, e.g. 1)")
+        check(isinstance(self.avoid_margin, (int, float)) and not isinstance(self.avoid_margin, bool)
+              and 0 < self.avoid_margin <= 0.2, "avoid_margin", self.avoid_margin, "0 < avoid_margin <= 0.2 m")
+        check(isinstance(self.veto_weight, (int, float)) and not isinstance(self.veto_weight, bool)
+              and self.veto_weight >= 0, "veto_weight", self.veto_weight, ">= 0 (0 = off, e.g. 1)")
+        check(isinstance(self.veto_margin, (int, float)) and not isinstance(self.veto_margin, bool)
+              and 0 < self.veto_margin <= 0.2, "veto_margin", self.veto_margin, "0 < veto_margin <= 0.2 m")
+        if isinstance(self.veto_datasets, str):
+            self.veto_datasets = [self.veto_datasets]
+        check(isinstance(self.veto_datasets, list) and all(isinstance(d, str) and d for d in self.veto_datasets),
+              "veto_datasets", self.veto_datasets, "dataset paths (--veto_datasets=[A,B])")
+        check(not self.veto_datasets or self.veto_weight > 0, "veto_datasets", self.veto_datasets,
+              f"[] unless veto_weight > 0 (it is {self.veto_weight}): they train nothing else")
         check(isinstance(self.threads, int) and self.threads >= 0, "threads", self.threads, "an integer >= 0")
         check(isinstance(self.keep_checkpoints, int) and self.keep_checkpoints >= 1, "keep_checkpoints",
               self.keep_checkpoints, "an integer >= 1")
@@ -172,12 +200,15 @@ class LRSchedule:
 def run_epoch(policy, episodes, *, lanes: int, seg_len: int, optimizer=None, grad_clip: float = 0.0,
               order: np.ndarray | None = None, epoch: int = 0, progress: bool = False, desc: str = "",
               change_weight: float = 1.0, clearance_weight: float = 1.0, clearance_near: float = 0.06,
-              ema=None, chunk_weight: float = 1.0) -> dict:
+              ema=None, chunk_weight: float = 1.0, avoid_weight: float = 0.0, veto_weight: float = 0.0,
+              veto_margin: float = 0.005) -> dict:
     """One pass over `episodes` in lanes of consecutive segments; trains when `optimizer` is given, with the
     change points' loss weighted by `change_weight` and the steps within `clearance_near` m of an obstacle by
     `clearance_weight` (`TXLPolicy.min_clearance`; the reported losses are unweighted), and updates the weight
     average `ema` (a torch.optim.swa_utils.AveragedModel of `policy`) after every step when given. An
-    action-chunk policy (policy.chunk > 1) also trains on each step's later commands, weighted by `chunk_weight`.
+    action-chunk policy (policy.chunk > 1) also trains on each step's later commands, weighted by `chunk_weight`,
+    and episodes with `Episode.avoid` add the collision loss times `avoid_weight` when training; `veto_weight` > 0
+    adds the veto loss. Episodes with `imitate` False train those two alone (and count in no reported loss).
 
     Returns {"loss": mean CE over valid steps, "per_head": [...], "samples": valid steps, "seconds": wall time}.
     """
@@ -224,8 +255,13 @@ def run_epoch(policy, episodes, *, lanes: int, seg_len: int, optimizer=None, gra
                     weight = w if weight is None else weight * w
                 images = None if batch.images is None else torch.from_numpy(batch.images)
                 later = None if batch.ahead is None else tuple(torch.from_numpy(a) for a in batch.ahead)
+                avoid = torch.from_numpy(batch.avoid) if train and batch.avoid is not None else None
+                imitate = None if batch.imitate is None else torch.from_numpy(batch.imitate)
                 loss, per_head, memory = policy.forward_segment(states, actions, valid, memory, weight, images,
-                                                                later, chunk_weight)
+                                                                later, chunk_weight, avoid, avoid_weight,
+                                                                veto_weight if train else 0.0, veto_margin, imitate)
+                if imitate is not None:
+                    n = int((valid & imitate).sum())  # the reported loss: the imitated steps'
                 if not torch.isfinite(loss):
                     lr = optimizer.param_groups[0]["lr"] if train else None
                     raise TrainingDivergedError(
@@ -251,6 +287,21 @@ def run_epoch(policy, episodes, *, lanes: int, seg_len: int, optimizer=None, gra
         bar.close()
     return {"loss": total / max(n_total, 1), "per_head": (total_heads / max(n_total, 1)).tolist()
             if total_heads is not None else [], "samples": n_total, "seconds": time.perf_counter() - t0}
+
+
+def mark_colliding_bins(policy, episodes, margin: float, progress: bool = False) -> None:
+    """Fill each episode's `avoid` (the collision loss's negatives, `TXLPolicy.colliding_bins`) in place."""
+    import torch
+    from tqdm import tqdm
+
+    n_bad = n_steps = 0
+    for e in tqdm(episodes, desc="colliding bins", unit="ep", leave=False, disable=not progress, file=sys.stderr):
+        bad = policy.colliding_bins(torch.from_numpy(e.states), torch.from_numpy(e.actions), margin)
+        e.avoid = bad.numpy()
+        n_bad += int(bad.any(-1).any(-1).sum())
+        n_steps += len(e)
+    print(f"[pretrain] collision loss: {n_bad} of {n_steps} training steps have a joint bin that would bring the arm "
+          f"within {margin} m of an obstacle", file=sys.stderr)
 
 
 # ================================================================================================================
@@ -451,8 +502,12 @@ def pretrain(cfg: PretrainConfig) -> list[dict]:
         torch.set_num_threads(cfg.threads)
     out = Path(cfg.output)
     pcfg = cfg.policy
-    ref, per_ds = load_datasets(cfg.dataset, pcfg.cameras)
+    ref, per_ds = load_datasets(cfg.dataset + cfg.veto_datasets, pcfg.cameras)
+    per_ds, per_veto = per_ds[:len(cfg.dataset)], per_ds[len(cfg.dataset):]
     train_eps, val_eps = split_episodes(per_ds, cfg.val_fraction, cfg.seed)
+    for e in (e for eps in per_veto for e in eps):  # states for the veto loss, trained on whole
+        e.imitate = False
+        train_eps.append(e)
     if not train_eps:
         raise ConfigError(f"dataset={cfg.dataset!r} is invalid: allowed datasets with at least one training "
                           "episode after the validation split")
@@ -493,6 +548,13 @@ def pretrain(cfg: PretrainConfig) -> list[dict]:
         # parameters only: the buffers are constants (index maps, D-H geometry), some of them integers
         ema = AveragedModel(policy, multi_avg_fn=get_ema_multi_avg_fn(cfg.ema_decay))
     deploy = policy if ema is None else ema.module  # what is validated and saved
+    if cfg.avoid_weight > 0:
+        mark_colliding_bins(policy, [e for e in train_eps if e.imitate], cfg.avoid_margin, cfg.progress)
+        for e in train_eps:  # the veto's states: no command to take a neighbour of
+            if e.avoid is None:
+                e.avoid = np.zeros((len(e), 6, pcfg.action_nvec[0]), dtype=bool)
+    if cfg.veto_weight > 0:
+        policy.check_collision_loss(f"veto_weight={cfg.veto_weight!r}")
     sched = LRSchedule(cfg.lr_schedule, cfg.lr, cfg.lr_factor, cfg.lr_patience, cfg.lr_threshold)
     history: list[dict] = []
     start = 0
@@ -532,8 +594,11 @@ def pretrain(cfg: PretrainConfig) -> list[dict]:
     (out / TRAINING_REPORT_DIR / "pretrain_config.json").write_text(json.dumps(draccus.encode(cfg), indent=1))
     (out / TRAINING_REPORT_DIR / "dataset_meta.json").write_text(json.dumps(
         {"root": str(ref.root), "fps": ref.fps, "task": ref.task, "state_names": ref.state_names,
-         "datasets": [str(d) for d in cfg.dataset], "armdata": ref.armdata}, indent=1))
+         "datasets": [str(d) for d in cfg.dataset + cfg.veto_datasets], "armdata": ref.armdata}, indent=1))
     n_params = sum(p.numel() for p in policy.parameters())
+    if per_veto:
+        print(f"[pretrain] veto loss also on {sum(map(len, per_veto))} episodes of {len(per_veto)} veto dataset(s) "
+              f"({sum(len(e) for eps in per_veto for e in eps)} steps, in the train count below)", file=sys.stderr)
     print(f"[pretrain] {len(train_eps)} train / {len(val_eps)} val episodes "
           f"({sum(map(len, train_eps))} / {sum(map(len, val_eps))} steps) from {len(cfg.dataset)} dataset(s); "
           f"TXL {pcfg.n_layers}x{pcfg.d_model}, mem_len {pcfg.mem_len} (receptive field {pcfg.receptive_field} "
@@ -550,6 +615,7 @@ def pretrain(cfg: PretrainConfig) -> list[dict]:
                        grad_clip=cfg.grad_clip, order=order, epoch=epoch, progress=cfg.progress,
                        change_weight=cfg.change_weight, clearance_weight=cfg.clearance_weight,
                        clearance_near=cfg.clearance_near, ema=ema, chunk_weight=cfg.chunk_weight,
+                       avoid_weight=cfg.avoid_weight, veto_weight=cfg.veto_weight, veto_margin=cfg.veto_margin,
                        desc=f"epoch {epoch + 1}/{cfg.epochs}")
         va = run_epoch(deploy, val_eps, lanes=cfg.lanes, seg_len=cfg.segment_len, epoch=epoch)
         val_loss = va["loss"] if val_eps else tr["loss"]  # no validation split: the schedule follows training
