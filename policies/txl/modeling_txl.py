@@ -196,9 +196,8 @@ class TXLPolicy(PreTrainedPolicy):
         with torch.no_grad():
             q = self.model.kin.joint_angles(flat_s)  # (BT, 6) rad
             greedy = argmax_commands(flat_l, nvec)[:, :6]
-            lo, hi = self._joint_range
             centres, radii = self.model.sets.spheres(flat_s)
-            vetoed = self._capsules(torch.clamp(q + self._deltas[greedy], lo, hi), centres, radii) < margin  # (BT,)
+            vetoed = self._capsules(self._targets_after(q, greedy), centres, radii) < margin  # (BT,)
             if valid is not None:
                 vetoed &= valid.reshape(-1)
             idx = vetoed.nonzero()[:, 0]  # (V,)
@@ -301,6 +300,12 @@ class TXLPolicy(PreTrainedPolicy):
 
         self._joint_range = torch.tensor(JOINT_RANGE_DEG, dtype=states.dtype, device=dev).deg2rad().T  # (2, 6)
 
+    def _targets_after(self, q: Tensor, bins: Tensor) -> Tensor:
+        """Joint targets q (..., 6) rad and joint bins (..., 6) -> the next joint targets, clipped to the joints'
+        ranges as the env clips them (a command past a limit moves nothing there)."""
+        lo, hi = self._joint_range
+        return torch.clamp(q + self._deltas[bins], lo, hi)
+
     @torch.no_grad()
     def colliding_bins(self, states: Tensor, actions: Tensor, margin: float) -> Tensor:
         """The negatives of the collision loss (`avoid_loss`): states (T, D) normalised, commands (T, A) ->
@@ -316,8 +321,7 @@ class TXLPolicy(PreTrainedPolicy):
         j = torch.arange(6 * K, device=dev) // K
         cand = actions[:, None, :6].repeat(1, 1 + 6 * K, 1)  # (T, 1 + 6K, 6): the command, then each change
         cand[:, 1 + torch.arange(6 * K, device=dev), j] = torch.arange(6 * K, device=dev) % K
-        lo, hi = self._joint_range
-        nxt = torch.clamp(q[:, None] + self._deltas[cand], lo, hi)  # (T, 1 + 6K, 6) next joint targets
+        nxt = self._targets_after(q[:, None], cand)  # (T, 1 + 6K, 6)
         n = cand.size(1)
         room = self._capsules(nxt, centres[:, None].expand(-1, n, -1, -1), radii[:, None].expand(-1, n, -1))
         bad = (room[:, 1:] < margin) & (room[:, :1] >= margin)  # (T, 6K)
@@ -383,8 +387,7 @@ class TXLPolicy(PreTrainedPolicy):
             return back
 
         centres, radii = model.sets.spheres(states)  # (B, N, 3), (B, N)
-        lo, hi = self._joint_range
-        then = torch.clamp(q + self._deltas[greedy[:, :6]], lo, hi)  # (B, 6)
+        then = self._targets_after(q, greedy[:, :6])  # (B, 6)
         T_then = model.kin.transforms(then)  # posed once, for the capsules and the TCP
         passes = self._capsules(then, centres, radii, T_then) >= margin  # (B,)
         if unstick:  # going back to a recent target (holding still included) is a stall
@@ -399,7 +402,7 @@ class TXLPolicy(PreTrainedPolicy):
         M = len(self._combos)
         bins = torch.cat([top_bin[:, joint, self._combos], self._singles.expand(B, -1, -1)], 1)  # (B, M + S, 6)
         score = lp.gather(-1, bins.transpose(1, 2)).sum(1)  # (B, M + S)
-        nxt = torch.clamp(q.unsqueeze(1) + self._deltas[bins], lo, hi)  # (B, M + S, 6) next joint targets
+        nxt = self._targets_after(q.unsqueeze(1), bins)  # (B, M + S, 6)
         n = bins.size(1)
         T_nxt = model.kin.transforms(nxt)
         room = self._capsules(nxt, centres.unsqueeze(1).expand(-1, n, -1, -1),
