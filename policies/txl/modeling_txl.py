@@ -165,11 +165,9 @@ class TXLPolicy(PreTrainedPolicy):
         if memory is None:
             memory = TXLMemory.empty(self.config, states.size(0), states.device, states.dtype)
         logits, memory = self.model(states, memory, valid, images, actions)
-        ce_valid = valid
+        ce_valid = valid  # chunk_loss masks the later commands by it too
         if imitate is not None:
             ce_valid = imitate if valid is None else valid & imitate
-            if ahead is not None:
-                ahead = (ahead[0], ahead[1] & ce_valid[..., None])
         if ce_valid is None or bool(ce_valid.any()):
             loss, per_head = self.chunk_loss(logits, actions, ce_valid, weight, ahead, ahead_weight)
         else:  # nothing imitated here: the veto alone
