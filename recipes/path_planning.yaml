@@ -22,6 +22,10 @@ cleaning:
   iqr_k: 1.5
   sigma_k: 3.0
   exempt: [joint_cmd, gripper.cmd, goal_pos, obstacle, start_pos]  # exact controller and task information: not outliers
+  # left out of observation.state (kept raw in observation.sensors): the TCP's own channels, the measured joint
+  # angles and velocities and the gripper opening show the lag behind the joint targets, i.e. the last command, which a
+  # policy then copies (docs/path_planning.md); every PathPlanning policy measured there was trained without them
+  drop: [tcp_, joint_pos, joint_vel, gripper.opening]
 camera:
   enabled: false
   names: [front]

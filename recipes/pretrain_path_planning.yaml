@@ -29,7 +29,7 @@ policy:
   n_heads: 4
   d_head: 32
   d_inner: 512
-  mem_len: 256
+  mem_len: 0                  # memoryless: with history in view the policy repeats its last command (copycat)
   dropout: 0.1                # 0.2: 597 -> 579 / 800 closed loop
   dropatt: 0.0
   gating: residual            # or gru (GTrXL, gate_bias 2)

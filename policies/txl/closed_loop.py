@@ -70,6 +70,11 @@ class TXLController:
 
     def __call__(self, raw: np.ndarray, frames: dict[str, np.ndarray] | None = None) -> np.ndarray:
         """`frames`: camera -> (h, w, 3) uint8 image (`render`), for a policy with cameras."""
+        action = self.post(self.policy.select_action(self.pre(self.observation(raw, frames))))
+        return action[0].numpy()
+
+    def observation(self, raw: np.ndarray, frames: dict[str, np.ndarray] | None = None) -> dict:
+        """The raw batch the preprocessor takes: the sensor vector and, for a policy with cameras, its frames."""
         import torch
 
         obs = {OBS_SENSORS: torch.as_tensor(np.asarray(raw, dtype=np.float32))}
@@ -80,9 +85,66 @@ class TXLController:
             for key, c in zip(self.policy.config.image_keys, self.cameras):
                 # LeRobot's image convention: float (3, h, w) in [0, 1]
                 obs[key] = torch.from_numpy(np.ascontiguousarray(frames[c].transpose(2, 0, 1))).float() / 255.0
-        batch = self.pre(obs)
-        action = self.post(self.policy.select_action(batch))
-        return action[0].numpy()
+        return obs
+
+
+class EnsembleController:
+    """Several policy folders of one task acting as one controller (the `TXLController` interface).
+
+    Each step every member cleans the raw readings with its own preprocessor and scores the step as its
+    `select_action` would (`TXLPolicy.step_scores`: its memory, its chunk ensemble); the command is the per-head
+    argmax of the mean over members of each head's probabilities, through the first member's shield when it acts
+    with one (`TXLPolicy.commands_from`) and its postprocessor. Members must read the same sensor channels and
+    cameras, and share the command bins and a factorised head (else a ConfigError naming the folder). Why: the
+    closed loop's failures differ between training seeds more than their success rates do."""
+
+    def __init__(self, policy_dirs: list[str | Path], device: str = "cpu", overrides: dict | None = None):
+        from armdata.errors import ConfigError
+
+        if len(policy_dirs) < 2:
+            raise ConfigError(f"an ensemble needs at least 2 policy folders, got {len(policy_dirs)}")
+        self.members = [TXLController(d, device=device, overrides=overrides) for d in policy_dirs]
+        first, cfg0 = self.members[0], self.members[0].policy.config
+        for d, m in zip(policy_dirs, self.members):
+            cfg = m.policy.config
+            if cfg.action_head != "factorised":
+                raise ConfigError(f"{d}: an ensemble averages per-head probabilities, so it needs "
+                                  f"action_head='factorised', not {cfg.action_head!r}")
+            for what, mine, ref in [("sensor channels", m.sensor_names, first.sensor_names),
+                                    ("cameras", (m.cameras, m.image_size), (first.cameras, first.image_size)),
+                                    ("command heads (action_nvec)", list(cfg.action_nvec), list(cfg0.action_nvec)),
+                                    ("command bins (command_deltas)", list(cfg.command_deltas),
+                                     list(cfg0.command_deltas))]:
+                if mine != ref:
+                    raise ConfigError(f"{d} does not fit the ensemble: its {what} are {mine}, those of "
+                                      f"{policy_dirs[0]} {ref}")
+        self.policy = first.policy  # (its config: the ensemble's cameras, shield and command heads)
+        self.cameras, self.image_size, self.sensor_names = first.cameras, first.image_size, first.sensor_names
+
+    def check_channels(self, names: list[str]) -> None:
+        self.members[0].check_channels(names)
+
+    def reset(self) -> None:
+        for m in self.members:
+            m.reset()
+
+    def render(self, env) -> dict[str, np.ndarray] | None:
+        return self.members[0].render(env)
+
+    def __call__(self, raw: np.ndarray, frames: dict[str, np.ndarray] | None = None) -> np.ndarray:
+        import torch
+
+        from armdata.constants import OBS_STATE
+        from policies.txl.modeling_txl import head_log_probs
+
+        nvec = self.policy.config.action_nvec
+        probs, states = [], None
+        for m in self.members:
+            batch = m.pre(m.observation(raw, frames))
+            states = batch[OBS_STATE] if states is None else states  # the first member's, for its shield
+            probs.append(head_log_probs(m.policy.step_scores(batch), nvec).exp())  # (1, C)
+        mean = torch.stack(probs).mean(0).clamp_min(1e-30).log()  # (1, C) log of the members' mean probabilities
+        return self.members[0].post(self.policy.commands_from(states, mean))[0].numpy()
 
 
 def acting_config(cfg, overrides: dict, post=None):
@@ -181,10 +243,13 @@ def policy_env_config(policy_dir: str | Path, overrides: list[str] | None = None
         return draccus.parse(EnvConfig, config_path=f.name, args=list(overrides or []))
 
 
-def training_seeds(policy_dir: str | Path) -> set[int]:
-    """Episode seeds of the training dataset (meta/episodes column "seed"), when the dataset is still there."""
+def training_seeds(policy_dir: str | Path | list) -> set[int]:
+    """Episode seeds of the training dataset (meta/episodes column "seed"), when the dataset is still there; of
+    every folder's, for a list."""
     import pyarrow.parquet as pq
 
+    if isinstance(policy_dir, (list, tuple)):
+        return set().union(*[training_seeds(d) for d in policy_dir])
     meta_file = Path(policy_dir) / "training" / "dataset_meta.json"
     if not meta_file.is_file():
         return set()
@@ -208,11 +273,13 @@ def held_out_seeds(n: int, start: int = HELD_OUT_SEED, exclude: set[int] | None 
     return out
 
 
-def evaluate_closed_loop(policy_dir: str | Path, env_config=None, seeds: list[int] | None = None,
+def evaluate_closed_loop(policy_dir: str | Path | list, env_config=None, seeds: list[int] | None = None,
                          episodes: int = 20, progress: bool = False, threads: int = 1, agreement: bool = False,
                          expert_steps: int = 0, by_plan: bool = False, policy_overrides: dict | None = None
                          ) -> ClosedLoopResult:
     """Run the policy folder in its task's environment on held-out seeds; success = the env's `is_success`.
+    A list of several folders acts as one `EnsembleController` (the first folder's environment; the seeds of
+    every member's training data are held out).
 
     One decision is tiny: it runs on `threads` torch threads (1: no thread hand-offs, no contention).
     `agreement`: also ask the task's expert what it would command in every state reached (per-joint agreement);
@@ -228,9 +295,11 @@ def evaluate_closed_loop(policy_dir: str | Path, env_config=None, seeds: list[in
     prev_threads = torch.get_num_threads()
     torch.set_num_threads(threads)
 
-    env_config = env_config or policy_env_config(policy_dir)
-    seeds = seeds if seeds is not None else held_out_seeds(episodes, exclude=training_seeds(policy_dir))
-    ctrl = TXLController(policy_dir, overrides=policy_overrides)
+    dirs = list(policy_dir) if isinstance(policy_dir, (list, tuple)) else [policy_dir]
+    env_config = env_config or policy_env_config(dirs[0])
+    seeds = seeds if seeds is not None else held_out_seeds(episodes, exclude=training_seeds(dirs))
+    ctrl = (EnsembleController(dirs, overrides=policy_overrides) if len(dirs) > 1
+            else TXLController(dirs[0], overrides=policy_overrides))
     env = make_env(env_config)
     expert = None
     if agreement or expert_steps or by_plan:
@@ -287,7 +356,8 @@ def main(argv: list[str] | None = None) -> int:
 
     ap = argparse.ArgumentParser(prog="python -m policies.txl.closed_loop", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--policy", required=True, help="policy folder (armdata pretrain --output)")
+    ap.add_argument("--policy", required=True, action="append",
+                    help="policy folder (armdata pretrain --output); repeat it to act as an ensemble of folders")
     ap.add_argument("--episodes", type=int, default=20)
     ap.add_argument("--seed", type=int, default=HELD_OUT_SEED, help="first held-out seed")
     ap.add_argument("--json", default=None, help="also write the per-episode results here")
@@ -306,14 +376,15 @@ def main(argv: list[str] | None = None) -> int:
     policy_overrides = {a[len("--policy."):].split("=", 1)[0]: yaml.safe_load(a.split("=", 1)[1])
                         for a in rest if a.startswith("--policy.")}
     env_overrides = [a for a in rest if a.startswith("--env.")]
-    env_cfg = policy_env_config(args.policy, [a.replace("--env.", "--", 1) for a in env_overrides])
+    env_cfg = policy_env_config(args.policy[0], [a.replace("--env.", "--", 1) for a in env_overrides])
     seeds = held_out_seeds(args.episodes, args.seed, training_seeds(args.policy))
     if args.expert_steps < 0:
         ap.error(f"--expert_steps={args.expert_steps} is invalid: an integer >= 0")
     from armdata.errors import ConfigError
 
     try:  # (a bad --policy. override fails when the folder is loaded, before any episode)
-        res = evaluate_closed_loop(args.policy, env_cfg, seeds, progress=True, agreement=args.agreement,
+        policy = args.policy if len(args.policy) > 1 else args.policy[0]
+        res = evaluate_closed_loop(policy, env_cfg, seeds, progress=True, agreement=args.agreement,
                                    expert_steps=args.expert_steps, by_plan=args.by_plan,
                                    policy_overrides=policy_overrides)
     except ConfigError as e:

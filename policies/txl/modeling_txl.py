@@ -95,12 +95,23 @@ class TXLPolicy(PreTrainedPolicy):
         (B, 3, h, w)) -> command bins (B, A) int64 (argmax per head; with the autoregressive head, each given the
         bins chosen before it; with action chunks, of the ensembled probabilities, `chunk_logits`; with the shield,
         `shielded_commands`)."""
+        return self.commands_from(batch[OBS_STATE], self.step_scores(batch))
+
+    @torch.no_grad()
+    def step_scores(self, batch: dict[str, Tensor]) -> Tensor:
+        """The first half of `select_action`: one step with the cached memory (and the chunk ensemble's votes) ->
+        (B, C) scores whose per-head argmax is the greedy command: logits, or with action chunks the ensembled
+        log-probabilities. An ensemble of policies (`closed_loop.EnsembleController`) averages these."""
         logits = self.step_logits(batch[OBS_STATE], self.images_of(batch))
-        if self.config.chunk > 1:
-            logits = self.chunk_logits(logits)
+        return self.chunk_logits(logits) if self.config.chunk > 1 else logits
+
+    @torch.no_grad()
+    def commands_from(self, states: Tensor, scores: Tensor) -> Tensor:
+        """The second half of `select_action`: states (B, D), scores (B, C) -> command bins (B, A): the argmax per
+        head, or with the shield `shielded_commands`."""
         if self.config.shield:
-            return self.shielded_commands(batch[OBS_STATE], logits)
-        return argmax_commands(logits, self.config.action_nvec)
+            return self.shielded_commands(states, scores)
+        return argmax_commands(scores, self.config.action_nvec)
 
     def images_of(self, batch: dict[str, Tensor]) -> Tensor | None:
         """The cameras' frames of a batch stacked on a camera axis: (..., 3, h, w) each -> (..., N, 3, h, w)."""
