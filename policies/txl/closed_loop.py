@@ -4,6 +4,7 @@
     python -m policies.txl.closed_loop --policy=out/policy_dr --episodes=20 --env.task.delay_s=90
     python -m policies.txl.closed_loop --policy=out/policy_pp --episodes=20 --agreement --expert_steps=20
     python -m policies.txl.closed_loop --policy=out/policy_pp --episodes=200 --policy.shield=true
+    python -m policies.txl.closed_loop --policy=out/pp1 --policy=out/pp0 --policy=out/pp2 --episodes=200   # an ensemble
 
 Diagnostics for imitation: `--agreement` also runs the task's scripted expert beside the policy and reports, per
 joint, how often the policy's command equals the expert's answer in the states the *policy* reached (on-policy,
@@ -11,7 +12,7 @@ unlike the teacher-forced validation loss); `--expert_steps=K` lets the expert a
 policy sees every observation, so its memory fills) and hands over: success that rises with K says the policy
 can finish what it could not start; `--by_plan` has the expert plan each scene at reset (it never acts) and breaks the
 success rate down by how it planned (PathPlanning: "cartesian", "detour", "rrt", ...): which kinds of scene the
-policy has not learnt.
+policy has not learnt. Several `--policy` folders act as one ensemble (`EnsembleController`).
 
 The environment defaults to the one the policy's training dataset was recorded in (its recipe's `env` block, kept
 in <policy>/training/dataset_meta.json); `--env.<field>=value` overrides any field. Seeds are held out: they start
