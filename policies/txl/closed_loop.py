@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from armdata.constants import OBS_SENSORS
+from armdata.constants import OBS_SENSORS, OBS_STATE
 
 HELD_OUT_SEED = 1_000_000
 
@@ -135,13 +135,13 @@ class EnsembleController:
     def __call__(self, raw: np.ndarray, frames: dict[str, np.ndarray] | None = None) -> np.ndarray:
         import torch
 
-        from armdata.constants import OBS_STATE
         from policies.txl.modeling_txl import head_log_probs
 
         nvec = self.policy.config.action_nvec
+        obs = self.members[0].observation(raw, frames)  # the members read the same channels and cameras
         probs, states = [], None
         for m in self.members:
-            batch = m.pre(m.observation(raw, frames))
+            batch = m.pre(dict(obs))
             states = batch[OBS_STATE] if states is None else states  # the first member's, for its shield
             probs.append(head_log_probs(m.policy.step_scores(batch), nvec).exp())  # (1, C)
         mean = torch.stack(probs).mean(0).clamp_min(1e-30).log()  # (1, C) log of the members' mean probabilities
