@@ -3,6 +3,9 @@
 name: path_planning
 episodes: 100
 seed: 0
+# DART (Laskey et al. 2017): on this share of joint-steps the executed command is one bin off, the label stays the
+# expert's answer, so the data shows how to recover; every PathPlanning policy in docs/path_planning.md used 0.1
+expert_noise: 0.1
 env:
   task:
     type: path_planning

@@ -17,6 +17,8 @@ change_weight: 1.0             # > 1 weights the steps where a command changes (
 clearance_weight: 1.0          # > 1 weights the steps within clearance_near m of an obstacle: 310 -> 286 / 400, off
 clearance_near: 0.06
 ema_decay: 0.0                 # > 0 (e.g. 0.999): validate and save a moving average of the weights: 597 -> 593 / 800, off
+start_weight: 1.0              # > 1 weights each episode's first start_steps steps: 604 -> 596 / 800 at 5 (8 steps), off
+start_steps: 8
 chunk_weight: 1.0              # the later commands' loss weight (policy.chunk > 1), against 1 for the current one
 avoid_weight: 0.0              # > 0: unlikelihood of the single-joint bins that would collide: 604 -> 598 / 800, off
 avoid_margin: 0.02

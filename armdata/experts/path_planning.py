@@ -19,7 +19,8 @@ one (straight, a detour, or OMPL RRTConnect).
   only as the last resort). (RRT's random paths to goal
   configurations drawn at random left a Transformer-XL nothing to learn from: 0/50 closed loop after 2000
   demonstrations.)
-* Cartesian plans (`method == "cartesian"`, tried first at every clearance in `CART_MARGINS`): resolved-rate
+* Cartesian plans (`method == "cartesian"`, tried first at every clearance in `CART_MARGINS`, then, if set, through
+  the wider vias `CART_WIDE_OFFSETS` x `CART_WIDE_DIRECTIONS` where none of the regular ones gives one): resolved-rate
   control of the TCP position (`_cart_step`: damped least squares on joints 1-5, at most `CART_STEP` per step,
   quantised to the nearest bins, no joint above the cruise bin) along the path start -> vias -> goal, heading for
   the pure-pursuit point `CART_LOOKAHEAD` ahead of the TCP's nearest point on it (`CART_PURSUIT`; else for each
@@ -79,6 +80,11 @@ DETOUR_GOALS = 2  # goal configurations detours are tried towards, per margin
 CART_STEP = 0.02  # m: the Cartesian controller moves the TCP at most this far per control step
 VIA_REACHED = 0.02  # m: the Cartesian controller heads for the next target once this close to a via
 CART_MARGINS = MARGINS[:3]  # Cartesian plans are preferred at any of these clearances over joint-space plans
+# where no Cartesian plan through those vias exists at any of CART_MARGINS: also these wider ones (the new offsets and
+# directions only, the same order), before a joint-space plan. Off (()): (*DETOUR_OFFSETS, 0.5) gives 5 of 21 such
+# scenes a Cartesian plan, but the policies trained on its data did worse (857 against 896 / 1200 alone, p ~ 0.007)
+CART_WIDE_OFFSETS: tuple[float, ...] = ()
+CART_WIDE_DIRECTIONS = 16
 # Cartesian vias over the obstacles before beside them (then the shortest): one way round in most episodes, where
 # the shortest detour alone splits them among 8 directions, a choice a policy must learn from the obstacles
 CART_UP_FIRST = True
@@ -148,19 +154,24 @@ class PathPlanningExpert(Expert):
         p_start = self.ik.fk(start)[0]
         cands = [np.zeros((0, 3)), *(pts for pts, _ in detour_points(p_start, task.goal, DETOUR_OFFSETS,
                                                                      DETOUR_DIRECTIONS, up_first=CART_UP_FIRST))]
-        simulated: dict[int, np.ndarray | None] = {}  # candidate -> its commands (margin-independent)
-        for margin in CART_MARGINS:
-            checker.set_spheres(centres, radii)
-            checker.margin = margin
-            checker.relax_near(start)
-            for i, vias in enumerate(cands):
-                if i not in simulated:
-                    simulated[i] = self._cartesian(start, np.vstack([vias, task.goal[None]]), budget)
-                if simulated[i] is not None and checker.path_valid(simulated[i]):
-                    self.margin, self.plan, self.method = margin, simulated[i], "cartesian"
-                    self.targets = np.vstack([vias, task.goal[None]])
-                    self.pursuit = self._pursuit(self.targets, p_start)
-                    return
+        seen_vias = {np.round(v, 6).tobytes() for v in cands}
+        wide = [pts for pts, _ in detour_points(p_start, task.goal, CART_WIDE_OFFSETS, CART_WIDE_DIRECTIONS,
+                                                up_first=CART_UP_FIRST) if np.round(pts, 6).tobytes() not in seen_vias
+                ] if CART_WIDE_OFFSETS else []
+        for stage in (cands, wide):
+            simulated: dict[int, np.ndarray | None] = {}  # candidate -> its commands (margin-independent)
+            for margin in CART_MARGINS:
+                checker.set_spheres(centres, radii)
+                checker.margin = margin
+                checker.relax_near(start)
+                for i, vias in enumerate(stage):
+                    if i not in simulated:
+                        simulated[i] = self._cartesian(start, np.vstack([vias, task.goal[None]]), budget)
+                    if simulated[i] is not None and checker.path_valid(simulated[i]):
+                        self.margin, self.plan, self.method = margin, simulated[i], "cartesian"
+                        self.targets = np.vstack([vias, task.goal[None]])
+                        self.pursuit = self._pursuit(self.targets, p_start)
+                        return
         for margin in (*MARGINS, 0.0):
             checker.set_spheres(centres, radii)
             checker.margin = margin
@@ -267,15 +278,19 @@ class PathPlanningExpert(Expert):
     def _cart_step(self, cmd: np.ndarray, ti: int, targets: np.ndarray, pursuit: Pursuit | None
                    ) -> tuple[int, np.ndarray, float]:
         """One step of the Cartesian controller from command `cmd` along the path to `targets`: (index of the
-        target being approached, the quantised joint step (6,), TCP distance to the point headed for).
+        target being approached, the quantised joint step (6,), TCP distance to that target).
         Resolved-rate control of the TCP position: what to do is a function of the arm's own command and points
         a policy can see or place (the goal, vias beside the start-goal line). With a `pursuit` path the point
-        headed for is its pure-pursuit point (`ti` is ignored), else targets[ti] until within VIA_REACHED."""
+        headed for is its pure-pursuit point (`ti` is ignored: the index of the segment it lies on), else
+        targets[ti] until within VIA_REACHED."""
         last = len(targets) - 1
         if pursuit is not None:  # the point depends on where the TCP is: one kinematics pass for both
             tcp, J = self.ik.tcp_jacobian(cmd)
             point, ti = pursuit.point(tcp)
-            dist, dq = self.ik.dls_step(tcp, J, point, CART_STEP)
+            _, dq = self.ik.dls_step(tcp, J, point, CART_STEP)
+            # not the distance to the pursuit point: where the TCP cuts a sharp via, that point can be right
+            # beside it while the goal is still far (a plan that ended there left the rest unchecked)
+            dist = float(np.linalg.norm(targets[ti] - tcp))
         else:
             dist, dq = self.ik.position_step(cmd, targets[ti], CART_STEP)
             while ti < last and dist < VIA_REACHED:

@@ -267,6 +267,7 @@ class SegmentBatch:
     ahead: tuple[np.ndarray, np.ndarray] | None = None
     avoid: np.ndarray | None = None  # (B, S, 6, K) bool, when the episodes have `Episode.avoid` (False padded)
     imitate: np.ndarray | None = None  # (B, S) bool: the steps of imitated episodes, when some are not
+    steps: np.ndarray | None = None  # (B, S) int64: each step's index in its episode (0 where padded)
 
     @property
     def n_valid(self) -> int:
@@ -312,6 +313,7 @@ def iterate_segments(episodes: list[Episode], n_lanes: int, seg_len: int, order:
         states = np.zeros((B, seg_len, D), dtype=np.float32)
         actions = np.zeros((B, seg_len, A), dtype=np.int64)
         valid = np.zeros((B, seg_len), dtype=bool)
+        steps = np.zeros((B, seg_len), dtype=np.int64)
         reset = np.zeros(B, dtype=bool)
         changes = np.zeros((B, seg_len, A), dtype=bool) if with_changes else None
         im0 = episodes[0].images
@@ -348,9 +350,10 @@ def iterate_segments(episodes: list[Episode], n_lanes: int, seg_len: int, order:
                 later[b, :n] = e.actions[np.minimum(idx, len(e) - 1)]
                 later_ok[b, :n] = idx < len(e)
             valid[b, :n] = True
+            steps[b, :n] = np.arange(t, t + n)
             cursor[b] = t + n
             live = True
         if not live:
             return
         yield SegmentBatch(states, actions, valid, reset, changes, images,
-                           None if later is None else (later, later_ok), avoid, imitate)
+                           None if later is None else (later, later_ok), avoid, imitate, steps)

@@ -74,6 +74,10 @@ class PretrainConfig:
     # within clearance_near m of an obstacle's surface, against 1 for the rest: the rare steps where a command
     # decides a collision. Needs policy.kinematics and an obstacle set (policy.set_inputs); multiplies change_weight
     clearance_weight: float = 1.0
+    # training loss weight of each episode's first start_steps steps against 1 for the rest: the decisions that set
+    # off the right way (the arm at rest, often close to an obstacle); multiplies the other weights
+    start_weight: float = 1.0
+    start_steps: int = 8
     # with policy.chunk > 1: the weight of the later commands' mean cross-entropy against 1 for the current one's
     chunk_weight: float = 1.0
     clearance_near: float = 0.06
@@ -120,6 +124,10 @@ class PretrainConfig:
               self.change_weight, "> 0 (1 = plain cross-entropy)")
         check(isinstance(self.clearance_weight, (int, float)) and self.clearance_weight > 0, "clearance_weight",
               self.clearance_weight, "> 0 (1 = plain cross-entropy)")
+        check(isinstance(self.start_weight, (int, float)) and not isinstance(self.start_weight, bool)
+              and self.start_weight > 0, "start_weight", self.start_weight, "> 0 (1 = plain cross-entropy)")
+        check(isinstance(self.start_steps, int) and not isinstance(self.start_steps, bool) and self.start_steps >= 1,
+              "start_steps", self.start_steps, "an integer >= 1")
         check(isinstance(self.chunk_weight, (int, float)) and not isinstance(self.chunk_weight, bool)
               and self.chunk_weight >= 0, "chunk_weight", self.chunk_weight,
               ">= 0 (the later commands' loss weight with policy.chunk > 1)")
@@ -201,10 +209,11 @@ def run_epoch(policy, episodes, *, lanes: int, seg_len: int, optimizer=None, gra
               order: np.ndarray | None = None, epoch: int = 0, progress: bool = False, desc: str = "",
               change_weight: float = 1.0, clearance_weight: float = 1.0, clearance_near: float = 0.06,
               ema=None, chunk_weight: float = 1.0, avoid_weight: float = 0.0, veto_weight: float = 0.0,
-              veto_margin: float = 0.005) -> dict:
+              veto_margin: float = 0.005, start_weight: float = 1.0, start_steps: int = 8) -> dict:
     """One pass over `episodes` in lanes of consecutive segments; trains when `optimizer` is given, with the
     change points' loss weighted by `change_weight` and the steps within `clearance_near` m of an obstacle by
-    `clearance_weight` (`TXLPolicy.min_clearance`; the reported losses are unweighted), and updates the weight
+    `clearance_weight` (`TXLPolicy.min_clearance`), each episode's first `start_steps` steps by `start_weight`
+    (the reported losses are unweighted), and updates the weight
     average `ema` (a torch.optim.swa_utils.AveragedModel of `policy`) after every step when given. An
     action-chunk policy (policy.chunk > 1) also trains on each step's later commands, weighted by `chunk_weight`,
     and episodes with `Episode.avoid` add the collision loss times `avoid_weight` when training; `veto_weight` > 0
@@ -236,6 +245,7 @@ def run_epoch(policy, episodes, *, lanes: int, seg_len: int, optimizer=None, gra
     with torch.set_grad_enabled(train):
         by_change = train and change_weight != 1.0
         by_clearance = train and clearance_weight != 1.0
+        by_start = train and start_weight != 1.0
         # action chunks: the later commands' targets, for training only (the reported loss is the current command's)
         ahead = policy.config.chunk - 1 if train else 0
         for i, batch in enumerate(iterate_segments(episodes, lanes, seg_len, order, with_changes=by_change,
@@ -252,6 +262,10 @@ def run_epoch(policy, episodes, *, lanes: int, seg_len: int, optimizer=None, gra
                 if by_clearance:
                     near = policy.min_clearance(states) < clearance_near  # (B, S)
                     w = torch.where(near, clearance_weight, 1.0).unsqueeze(-1).expand_as(actions)  # (B, S, A)
+                    weight = w if weight is None else weight * w
+                if by_start:
+                    early = torch.from_numpy(batch.steps < start_steps)  # (B, S)
+                    w = torch.where(early, start_weight, 1.0).unsqueeze(-1).expand_as(actions)  # (B, S, A)
                     weight = w if weight is None else weight * w
                 images = None if batch.images is None else torch.from_numpy(batch.images)
                 later = None if batch.ahead is None else tuple(torch.from_numpy(a) for a in batch.ahead)
@@ -614,6 +628,7 @@ def pretrain(cfg: PretrainConfig) -> list[dict]:
         tr = run_epoch(policy, train_eps, lanes=cfg.lanes, seg_len=cfg.segment_len, optimizer=optimizer,
                        grad_clip=cfg.grad_clip, order=order, epoch=epoch, progress=cfg.progress,
                        change_weight=cfg.change_weight, clearance_weight=cfg.clearance_weight,
+                       start_weight=cfg.start_weight, start_steps=cfg.start_steps,
                        clearance_near=cfg.clearance_near, ema=ema, chunk_weight=cfg.chunk_weight,
                        avoid_weight=cfg.avoid_weight, veto_weight=cfg.veto_weight, veto_margin=cfg.veto_margin,
                        desc=f"epoch {epoch + 1}/{cfg.epochs}")

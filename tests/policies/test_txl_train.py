@@ -235,6 +235,43 @@ def test_change_points_and_change_weighted_training(synthetic_dataset, tmp_path,
     assert "clearance_weight=5" in (err := capsys.readouterr().err) and "policy.kinematics=true" in err
 
 
+def test_start_weighted_training(synthetic_dataset, capsys):
+    """`SegmentBatch.steps` is each step's index in its episode; `start_weight` weights the first `start_steps`
+    steps of every episode: it changes an update, not the reported loss, and with `start_steps` past every episode's
+    end it weights every step alike (the loss is each head's weighted mean: the same update as without it)."""
+    from policies.txl import TXLPolicy
+
+    _, per = load_datasets([synthetic_dataset])
+    lengths = {len(e) for e in per[0]}
+    for b in iterate_segments(per[0], 2, 8):
+        for lane in range(len(b.reset)):
+            n = int(b.valid[lane].sum())
+            if n:
+                assert (np.diff(b.steps[lane, :n]) == 1).all() and b.steps[lane, n - 1] < max(lengths)
+                assert (b.steps[lane, 0] == 0) == bool(b.reset[lane])
+
+    def update(**kw):
+        p = TXLPolicy(tiny_policy_config(state_dim=7, dropout=0.0))
+        before = [t.detach().clone() for t in p.parameters()]
+        opt = torch.optim.SGD(p.parameters(), lr=1e-3)
+        loss = run_epoch(p, per[0][:1], lanes=1, seg_len=max(lengths), optimizer=opt, **kw)["loss"]
+        return loss, torch.cat([(t.detach() - b).ravel() for t, b in zip(p.parameters(), before)])
+
+    torch.manual_seed(0)
+    loss1, plain = update()
+    torch.manual_seed(0)
+    loss2, first = update(start_weight=10.0, start_steps=1)
+    torch.manual_seed(0)
+    _, every = update(start_weight=3.0, start_steps=10_000)
+    assert loss1 == pytest.approx(loss2, rel=1e-6)
+    assert not torch.allclose(plain, first)
+    torch.testing.assert_close(every, plain, rtol=1e-4, atol=1e-9)
+    assert armdata_main(["pretrain", str(ROOT / "recipes/pretrain_grasp.yaml"), "--start_weight=0"]) == 2
+    assert "start_weight=0" in capsys.readouterr().err
+    assert armdata_main(["pretrain", str(ROOT / "recipes/pretrain_grasp.yaml"), "--start_steps=0"]) == 2
+    assert "start_steps=0" in capsys.readouterr().err
+
+
 def test_training_lowers_the_loss(synthetic_dataset, tmp_path):
     from policies.txl.train import pretrain
 

@@ -456,3 +456,41 @@ def test_path_planning_observes_where_the_tcp_started():
         obs, *_ = env.step(env.codec.encode(np.full(6, 0.03), False))
     assert np.linalg.norm(env.physics.data.site_xpos[env.physics.tcp] - start) > 0.01
     np.testing.assert_allclose(obs[idx], start, atol=1e-6)  # exact task information, constant in the episode
+
+
+def test_wide_cartesian_vias_replace_joint_space_plans_only(monkeypatch):
+    # scenes 1000002 and 1000016 have no Cartesian plan through the regular vias (a joint-space detour and RRT
+    # without the wide ones); scene 0 has one, and the wide vias must leave it as it was
+    env = make_env(EnvConfig(task=task_config("path_planning")))
+    expert = make_expert(env)
+    plans = {}
+    narrow, wide = (), (*pp.DETOUR_OFFSETS, 0.5)
+    for offsets in (narrow, wide):
+        monkeypatch.setattr(pp, "CART_WIDE_OFFSETS", offsets)
+        for seed in (0, 1000002, 1000016):
+            env.reset(seed=seed)
+            expert.reset()
+            plans[offsets, seed] = expert.method, expert.plan.copy()
+    assert plans[narrow, 0][0] == "cartesian" and np.array_equal(plans[narrow, 0][1], plans[wide, 0][1])
+    for seed in (1000002, 1000016):
+        assert plans[narrow, seed][0] in ("detour", "rrt") and plans[wide, seed][0] == "cartesian", seed
+    assert len(_replays_exactly(env, expert, (1000002, 1000016), ("cartesian",))) == 2
+
+
+def test_cartesian_plans_end_at_the_goal_even_past_sharp_vias():
+    # the Cartesian controller's plan ends where its TCP is near the goal, never where the pure-pursuit point is
+    # near the TCP: past a sharp via (scene 29's 0.5 m detours) that point can sit beside the TCP far from the goal,
+    # and a plan ending there left the rest of the way unchecked (the replay then collided)
+    env = make_env(EnvConfig(task=task_config("path_planning")))
+    expert = make_expert(env)
+    env.reset(seed=29)
+    expert.reset()
+    start, goal = env.command.copy(), env.task.goal
+    tol = pp.STOP_SHORT * env.task.cfg.goal_tolerance
+    p_start = expert.ik.fk(start)[0]
+    ends = []
+    for vias, _ in detour_points(p_start, goal, (0.5,), 16, up_first=True):
+        cmds = expert._cartesian(start, np.vstack([vias, goal[None]]), 200)
+        if cmds is not None:
+            ends.append(float(np.linalg.norm(expert.ik.fk(cmds[-1])[0] - goal)))
+    assert len(ends) >= 10 and max(ends) <= tol + 1e-9, ends
