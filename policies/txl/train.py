@@ -213,8 +213,8 @@ def run_epoch(policy, episodes, *, lanes: int, seg_len: int, optimizer=None, gra
     """One pass over `episodes` in lanes of consecutive segments; trains when `optimizer` is given, with the
     change points' loss weighted by `change_weight` and the steps within `clearance_near` m of an obstacle by
     `clearance_weight` (`TXLPolicy.min_clearance`), each episode's first `start_steps` steps by `start_weight`
-    (the reported losses are unweighted), and updates the weight
-    average `ema` (a torch.optim.swa_utils.AveragedModel of `policy`) after every step when given. An
+    (the reported losses are unweighted), and updates the weight average `ema` (a
+    torch.optim.swa_utils.AveragedModel of `policy`) after every step when given. An
     action-chunk policy (policy.chunk > 1) also trains on each step's later commands, weighted by `chunk_weight`,
     and episodes with `Episode.avoid` add the collision loss times `avoid_weight` when training; `veto_weight` > 0
     adds the veto loss. Episodes with `imitate` False train those two alone (and count in no reported loss).
