@@ -154,10 +154,11 @@ class PathPlanningExpert(Expert):
         p_start = self.ik.fk(start)[0]
         cands = [np.zeros((0, 3)), *(pts for pts, _ in detour_points(p_start, task.goal, DETOUR_OFFSETS,
                                                                      DETOUR_DIRECTIONS, up_first=CART_UP_FIRST))]
-        seen_vias = {np.round(v, 6).tobytes() for v in cands}
-        wide = [pts for pts, _ in detour_points(p_start, task.goal, CART_WIDE_OFFSETS, CART_WIDE_DIRECTIONS,
-                                                up_first=CART_UP_FIRST) if np.round(pts, 6).tobytes() not in seen_vias
-                ] if CART_WIDE_OFFSETS else []
+        wide = []  # the wider vias not among cands (off by default: nothing to build)
+        if CART_WIDE_OFFSETS:
+            seen = {np.round(v, 6).tobytes() for v in cands}
+            wide = [pts for pts, _ in detour_points(p_start, task.goal, CART_WIDE_OFFSETS, CART_WIDE_DIRECTIONS,
+                                                    up_first=CART_UP_FIRST) if np.round(pts, 6).tobytes() not in seen]
         for stage in (cands, wide):
             simulated: dict[int, np.ndarray | None] = {}  # candidate -> its commands (margin-independent)
             for margin in CART_MARGINS:

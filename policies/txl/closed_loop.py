@@ -384,8 +384,7 @@ def main(argv: list[str] | None = None) -> int:
     from armdata.errors import ConfigError
 
     try:  # (a bad --policy. override fails when the folder is loaded, before any episode)
-        policy = args.policy if len(args.policy) > 1 else args.policy[0]
-        res = evaluate_closed_loop(policy, env_cfg, seeds, progress=True, agreement=args.agreement,
+        res = evaluate_closed_loop(args.policy, env_cfg, seeds, progress=True, agreement=args.agreement,
                                    expert_steps=args.expert_steps, by_plan=args.by_plan,
                                    policy_overrides=policy_overrides)
     except ConfigError as e:

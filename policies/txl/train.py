@@ -260,13 +260,10 @@ def run_epoch(policy, episodes, *, lanes: int, seg_len: int, optimizer=None, gra
                 if by_change:
                     weight = torch.from_numpy(np.where(batch.changes, np.float32(change_weight), np.float32(1.0)))
                 if by_clearance:
-                    near = policy.min_clearance(states) < clearance_near  # (B, S)
-                    w = torch.where(near, clearance_weight, 1.0).unsqueeze(-1).expand_as(actions)  # (B, S, A)
-                    weight = w if weight is None else weight * w
+                    weight = _steps_times(weight, policy.min_clearance(states) < clearance_near, clearance_weight,
+                                          actions)
                 if by_start:
-                    early = torch.from_numpy(batch.steps < start_steps)  # (B, S)
-                    w = torch.where(early, start_weight, 1.0).unsqueeze(-1).expand_as(actions)  # (B, S, A)
-                    weight = w if weight is None else weight * w
+                    weight = _steps_times(weight, torch.from_numpy(batch.steps < start_steps), start_weight, actions)
                 images = None if batch.images is None else torch.from_numpy(batch.images)
                 later = None if batch.ahead is None else tuple(torch.from_numpy(a) for a in batch.ahead)
                 avoid = torch.from_numpy(batch.avoid) if train and batch.avoid is not None else None
@@ -301,6 +298,14 @@ def run_epoch(policy, episodes, *, lanes: int, seg_len: int, optimizer=None, gra
         bar.close()
     return {"loss": total / max(n_total, 1), "per_head": (total_heads / max(n_total, 1)).tolist()
             if total_heads is not None else [], "samples": n_total, "seconds": time.perf_counter() - t0}
+
+
+def _steps_times(weight, mask, factor: float, actions):
+    """The loss weights (B, S, A) or None, times `factor` on the steps of mask (B, S), on every head."""
+    import torch
+
+    w = torch.where(mask, factor, 1.0).unsqueeze(-1).expand_as(actions)  # (B, S, A)
+    return w if weight is None else weight * w
 
 
 def mark_colliding_bins(policy, episodes, margin: float, progress: bool = False) -> None:
