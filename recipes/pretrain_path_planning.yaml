@@ -37,11 +37,15 @@ policy:
   gating: residual            # or gru (GTrXL, gate_bias 2)
   action_head: factorised     # or autoregressive: each joint also sees the bins chosen before it; 597 -> 482 / 800, off
   ar_dim: 64
-  # each step also predicts the next 7 commands (ACT); acting on their temporal ensemble, the newer weighed
-  # exp(-0.5 age) more: alone 880 -> 896 / 1200 (within noise), with the shield 1598 -> 1645 / 1800 (p ~ 0.002)
+  # each step also predicts the next 7 commands (ACT); acting on their temporal ensemble (with argmax the newer
+  # weighed exp(-0.5 age) more: alone 880 -> 896 / 1200, within noise; with the shield 1598 -> 1645 / 1800)
   chunk: 8
   chunk_ensemble: true
-  chunk_decay: 0.5
+  chunk_decay: 0.0            # equal weights: with decode expected, 0 gave 320 and 0.5 315 / 400 (seed 1)
+  # acting: each joint's bin nearest its expected change plus the last rounding's residual (error diffusion);
+  # argmax keeps the likelier of two alternating bins and drifts off the path. Alone 896 -> 965 / 1200 on the
+  # first 400 held-out seeds, 868 -> 933 on the next 400 (p ~ 1e-7)
+  decode: expected
   cameras: []                 # dataset cameras whose frames the policy sees, e.g. [front] (datasets built with
                               # --camera.enabled=true); each passes a small CNN into image_dim features
   image_dim: 32

@@ -25,8 +25,9 @@ from armdata.sim.dh import TABLES
 GATINGS = ("residual", "gru")
 ACTION_HEADS = ("factorised", "autoregressive")  # policy.action_head
 # fields that change how a trained policy acts, not what it learnt: a saved folder may act with other values
-ACTING_FIELDS = ("shield", "shield_margin", "shield_topk", "shield_history", "shield_unstick", "shield_fresh",
-                 "chunk_ensemble", "chunk_decay")
+ACTING_FIELDS = ("decode", "shield", "shield_margin", "shield_topk", "shield_history", "shield_unstick",
+                 "shield_fresh", "chunk_ensemble", "chunk_decay")
+DECODES = ("argmax", "expected")  # policy.decode
 KIN_FRAMES = ("world", "base")  # policy.kin_frame
 KIN_JOINTS = tuple(f"joint_cmd.j{k}" for k in range(1, 7))  # the joint-target channels policy.kinematics reads
 
@@ -123,6 +124,15 @@ class TXLConfig(PreTrainedConfig):
     kin_frame: str = "world"
     kin_frame_pairs: list[list[int]] = field(default_factory=list)
     kin_frame_angles: list[int] = field(default_factory=list)
+
+    # --- decoding (acting only) ------------------------------------------------------------------------------
+    # How a step's per-joint probabilities become command bins. "argmax": each joint's most likely bin.
+    # "expected": the bin nearest to the expected joint-target change (sum_k p_k deltas_k) plus the residual the
+    # previous steps' rounding left (error diffusion, TXLPolicy.expected_commands), so the executed changes sum to
+    # the expected ones within half a bin. Why: the expert tracks a continuous path through coarse bins, so its
+    # labels alternate between neighbouring bins; argmax keeps the likelier one every step and drifts off the
+    # path. Needs the factorised head and command_deltas; the gripper keeps its argmax
+    decode: str = "argmax"
 
     # --- collision shield (acting only; optional) --------------------------------------------------------------
     # True: a greedy command whose joint targets bring the arm within shield_margin m of an obstacle is replaced by
@@ -246,6 +256,10 @@ class TXLConfig(PreTrainedConfig):
                                                             for i in self.kin_goal_index),
               "policy.kin_goal_index", self.kin_goal_index, "the state indices of the kin_goal channels .x .y .z "
               "(filled by armdata pretrain)")
+        check_choice("policy.decode", self.decode, DECODES)
+        check(self.decode == "argmax" or self.action_head == "factorised", "policy.decode", self.decode,
+              f'"argmax" with action_head {self.action_head!r} ("expected" averages independent per-joint '
+              "probabilities: action_head factorised)")
         check(isinstance(self.shield, bool), "policy.shield", self.shield, "true or false")
         check(isinstance(self.shield_margin, int | float) and not isinstance(self.shield_margin, bool)
               and 0 <= self.shield_margin < 1, "policy.shield_margin", self.shield_margin, "a distance in m in [0, 1)")

@@ -74,6 +74,8 @@ class TXLPolicy(PreTrainedPolicy):
         self._tools_key: tuple | None = None  # the setting the collision check's constants were built for
         self._shield_history: Tensor | None = None  # (B, h, 6) the shield's last joint targets, this episode
         self._chunk_votes: tuple[Tensor, Tensor] | None = None  # (B, chunk, C) weighted probabilities, (B, chunk)
+        self._residual: Tensor | None = None  # (B, 6) rad: decode="expected"'s rounding left over, this episode
+        self._decode_key: tuple | None = None  # the setting expected_commands' constants were built for
 
     # --- LeRobot interface -------------------------------------------------------------------------------------
     def get_optim_params(self):
@@ -84,6 +86,7 @@ class TXLPolicy(PreTrainedPolicy):
         weights changed."""
         self._shield_history = None
         self._chunk_votes = None
+        self._residual = None
         if self._stepper is not None and self._stepper_version == self._weights_version():
             self._stepper.reset()
         else:
@@ -108,10 +111,46 @@ class TXLPolicy(PreTrainedPolicy):
     @torch.no_grad()
     def commands_from(self, states: Tensor, scores: Tensor) -> Tensor:
         """The second half of `select_action`: states (B, D), scores (B, C) -> command bins (B, A): the argmax per
-        head, or with the shield `shielded_commands`."""
+        head, or with decode="expected" `expected_commands`; either through `shielded_commands` with the shield."""
+        proposal = want = None
+        if self.config.decode == "expected":
+            proposal, want = self.expected_commands(scores)
         if self.config.shield:
-            return self.shielded_commands(states, scores)
-        return argmax_commands(scores, self.config.action_nvec)
+            out = self.shielded_commands(states, scores, proposal)
+        else:
+            out = proposal if proposal is not None else argmax_commands(scores, self.config.action_nvec)
+        if want is not None:
+            # what rounding left carries to the next step; a joint the shield overruled starts afresh
+            kept = out[:, :6] == proposal[:, :6]
+            self._residual = torch.where(kept, want - self._decode_deltas[out[:, :6]], 0.0)
+        return out
+
+    @torch.no_grad()
+    def expected_commands(self, scores: Tensor) -> tuple[Tensor, Tensor]:
+        """decode="expected": scores (B, C) -> (command bins (B, A), wanted joint-target changes (B, 6) rad).
+
+        Each joint wants its expected change under the step's probabilities, sum_k p_k deltas_k, plus the residual
+        the last step's rounding left (`commands_from` keeps it); its bin is the one nearest to that, as the
+        expert's `CommandCodec.encode` rounds. Error diffusion: over an episode the executed changes sum to the
+        expected ones within half a bin, where argmax would round every step the same way. The gripper keeps its
+        argmax."""
+        cfg = self.config
+        K, B = cfg.action_nvec[0], scores.size(0)
+        key = (tuple(cfg.command_deltas), scores.device, scores.dtype)
+        if self._decode_key != key:
+            if len(cfg.command_deltas) != K:
+                raise ConfigError(f"policy.decode='expected' needs command_deltas of the {K} bins per joint, got "
+                                  f"{len(cfg.command_deltas)} values (armdata pretrain fills them)")
+            self._decode_deltas = torch.tensor(cfg.command_deltas, dtype=scores.dtype, device=scores.device)
+            self._decode_edges = 0.5 * (self._decode_deltas[1:] + self._decode_deltas[:-1])  # (K - 1,) ascending
+            self._decode_key = key
+        p = torch.softmax(scores[:, :6 * K].reshape(B, 6, K), -1)  # (B, 6, K)
+        want = p @ self._decode_deltas  # (B, 6) rad
+        if self._residual is not None and self._residual.shape == want.shape:
+            want = want + self._residual
+        out = argmax_commands(scores, cfg.action_nvec)  # (B, A): the gripper's bin
+        out[:, :6] = torch.bucketize(want, self._decode_edges)
+        return out, want
 
     def images_of(self, batch: dict[str, Tensor]) -> Tensor | None:
         """The cameras' frames of a batch stacked on a camera axis: (..., 3, h, w) each -> (..., N, 3, h, w)."""
@@ -337,10 +376,10 @@ class TXLPolicy(PreTrainedPolicy):
         return bad.view(T, 6, K)
 
     @torch.no_grad()
-    def shielded_commands(self, states: Tensor, logits: Tensor) -> Tensor:
+    def shielded_commands(self, states: Tensor, logits: Tensor, proposal: Tensor | None = None) -> Tensor:
         """The collision shield (config.shield): states (B, D), factorised logits (B, C) -> command bins (B, A).
 
-        The greedy command, unless its joint targets bring the arm's capsules within shield_margin of an obstacle.
+        The greedy command (the argmax, or `proposal` (B, A) when given: decode="expected"), unless its joint targets bring the arm's capsules within shield_margin of an obstacle.
         Then the most likely (sum of the joints' log-probabilities) of the candidates that keep the margin, taken
         in this order:
           1. of the k^6 commands made of each joint's k most likely bins (k = shield_topk; holding the joint
@@ -361,7 +400,7 @@ class TXLPolicy(PreTrainedPolicy):
         hist = self._shield_history
         hist = q[:, None] if hist is None or hist.size(0) != B else torch.cat([hist, q[:, None]], 1)
         self._shield_history = hist = hist[:, -cfg.shield_history:]  # (B, h, 6), now included
-        return self._shield_choose(states, logits, q, hist, cfg.shield_unstick, cfg.shield_margin)
+        return self._shield_choose(states, logits, q, hist, cfg.shield_unstick, cfg.shield_margin, proposal)
 
     def _shield_tools(self, states: Tensor) -> None:
         """The shield's constants for states' device and dtype, checked and built once per setting."""
@@ -379,12 +418,13 @@ class TXLPolicy(PreTrainedPolicy):
         self._shield_key = key
 
     def _shield_choose(self, states: Tensor, logits: Tensor, q: Tensor, hist: Tensor, unstick: bool,
-                       margin: float) -> Tensor:
+                       margin: float, proposal: Tensor | None = None) -> Tensor:
         """The shield's rule (`shielded_commands`) for states (B, D), logits (B, C), their joint targets q (B, 6) and
-        the last joint targets hist (B, h, 6) (q included), at `margin` m -> command bins (B, A)."""
+        the last joint targets hist (B, h, 6) (q included), at `margin` m -> command bins (B, A); `proposal`
+        (B, A) replaces the argmax as the command checked first."""
         cfg, model, dev = self.config, self.model, states.device
         k, K, B = cfg.shield_topk, cfg.action_nvec[0], states.size(0)
-        greedy = argmax_commands(logits, cfg.action_nvec)  # (B, A)
+        greedy = argmax_commands(logits, cfg.action_nvec) if proposal is None else proposal  # (B, A)
 
         def revisits(targets: Tensor, T: list[Tensor]) -> Tensor:  # (B, n, 6) -> (B, n): one of the last again
             # (the bins are discrete: a revisited target is equal up to rounding); T: the targets' transforms
@@ -424,8 +464,9 @@ class TXLPolicy(PreTrainedPolicy):
         pick = tiers[torch.arange(B), first]  # (B, M + S)
         best = torch.where(pick.any(-1), torch.where(pick, score, -torch.inf).argmax(-1),
                            torch.where(top, room, -torch.inf).argmax(-1))
-        best = torch.where(passes, 0, best)  # a lane whose greedy command passed keeps it (row 0)
-        return torch.cat([bins[torch.arange(B), best], greedy[:, 6:]], dim=-1)
+        # a lane whose greedy command passed keeps it
+        chosen = torch.where(passes[:, None], greedy[:, :6], bins[torch.arange(B), best])  # (B, 6)
+        return torch.cat([chosen, greedy[:, 6:]], dim=-1)
 
     @torch.no_grad()
     def step_logits(self, states: Tensor, images: Tensor | None = None) -> Tensor:

@@ -58,7 +58,7 @@ def drive(ctrl, env_cfg, seed: int, steps: int):
 @pytest.mark.parametrize("shield", [False, True])
 def test_ensemble_command_is_the_argmax_of_the_members_mean_probabilities(path_planning_policy, tmp_path, shield):
     a, b = path_planning_policy, perturbed_copy(path_planning_policy, tmp_path / "b")
-    acting = {"shield": shield}
+    acting = {"shield": shield, "decode": "argmax"}  # the rule below; the expected decoding: test_txl_decode.py
     env_cfg = policy_env_config(a)
     ens = EnsembleController([a, b], overrides=acting)
     # the rule written out, on fresh copies of both members fed the same readings
