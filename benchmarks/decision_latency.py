@@ -32,8 +32,10 @@ state width of the DelayedReach environment. Prints four tables:
    heading (`policy.kin_frame=base`: the state's points turned by -q1 first), and with the goal features and the
    autoregressive action head (`policy.action_head=autoregressive`: the 7 dimensions decided one after another),
    and with the goal features and chunks of 8 commands (`policy.chunk=8`: an 8x wider head, acting on the temporal
-   ensemble of the last 8 steps' predictions), and with the goal features and the collision shield (`policy.shield`): when the greedy command keeps the margin
-   (one capsule check) and when it does not (all 3^6 candidates checked), with the recipe's shield settings.
+   ensemble of the last 8 steps' predictions), and with those chunks decoded by the expected change
+   (`policy.decode=expected`), and with the goal features and the collision shield (`policy.shield`): when the
+   greedy command keeps the margin (one capsule check) and when it does not (all 3^6 candidates checked), with the
+   recipe's acting settings (its decoding included).
 """
 
 from __future__ import annotations
@@ -76,16 +78,19 @@ def recipe_shield() -> dict:
 def make_policy(state_dim: int, mem_len: int, camera_px: int = 0, sets: list[str] | None = None,
                 names: list[str] | None = None, kinematics: bool = False, goal: str = "",
                 gradient: bool = False, goal_step: float = 0.0, frame: str = "world",
-                head: str = "factorised", shield: dict | None = None, chunk: int = 1) -> TXLPolicy:
+                head: str = "factorised", shield: dict | None = None, chunk: int = 1,
+                decode: str = "argmax") -> TXLPolicy:
     """The default-size policy on random weights (seed 0); `sets` (with the state's channel `names`) adds the set
     encoder over those channel groups, `kinematics` the arm geometry of the joint targets (unit state ranges: the
     cost does not depend on them), `goal` its goal features for that channel prefix (policy.kin_goal), `gradient`
     the obstacles' clearance gradients (policy.kin_clearance_gradient), `goal_step` the goal's damped-least-squares
     step (policy.kin_goal_step), `frame` the frame its inputs are seen from (policy.kin_frame), `head` the action
     head (policy.action_head), `shield` the collision shield's fields over the recipe's (policy.shield; None = off),
-    `chunk` the commands predicted per step (policy.chunk, acting on their temporal ensemble)."""
+    `chunk` the commands predicted per step (policy.chunk, acting on their temporal ensemble), `decode` how the
+    probabilities become bins (policy.decode)."""
     from lerobot.configs.types import FeatureType, PolicyFeature
 
+    from armdata.actions import ActionConfig, CommandCodec
     from policies.txl.configuration_txl import (
         KIN_JOINTS,
         frame_channels_from_names,
@@ -103,11 +108,11 @@ def make_policy(state_dim: int, mem_len: int, camera_px: int = 0, sets: list[str
                kin_joint_index=[names.index(n) for n in KIN_JOINTS], kin_goal=goal,
                kin_goal_index=[names.index(f"{goal}.{c}") for c in "xyz"] if goal else [],
                kin_goal_step=goal_step, kin_clearance_gradient=gradient) if kinematics else {}
+    deltas = [float(x) for x in CommandCodec(ActionConfig()).deltas]
     if shield is not None:
-        from armdata.actions import ActionConfig, CommandCodec
-
-        kin.update({**recipe_shield(), **shield, "shield": True,
-                    "command_deltas": [float(x) for x in CommandCodec(ActionConfig()).deltas]})
+        kin.update({**recipe_shield(), **shield, "shield": True, "command_deltas": deltas})
+    if decode != "argmax":
+        kin.update(decode=decode, command_deltas=deltas)
     if frame == "base":
         pairs, angles = frame_channels_from_names(names)
         kin.update(kin_frame="base", kin_frame_pairs=pairs, kin_frame_angles=angles)
@@ -186,6 +191,7 @@ def set_table(episodes: int, steps: int = 150) -> None:
                 ("goal features, base frame", ["obstacle"], True, "goal_pos", False, 0.0, "base", fact),
                 ("goal features, AR head", ["obstacle"], True, "goal_pos", False, 0.0, "world", ar),
                 ("goal features, chunks of 8", ["obstacle"], True, "goal_pos", False, 0.0, "world", fact),
+                ("goal features, chunks of 8, expected", ["obstacle"], True, "goal_pos", False, 0.0, "world", fact),
                 # the shield checks the greedy command (the state's obstacles are empty: it always passes), or, with
                 # a 1 m margin nothing keeps, searches all 3^6 candidates every step
                 ("goal features + shield, pass", ["obstacle"], True, "goal_pos", False, 0.0, "world", fact),
@@ -193,10 +199,12 @@ def set_table(episodes: int, steps: int = 150) -> None:
     # pass: the margin alone decides (unstick off), so every decision is one check; search: the recipe's shield
     shields = {"goal features + shield, pass": {"shield_unstick": False},
                "goal features + shield, search": {"shield_margin": 0.99}}
-    chunks = {"goal features, chunks of 8": 8}  # 8 commands per step, acting on their temporal ensemble
+    chunks = {"goal features, chunks of 8": 8, "goal features, chunks of 8, expected": 8}  # temporal ensemble of 8
+    decodes = {"goal features, chunks of 8, expected": "expected"}  # the bins nearest the expected changes
     policies = {label: make_policy(len(names), TXLConfig.mem_len, sets=sets, names=names, kinematics=kin, goal=goal,
                                    gradient=grad, goal_step=step, frame=frame, head=head,
-                                   shield=shields.get(label), chunk=chunks.get(label, 1))
+                                   shield=shields.get(label), chunk=chunks.get(label, 1),
+                                   decode=decodes.get(label, "argmax"))
                 for label, sets, kin, goal, grad, step, frame, head in variants}
     xs = torch.rand(1, steps, len(names), generator=torch.Generator().manual_seed(3))
     batches = [{OBS_STATE: xs[:, t]} for t in range(steps)]
@@ -213,12 +221,12 @@ def set_table(episodes: int, steps: int = 150) -> None:
     n_set = len(policies["state + set encoder"].config.set_index)
     print(f"\nTable 4 - set encoder and arm geometry (PathPlanning state of {len(names)} channels, {n_set} obstacle "
           f"slots of 4, set_dim {TXLConfig.set_dim}); ms per decision over {episodes} episodes of {steps} steps")
-    print(f"{'variant':<46} | {'median':>7} {'p99':>7} | {'vs flat':>8}")
-    print("-" * 75)
+    print(f"{'variant':<52} | {'median':>7} {'p99':>7} | {'vs flat':>8}")
+    print("-" * 81)
     base = _stats(times["flat state"])[0]
     for label, ts in times.items():
         med, p99 = _stats(ts)
-        print(f"select_action, {label:<31} | {med:>7.3f} {p99:>7.3f} | {med / base:>7.2f}x")
+        print(f"select_action, {label:<37} | {med:>7.3f} {p99:>7.3f} | {med / base:>7.2f}x")
 
 
 def _stats(ts) -> tuple[float, float]:
