@@ -24,6 +24,7 @@ policy:
   dropout: 0.1
   dropatt: 0.0
   gating: residual            # or gru (GTrXL, gate_bias 2)
+  decode: expected            # acting: the bins nearest the expected changes (error diffusion): 391 -> 393 / 400
   cameras: []                 # dataset cameras whose frames the policy sees, e.g. [front] (datasets built with
                               # --camera.enabled=true); each passes a small CNN into image_dim features
   image_dim: 32
