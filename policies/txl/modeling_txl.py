@@ -379,9 +379,9 @@ class TXLPolicy(PreTrainedPolicy):
     def shielded_commands(self, states: Tensor, logits: Tensor, proposal: Tensor | None = None) -> Tensor:
         """The collision shield (config.shield): states (B, D), factorised logits (B, C) -> command bins (B, A).
 
-        The greedy command (the argmax, or `proposal` (B, A) when given: decode="expected"), unless its joint targets bring the arm's capsules within shield_margin of an obstacle.
-        Then the most likely (sum of the joints' log-probabilities) of the candidates that keep the margin, taken
-        in this order:
+        The greedy command (the argmax, or `proposal` (B, A) when given: decode="expected"), unless its joint targets
+        bring the arm's capsules within shield_margin of an obstacle. Then the most likely (sum of the joints'
+        log-probabilities) of the candidates that keep the margin, taken in this order:
           1. of the k^6 commands made of each joint's k most likely bins (k = shield_topk; holding the joint
              replaces the k-th when it is not among them), one that leads to joint targets not among the last
              shield_history ones (so not holding still: a memoryless policy in an unchanged state would ask for

@@ -8,7 +8,7 @@ import json
 import numpy as np
 import pytest
 import torch
-from policy_helpers import tiny_policy_config
+from policy_helpers import copy_folder, tiny_policy_config
 from test_txl_ensemble import drive
 from test_txl_shield import SHIELD, _config, _scene
 
@@ -105,8 +105,6 @@ def test_the_shield_checks_the_expected_command_and_keeps_it_when_it_has_room():
 
 
 def test_expected_decoding_drives_a_folder_and_an_ensemble(path_planning_policy, tmp_path):
-    from policy_helpers import copy_folder
-
     assert TXLController(path_planning_policy).policy.config.decode == "expected"  # the recipe's, saved
     twin = copy_folder(path_planning_policy, tmp_path / "twin")
     acting = {"shield": False, "decode": "expected"}
