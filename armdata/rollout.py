@@ -17,6 +17,15 @@ from armdata.constants import REWARD_TERM_NAMES
 CAMERAS = ("front", "wrist")
 
 
+@dataclass(frozen=True)
+class SkippedAttempt:
+    """An attempt `run_expert_episode(plans=...)` stopped right after the expert planned it: a kind of plan not
+    asked for. Planning is most of an attempt's cost, so the rejected ones cost little more than their plan."""
+
+    seed: int
+    plan: str
+
+
 @dataclass
 class Episode:
     seed: int
@@ -35,6 +44,7 @@ class Episode:
     success_flags: np.ndarray  # (T,) bool
     images: dict[str, np.ndarray] = field(default_factory=dict)  # camera -> (T, H, W, 3) uint8
     reason: str = ""  # why it failed, if it did
+    plan: str = ""  # how the expert planned it at reset (its `method`, one of its PLANS; "" if it has none)
 
     @property
     def length(self) -> int:
@@ -54,7 +64,7 @@ def _ask(controller, obs, env):
 def run_expert_episode(env_cfg: EnvConfig, seed: int, cameras: tuple[str, ...] = (),
                        image_size: tuple[int, int] = (96, 96), env=None, expert_noise: float = 0.0,
                        driver=None, expert_prob: float = 1.0, replan: bool = True,
-                       label: str = "expert", teacher=None) -> Episode:
+                       label: str = "expert", teacher=None, plans: tuple[str, ...] = ()) -> Episode | SkippedAttempt:
     """`expert_noise`: chance per joint and step that the executed command is one bin off the expert's (DART);
     `Episode.action` keeps the expert's label. Drawn from its own stream of `seed`.
 
@@ -65,7 +75,10 @@ def run_expert_episode(env_cfg: EnvConfig, seed: int, cameras: tuple[str, ...] =
     answer: the labels of the states the driver leads to. `label="driver"` (self-imitation): `Episode.action` is
     the executed command instead, and the expert is only asked on the steps it drives. `label="teacher"`: it is
     the answer of `teacher` (a controller like the driver's, e.g. the same policy with its shield), which sees
-    every observation."""
+    every observation.
+
+    `plans`: keep only scenes the expert plans with one of these kinds (its `PLANS`); any other returns a
+    `SkippedAttempt` without simulating a step. Empty: every scene."""
     from armdata.envs import make_env
     from armdata.experts import make_expert
 
@@ -89,8 +102,14 @@ def run_expert_episode(env_cfg: EnvConfig, seed: int, cameras: tuple[str, ...] =
         n_joints, n_bins = env.codec.n_joints, env.config.actions.bins
         obs, _ = env.reset(seed=seed)
         asks_expert = label == "expert" or expert_prob > 0.0
+        if plans and not asks_expert:
+            raise ValueError(f"plans={list(plans)!r} with label={label!r} and expert_prob={expert_prob}: the expert "
+                             "never plans these episodes, so there is no plan to filter by")
         if asks_expert:
             expert.reset()
+        plan = str(getattr(expert, "method", "")) if asks_expert and expert.PLANS else ""
+        if plans and plan not in plans:
+            return SkippedAttempt(seed=seed, plan=plan)
         d = env.physics.data
         rec: dict[str, list] = {k: [] for k in ("sensors", "qpos", "qvel", "mocap", "action", "target", "reward",
                                                 "terms", "success")}
@@ -137,7 +156,7 @@ def run_expert_episode(env_cfg: EnvConfig, seed: int, cameras: tuple[str, ...] =
             joint_target=np.array(rec["target"], np.float32), reward=np.array(rec["reward"], np.float32),
             reward_terms=np.array(rec["terms"], np.float32).reshape(T, len(REWARD_TERM_NAMES)), done=done,
             success_flags=np.array(rec["success"], bool),
-            images={c: np.stack(v) for c, v in images.items()}, reason=info.get("reason", ""))
+            images={c: np.stack(v) for c, v in images.items()}, reason=info.get("reason", ""), plan=plan)
     finally:
         if own:
             env.close()

@@ -52,6 +52,7 @@ Build the LeRobot v3 dataset(s) a recipe describes (recipes/*.yaml). Any recipe 
   --env.task.delay_s=60 --env.sensors.noise_std=0.02 --cleaning.outliers=drop --camera.enabled=true
   --expert_noise=0.1 (DART)   --dagger.policy=out/policy --dagger.expert_prob=0.3 (DAgger: the policy drives)
   --dagger.label=driver --dagger.acting='{shield: true}' (self-imitation: its own successful episodes, shielded)
+  --plans=[detour,rrt] --max_attempts=2000 (only the scenes the expert plans so; the others stop once planned)
 The default output is datasets/<name>/. An interrupted build resumes when rerun with the same command."""
 
 
@@ -121,10 +122,11 @@ def _controller(policy: str, acting: dict):
 
 def simulate_attempt(store_dir: str, env_cfg, seed_base: int, expert_noise: float, dagger: DaggerConfig | None,
                      attempt: int, cameras: tuple[str, ...], image_size: tuple[int, int], fps: int,
-                     video: dict | None) -> tuple[int, bool, int]:
+                     video: dict | None, plans: tuple[str, ...] = ()) -> tuple[int, bool, int]:
     """Simulate and stage one attempt (the expert's, or with an active `dagger` the policy's, labelled by the
-    expert or by itself); returns (attempt, success, length)."""
-    from armdata.rollout import episode_seed, run_expert_episode
+    expert or by itself; with `plans`, only a scene planned with one of those kinds); returns (attempt, success,
+    length)."""
+    from armdata.rollout import SkippedAttempt, episode_seed, run_expert_episode
 
     dagger_kw = {}
     if dagger:
@@ -132,8 +134,9 @@ def simulate_attempt(store_dir: str, env_cfg, seed_base: int, expert_noise: floa
         dagger_kw = dict(driver=_controller(dagger.policy, dagger.acting), expert_prob=float(dagger.expert_prob),
                          replan=dagger.replan, label=dagger.label, teacher=teacher)
     ep = run_expert_episode(env_cfg, episode_seed(seed_base, attempt), cameras=cameras, image_size=image_size,
-                            expert_noise=expert_noise, **dagger_kw)
-    staged = EpisodeStore(Path(store_dir)).save(attempt, ep, fps, video)
+                            expert_noise=expert_noise, plans=plans, **dagger_kw)
+    store = EpisodeStore(Path(store_dir))
+    staged = store.skip(attempt, ep) if isinstance(ep, SkippedAttempt) else store.save(attempt, ep, fps, video)
     return attempt, staged.success, staged.length
 
 
@@ -182,7 +185,12 @@ def simulate(recipe: RecipeConfig, store: EpisodeStore, *, progress: bool = True
     target, limit = recipe.episodes, recipe.attempts_limit
 
     def kept(a: int) -> bool:
+        if done[a].skipped:
+            return False
         return recipe.keep_failed or (recipe.dagger.active and recipe.dagger.label != "driver") or done[a].success
+
+    def tried() -> list[StagedEpisode]:  # the attempts simulated to the end
+        return [e for e in done.values() if not e.skipped]
 
     def selection() -> list[int] | None:
         sel = []
@@ -200,6 +208,7 @@ def simulate(recipe: RecipeConfig, store: EpisodeStore, *, progress: bool = True
     image_size = (recipe.camera.width, recipe.camera.height)
     dagger = recipe.dagger if recipe.dagger.active else None
     args = (str(store.directory), recipe.env, recipe.seed, float(recipe.expert_noise), dagger)
+    plans = tuple(recipe.plans)
     video = None
     if cameras:
         from armdata.dataset.video import encoder_settings
@@ -208,6 +217,7 @@ def simulate(recipe: RecipeConfig, store: EpisodeStore, *, progress: bool = True
     pending: dict[cf.Future, int] = {}
     bar = _progress(target, min(target, sum(kept(a) for a in done)), progress)
     t0, n_new = time.monotonic(), 0
+    n_skipped_before = sum(e.skipped for e in done.values())
 
     def needed(a: int) -> bool:  # could attempt `a` still be among the first `target` kept ones?
         ahead = sum(1 for b in done if b < a and kept(b)) + sum(1 for b in pending.values() if b < a)
@@ -220,15 +230,21 @@ def simulate(recipe: RecipeConfig, store: EpisodeStore, *, progress: bool = True
             for a in candidates:
                 if len(pending) >= 2 * workers or not needed(a):
                     break
-                pending[executor.submit(simulate_attempt, *args, a, cameras, image_size, recipe.fps, video)] = a
+                pending[executor.submit(simulate_attempt, *args, a, cameras, image_size, recipe.fps, video,
+                                        plans)] = a
             if not pending:
-                n_ok = sum(done[a].success for a in done)
-                why = Counter(done[a].reason for a in done if not done[a].success).most_common()
+                ran = tried()
+                n_ok = sum(e.success for e in ran)
+                why = Counter(e.reason for e in ran if not e.success).most_common()
                 who = "the driver" if recipe.dagger.active else "the expert"
+                skipped = Counter(e.plan for e in done.values() if e.skipped)
+                left_out = (f"; {sum(skipped.values())} attempts skipped as planned "
+                            f"{', '.join(f'{p} x{n}' for p, n in skipped.most_common())}, not one of "
+                            f"plans={recipe.plans}" if skipped else "")
                 raise BuildError(
                     f"only {len(sel or [])} of the {target} episodes asked for: {who} succeeded in {n_ok} of "
-                    f"{len(done)} attempts (max_attempts={limit}; failures: "
-                    f"{', '.join(f'{r} x{n}' for r, n in why)}). Raise --max_attempts, or pass "
+                    f"{len(ran)} attempts (max_attempts={limit}; failures: "
+                    f"{', '.join(f'{r} x{n}' for r, n in why)}{left_out}). Raise --max_attempts, or pass "
                     "--keep_failed=true to keep failed episodes (marked as failed)")
             finished, _ = cf.wait(list(pending), return_when=cf.FIRST_COMPLETED)
             for f in finished:
@@ -238,8 +254,11 @@ def simulate(recipe: RecipeConfig, store: EpisodeStore, *, progress: bool = True
                 n_new += 1
                 n_kept = min(target, sum(kept(b) for b in done))
                 bar.update(n_kept - bar.n)
-                n_ok = sum(done[b].success for b in done)
-                bar.set_postfix_str(f"tried {len(done)}, expert success {n_ok / len(done):.0%}", refresh=True)
+                ran = tried()
+                n_ok = sum(e.success for e in ran)
+                rate = f"expert success {n_ok / len(ran):.0%}" if ran else "no plan kept yet"
+                skips = f", {len(done) - len(ran)} skipped by plan" if len(ran) < len(done) else ""
+                bar.set_postfix_str(f"tried {len(done)}{skips}, {rate}", refresh=True)
     except BaseException:
         for f in pending:
             f.cancel()
@@ -250,8 +269,10 @@ def simulate(recipe: RecipeConfig, store: EpisodeStore, *, progress: bool = True
         bar.close()
     if n_new and progress:
         dt = time.monotonic() - t0
-        print(f"simulated {n_new} episodes in {dt:.1f} s ({n_new / dt:.2f} episodes/s, {workers} workers)",
-              file=sys.stderr)
+        n_skip = sum(done[a].skipped for a in done) - n_skipped_before
+        only = f" (and planned {n_skip} more, whose plans were not asked for)" if n_skip else ""
+        print(f"simulated {n_new - n_skip} episodes{only} in {dt:.1f} s ({n_new / dt:.2f} {'attempts' if n_skip else 'episodes'}/s, "
+              f"{workers} workers)", file=sys.stderr)
     return [done[a] for a in sel]
 
 
@@ -295,6 +316,9 @@ def dataset_card(recipe: RecipeConfig, episodes: list[StagedEpisode], attempts: 
         driver = (f"{kind}: policy `{dg.policy}`{acting} drives (the expert's command with chance {dg.expert_prob}); "
                   f"`action` is {labels}; \"expert success\" below is the driven episodes' success")
     dropped = ", ".join(report.dropped) or "none"
+    kinds = Counter(e.plan for e in episodes if e.plan)
+    plans = (f"{', '.join(f'{p} {n}' for p, n in kinds.most_common())}"
+             + (f" (only these kinds kept: `plans={recipe.plans}`)" if recipe.plans else "") if kinds else "")
     return f"""Scripted-expert demonstrations of the **{recipe.task}** task ("{episodes[0].task}") for a 6-joint \
 arm simulated in MuJoCo, built by `armdata build` from a recipe.
 
@@ -303,7 +327,7 @@ arm simulated in MuJoCo, built by `armdata build` from a recipe.
 | episodes | {len(episodes)} ({frames} frames at {recipe.fps} fps) |
 | expert success | {successes} of {attempts} attempts; {failed} failed episodes kept (`keep_failed={recipe.keep_failed}`) |
 | driver | {driver} |
-| cameras | {cams} |
+{f"| the expert's plans | {plans} |" + chr(10) if plans else ""}| cameras | {cams} |
 | `observation.state` | {len(names_out)} cleaned, min-max normalised sensor channels in [0, 1] (paper 3.1) |
 | dropped channels | {dropped} |
 | recipe hash | `{recipe_hash(recipe)}` |
@@ -312,7 +336,8 @@ Per frame: `observation.state` (cleaned), `observation.sensors` (raw readings, N
 `sim.qvel` / `sim.mocap_pos` (float64 on disk, for exact replay; LeRobot hands them out as float32, so read the
 parquet files for replay), `action` (discrete command bins per joint, gripper last), `command.joint_target`,
 `next.reward`, `next.reward_terms`, `next.done`, `next.success`, the task string.
-Each episode's row in `meta/episodes` also has `seed`, `attempt` and `expert_success`.
+Each episode's row in `meta/episodes` also has `seed`, `attempt` and `expert_success`{
+", and `expert_plan` (how the expert planned it at reset)" if plans else ""}.
 
 ```python
 from lerobot.datasets import LeRobotDataset
@@ -337,6 +362,8 @@ def behaviour_key(recipe: RecipeConfig) -> dict:
     out: dict = {}
     if recipe.expert_noise:
         out["expert_noise"] = float(recipe.expert_noise)
+    if recipe.plans:  # a filtered build stages skip records where an unfiltered one has episodes
+        out["plans"] = sorted(recipe.plans)
     if recipe.dagger.active:
         out["dagger"] = {"policy": policy_fingerprint(recipe.dagger.policy),
                          "expert_prob": float(recipe.dagger.expert_prob)}
@@ -433,7 +460,8 @@ def build(recipe: RecipeConfig, *, progress: bool = True) -> Path:
 
         done = store.finished()
         last = episodes[-1].attempt
-        attempts = [done[a] for a in range(last + 1)]
+        attempts = [done[a] for a in range(last + 1) if not done[a].skipped]
+        skipped = Counter(done[a].plan for a in range(last + 1) if done[a].skipped)
 
         stats, report = fit_cleaning(recipe.cleaning, [e.arrays()["sensors"] for e in episodes],
                                      episodes[0].sensor_names)
@@ -446,10 +474,12 @@ def build(recipe: RecipeConfig, *, progress: bool = True) -> Path:
             "simulation_key": key,
             **provenance(),
             "episodes": [{"episode_index": i, "attempt": e.attempt, "seed": e.seed, "success": e.success,
-                          "length": e.length, **({"reason": e.reason} if not e.success else {})}
+                          "length": e.length, **({"plan": e.plan} if e.plan else {}),
+                          **({"reason": e.reason} if not e.success else {})}
                          for i, e in enumerate(episodes)],
             "attempts": {"total": len(attempts), "succeeded": sum(e.success for e in attempts),
-                         "failure_reasons": dict(Counter(e.reason for e in attempts if not e.success))},
+                         "failure_reasons": dict(Counter(e.reason for e in attempts if not e.success)),
+                         **({"skipped_plans": dict(skipped)} if skipped else {})},
             "features": {OBS_STATE: stats.names_out, OBS_SENSORS: episodes[0].sensor_names},
             "cleaning": {"config": dataclasses.asdict(recipe.cleaning), "stats": stats.to_dict(),
                          "report": report.to_dict()},

@@ -126,6 +126,10 @@ class RecipeConfig:
     # kept whatever its outcome (the states before a failure are the ones worth labelling)
     dagger: DaggerConfig = field(default_factory=DaggerConfig)
     max_attempts: int = 0  # expert episodes to try at most (0 = 3 x episodes + 10)
+    # keep only the scenes the expert plans with one of these kinds of plan (its PLANS; PathPlanning: cartesian,
+    # direct, detour, rrt, field, none), e.g. [detour, rrt] for more of the scenes a policy finds hardest; the
+    # others stop once planned. [] keeps every scene
+    plans: list[str] = field(default_factory=list)
     cleaning: CleaningConfig = field(default_factory=CleaningConfig)
     camera: CameraConfig = field(default_factory=CameraConfig)
     workers: int = 0  # simulation processes (0 = all cores); the dataset does not depend on it
@@ -152,6 +156,23 @@ class RecipeConfig:
                                        is not None), "repo_id", self.repo_id, "'owner/name', e.g. local/grasp")
         check(float(self.env.sim.control_hz).is_integer(), "env.sim.control_hz", self.env.sim.control_hz,
               "an integer rate (the dataset's fps)")
+        self._check_plans()
+
+    def _check_plans(self) -> None:
+        plans = self.plans
+        check(isinstance(plans, list) and all(isinstance(p, str) for p in plans), "plans", plans,
+              "a list of plan kinds, e.g. [detour, rrt], or [] for every scene")
+        if not plans:
+            return
+        from armdata.experts import EXPERTS  # the simulator: only when asked
+
+        kinds = EXPERTS[self.env.task.name].PLANS if self.env.task.name in EXPERTS else ()
+        check(bool(kinds), "plans", plans, f"[] for the {self.env.task.name} task: its expert has one kind of plan")
+        bad = [p for p in plans if p not in kinds]
+        check(not bad, "plans", plans, f"kinds of the {self.env.task.name} expert's plans: {', '.join(kinds)}"
+              + (f" ({', '.join(map(repr, bad))} is not one)" if bad else ""))
+        check(not self.dagger.active, "plans", plans,
+              "[] with dagger.policy set (a DAgger build keeps every attempt the policy drives)")
 
     # --- derived -----------------------------------------------------------------------------------------------
     @property
@@ -213,6 +234,8 @@ def recipe_hash(cfg: RecipeConfig | dict) -> str:
     from before it existed stay the same)."""
     d = recipe_to_dict(cfg) if isinstance(cfg, RecipeConfig) else cfg
     d = {k: v for k, v in d.items() if k not in _NOT_HASHED}
+    if not d.get("plans"):  # every scene: the hashes of datasets from before `plans` existed stay the same
+        d.pop("plans", None)
     dagger = d.pop("dagger", None) or {}
     # defaults are left out: hashes of DAgger datasets from before these options stay the same
     for key, default in (("replan", True), ("label", "expert"), ("acting", {}), ("teacher", None),

@@ -3,7 +3,8 @@
 Layout: `<root>.partial/<simulation key>/ep-<attempt:06d>/` holding `arrays.pkl` (every per-frame array of the
 Episode and its LeRobot-style stats, computed here in parallel rather than in the writer; a pickle, because
 parsing ten .npy headers costs more than writing the whole episode to the dataset), one `<camera>.mp4` per camera (encoded by the worker that simulated the episode, with LeRobot's default
-encoder settings) and `meta.json` (seed, task, success, length, per-camera image stats).
+encoder settings) and `meta.json` (seed, task, success, length, the expert's plan, per-camera image stats). An
+attempt whose kind of plan the recipe's `plans` leaves out has a `meta.json` only (`skipped`).
 
 An episode directory is written under a temporary name and renamed into place, so it is either complete or
 absent: a `kill -9` at any moment loses at most the episodes in flight. The simulation key hashes everything that
@@ -82,6 +83,8 @@ class StagedEpisode:
     image_shapes: dict[str, tuple[int, int]]  # camera -> (height, width)
     image_stats: dict[str, dict]  # camera -> LeRobot image stats (lists, in [0, 1], shape (3, 1, 1))
     directory: Path
+    plan: str = ""  # how the expert planned it at reset ("" for an expert with one kind of plan)
+    skipped: bool = False  # stopped after planning: a kind of plan the recipe's `plans` leaves out (no frames)
 
     def load(self) -> tuple[dict[str, np.ndarray], dict[str, dict[str, np.ndarray]]]:
         """(arrays, stats): every array, and `frame_stats` of each and of timestamp and frame_index."""
@@ -118,7 +121,7 @@ class EpisodeStore:
                              reason=m["reason"], length=m["length"], sensor_names=m["sensor_names"],
                              videos={c: d / f"{c}.mp4" for c in m["cameras"]}, image_stats=m["image_stats"],
                              image_shapes={c: tuple(hw) for c, hw in m["image_shapes"].items()},
-                             directory=d)
+                             directory=d, plan=m.get("plan", ""), skipped=m.get("skipped", False))
 
     def save(self, attempt: int, episode, fps: int, video: dict | None = None) -> StagedEpisode:
         """Write `episode` (an armdata.rollout.Episode) atomically; `video`: encoder settings for its cameras."""
@@ -146,19 +149,39 @@ class EpisodeStore:
                     "length": int(len(episode.action)),
                     "sensor_names": list(episode.sensor_names), "cameras": list(episode.images),
                     "image_shapes": {c: list(v.shape[1:3]) for c, v in episode.images.items()},
-                    "image_stats": image_stats}
+                    "image_stats": image_stats, "plan": episode.plan}
             (tmp / "meta.json").write_text(json.dumps(meta))
-            final = self._dir(attempt)
-            try:
-                os.rename(tmp, final)
-            except OSError:
-                if not (final / "meta.json").is_file():  # a stale incomplete copy cannot exist; re-raise
-                    raise
-                shutil.rmtree(tmp)  # another process staged the same (identical) episode first
+            self._publish(tmp, attempt)
         except BaseException:
             shutil.rmtree(tmp, ignore_errors=True)
             raise
         return self._load(self._dir(attempt))
+
+    def skip(self, attempt: int, skipped) -> StagedEpisode:
+        """Record an attempt stopped after planning (an armdata.rollout.SkippedAttempt), so that a resumed build
+        does not plan it again; it has no frames and is never kept."""
+        self.directory.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=f".tmp-ep-{attempt:06d}-", dir=self.directory))
+        try:
+            meta = {"attempt": attempt, "seed": int(skipped.seed), "task": "", "success": False,
+                    "reason": f"plan {skipped.plan!r} not asked for", "length": 0, "sensor_names": [],
+                    "cameras": [], "image_shapes": {}, "image_stats": {}, "plan": skipped.plan, "skipped": True}
+            (tmp / "meta.json").write_text(json.dumps(meta))
+            self._publish(tmp, attempt)
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
+        return self._load(self._dir(attempt))
+
+    def _publish(self, tmp: Path, attempt: int) -> None:
+        """Rename a complete temporary episode directory into place (atomic)."""
+        final = self._dir(attempt)
+        try:
+            os.rename(tmp, final)
+        except OSError:
+            if not (final / "meta.json").is_file():  # a stale incomplete copy cannot exist; re-raise
+                raise
+            shutil.rmtree(tmp)  # another process staged the same (identical) episode first
 
     def remove(self) -> None:
         shutil.rmtree(self.directory, ignore_errors=True)

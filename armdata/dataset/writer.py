@@ -234,9 +234,11 @@ def write_dataset(out: Path, episodes: Sequence[StagedEpisode], cleaning: Cleani
     # meta/episodes, tasks, info, stats
     ep_path = out / DEFAULT_EPISODES_PATH.format(chunk_index=0, file_index=0)
     ep_path.parent.mkdir(parents=True, exist_ok=True)
-    # LeRobot's column order (index columns, videos/, stats/, meta/), then ours: seed, attempt, expert_success
+    # LeRobot's column order (index columns, videos/, stats/, meta/), then ours: seed, attempt, expert_success and,
+    # for an expert with several kinds of plan, expert_plan
+    planned = any(getattr(ep, "plan", "") for ep in episodes)
     table = [{**r, **v, **st, "meta/episodes/chunk_index": 0, "meta/episodes/file_index": 0, "seed": ep.seed,
-              "attempt": ep.attempt, "expert_success": ep.success}
+              "attempt": ep.attempt, "expert_success": ep.success, **({"expert_plan": ep.plan} if planned else {})}
              for r, v, st, ep in zip(rows, video_cols, stats_cols, episodes, strict=True)]
     pq.write_table(pa.Table.from_pylist(table), ep_path)
 

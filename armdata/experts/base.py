@@ -16,6 +16,10 @@ from armdata.envs.base import ArmEnv
 
 
 class Expert(abc.ABC):
+    # the kinds of plan `reset()` can make, read from `self.method` after it (a build can keep some kinds only:
+    # the recipe's `plans`); empty for an expert with one kind of plan
+    PLANS: tuple[str, ...] = ()
+
     def __init__(self, env: ArmEnv):
         self.env = env
         self.codec = env.codec

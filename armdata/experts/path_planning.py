@@ -105,13 +105,15 @@ CRUISE = 0.03  # rad per control step: point-to-point motion moves joints at the
 
 
 class PathPlanningExpert(Expert):
+    PLANS = ("cartesian", "direct", "detour", "rrt", "field", "none")
+
     def __init__(self, env: PathPlanningEnv):
         super().__init__(env)
         self.checker = ValidityChecker(env.physics, MARGINS[0], n_spheres=len(env.physics.obstacle_geoms))
         self.ik = IKSolver(env.physics)
         self.plan: np.ndarray = np.zeros((1, 6))  # (T, 6) command target per control step
         self.margin = np.nan  # the margin the plan keeps (nan: no plan)
-        self.method = "none"  # how the plan was made: "direct", "detour", "rrt" or "none"
+        self.method = "none"  # how the plan was made: one of PLANS ("none": no plan at any margin)
         self.waypoints: np.ndarray | None = None  # ptp plans: the joint waypoints the commands head for
         self.wp = 0  # index of the waypoint being approached
         self.cruise = float(self.codec.deltas[self.codec.deltas <= CRUISE + 1e-12].max())
