@@ -106,6 +106,38 @@ def test_failed_expert_episodes_are_excluded_or_kept_and_marked(tmp_path, capsys
     assert "0 of 3 attempts" not in (tmp_path / "b/README.md").read_text()
 
 
+def test_plans_keep_the_scenes_planned_so_with_the_frames_an_unfiltered_build_gives_them(tmp_path):
+    # short episodes; the filtered build must keep exactly the first attempts of the unfiltered one with those plans
+    task = {"type": "path_planning", "max_seconds": 6.0}
+    recipe = write_recipe(tmp_path, "pp", task, episodes=6, keep_failed=True)
+    build_ok(recipe, f"--root={tmp_path / 'all'}")
+    meta_all = json.loads((tmp_path / "all" / ARMDATA_META).read_text())
+    plans_all = [e["plan"] for e in meta_all["episodes"]]
+    assert set(plans_all) <= {"cartesian", "direct", "detour", "rrt", "none"}
+    # at 6 s most of these scenes are RRT plans (the budget); keep a kind the first attempt does not have
+    want = next(p for p in plans_all if p != plans_all[0])
+    n = min(2, plans_all.count(want))
+    build_ok(recipe, f"--root={tmp_path / 'some'}", f"--plans=[{want}]", f"--episodes={n}")
+    meta = json.loads((tmp_path / "some" / ARMDATA_META).read_text())
+    first = [e for e in meta_all["episodes"] if e["plan"] == want][:n]
+    assert [(e["attempt"], e["seed"], e["plan"]) for e in meta["episodes"]] == \
+        [(e["attempt"], e["seed"], e["plan"]) for e in first]
+    skipped = {p: sum(e["plan"] == p and e["attempt"] < first[-1]["attempt"] for e in meta_all["episodes"])
+               for p in set(plans_all) - {want}}
+    assert meta["attempts"]["skipped_plans"] == {p: k for p, k in skipped.items() if k} != {}
+    assert meta["attempts"]["total"] == n  # the attempts simulated, not those stopped once planned
+    cols = ["action", "command.joint_target", "episode_index"]
+    a = pq.read_table(tmp_path / "all/data/chunk-000/file-000.parquet", columns=cols).to_pandas()
+    b = pq.read_table(tmp_path / "some/data/chunk-000/file-000.parquet", columns=cols).to_pandas()
+    for new_index, e in enumerate(first):
+        ea, eb = a[a.episode_index == e["episode_index"]], b[b.episode_index == new_index]
+        assert np.array_equal(np.stack(ea["action"]), np.stack(eb["action"]))
+        assert np.array_equal(np.stack(ea["command.joint_target"]), np.stack(eb["command.joint_target"]))
+    t = pq.read_table(tmp_path / "some/meta/episodes/chunk-000/file-000.parquet")
+    assert t.column("expert_plan").to_pylist() == [want] * n
+    assert f"plans=['{want}']" in (tmp_path / "some/README.md").read_text()
+
+
 def test_camera_frames_in_the_dataset_are_the_rendered_ones(video_dataset):
     from lerobot.datasets import LeRobotDataset
 

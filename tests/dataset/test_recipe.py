@@ -117,11 +117,24 @@ def test_unknown_command_line_options_suggest_the_closest(capsys, no_simulation)
     ("--expert_noise=0.7", ["expert_noise=0.7", "0..0.5"]),
     ("--dagger.expert_prob=1.5", ["dagger.expert_prob=1.5", "0..1"]),
     ("--env.task.type=walk", ["walk", "grasp", "delayed_reach"]),
+    ("--plans=[detour]", ["plans=['detour']", "[] for the grasp task"]),
 ])
 def test_wrong_types_and_out_of_range_values_name_field_value_and_allowed(arg, words, capsys, no_simulation):
     err = _error(capsys, [str(RECIPES / "grasp.yaml"), arg])
     for w in words:
         assert w in err, err
+
+
+def test_plans_name_the_experts_kinds_and_leave_older_hashes_as_they_were(capsys, no_simulation):
+    pp = RECIPES / "path_planning.yaml"
+    err = _error(capsys, [str(pp), "--plans=[detour,sideways]"])
+    assert "plans=['detour', 'sideways']" in err and "cartesian, direct, detour, rrt" in err and "'sideways'" in err
+    err = _error(capsys, [str(pp), "--plans=[detour]", "--dagger.policy=out/p"])
+    assert "plans=['detour']" in err and "dagger.policy" in err
+    a, b = parse_recipe(pp), parse_recipe(pp, ["--plans=[detour,rrt]"])
+    assert b.plans == ["detour", "rrt"] and recipe_hash(a) != recipe_hash(b)
+    d = recipe_to_dict(a)  # every scene: hashes of datasets built before `plans` existed hold
+    assert d["plans"] == [] and recipe_hash({k: v for k, v in d.items() if k != "plans"}) == recipe_hash(a)
 
 
 def test_a_missing_recipe_file_is_named(tmp_path, capsys, no_simulation):

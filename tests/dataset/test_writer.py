@@ -39,6 +39,7 @@ class HandMadeEpisode:
     seed: int
     length: int
     images: dict = field(default_factory=dict)
+    plan: str = ""
 
     def __post_init__(self):
         T, rng = self.length, np.random.default_rng(self.seed)
@@ -68,11 +69,11 @@ def frame_image(k: int, h=32, w=48) -> np.ndarray:
     return img
 
 
-def write_hand_made(tmp_path, lengths, cameras=(), **writer_kw):
+def write_hand_made(tmp_path, lengths, cameras=(), plans=None, **writer_kw):
     store = EpisodeStore(tmp_path / "staging")
     staged = []
     for i, T in enumerate(lengths):
-        ep = HandMadeEpisode(seed=i, length=T,
+        ep = HandMadeEpisode(seed=i, length=T, plan=plans[i] if plans else "",
                              images={c: np.stack([frame_image(k + 100 * i) for k in range(T)]) for c in cameras})
         staged.append(store.save(i, ep, fps=10, video=encoder_settings() if cameras else None))
     stats, report = fit_cleaning(CleaningConfig(), [s.arrays()["sensors"] for s in staged], staged[0].sensor_names)
@@ -203,6 +204,12 @@ def test_episode_metadata_carries_seed_attempt_and_expert_success(tmp_path):
     assert t.column("attempt").to_pylist() == [0, 1]
     assert (root / "README.md").read_text().startswith("---")
     assert json.loads((root / ARMDATA_META).read_text())["task"] == "reach"
+    assert "expert_plan" not in t.column_names  # an expert with one kind of plan adds no column
+    root, _, _ = write_hand_made(tmp_path / "planned", [4, 4], plans=["detour", "cartesian"])
+    t = pq.read_table(root / "meta/episodes/chunk-000/file-000.parquet")
+    assert t.column("expert_plan").to_pylist() == ["detour", "cartesian"]
+    ds = LeRobotDataset("local/test", root=root, episode_filter=lambda ep: ep["expert_plan"] == "cartesian")
+    assert ds.num_episodes == 1 and len(ds) == 4
 
 
 def test_image_stats_sample_and_summarise_like_lerobot():
