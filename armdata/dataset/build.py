@@ -271,8 +271,9 @@ def simulate(recipe: RecipeConfig, store: EpisodeStore, *, progress: bool = True
         dt = time.monotonic() - t0
         n_skip = sum(done[a].skipped for a in done) - n_skipped_before
         only = f" (and planned {n_skip} more, whose plans were not asked for)" if n_skip else ""
-        print(f"simulated {n_new - n_skip} episodes{only} in {dt:.1f} s ({n_new / dt:.2f} {'attempts' if n_skip else 'episodes'}/s, "
-              f"{workers} workers)", file=sys.stderr)
+        unit = "attempts" if n_skip else "episodes"
+        print(f"simulated {n_new - n_skip} episodes{only} in {dt:.1f} s ({n_new / dt:.2f} {unit}/s, {workers} workers)",
+              file=sys.stderr)
     return [done[a] for a in sel]
 
 

@@ -169,8 +169,8 @@ class RecipeConfig:
         kinds = EXPERTS[self.env.task.name].PLANS if self.env.task.name in EXPERTS else ()
         check(bool(kinds), "plans", plans, f"[] for the {self.env.task.name} task: its expert has one kind of plan")
         bad = [p for p in plans if p not in kinds]
-        check(not bad, "plans", plans, f"kinds of the {self.env.task.name} expert's plans: {', '.join(kinds)}"
-              + (f" ({', '.join(map(repr, bad))} is not one)" if bad else ""))
+        check(not bad, "plans", plans, f"kinds of the {self.env.task.name} expert's plans: {', '.join(kinds)} "
+              f"({', '.join(map(repr, bad))} is not one)")
         check(not self.dagger.active, "plans", plans,
               "[] with dagger.policy set (a DAgger build keeps every attempt the policy drives)")
 
