@@ -106,7 +106,7 @@ def test_failed_expert_episodes_are_excluded_or_kept_and_marked(tmp_path, capsys
     assert "0 of 3 attempts" not in (tmp_path / "b/README.md").read_text()
 
 
-def test_plans_keep_the_scenes_planned_so_with_the_frames_an_unfiltered_build_gives_them(tmp_path):
+def test_plans_keep_the_scenes_planned_so_with_the_frames_an_unfiltered_build_gives_them(tmp_path, capsys):
     # short episodes; the filtered build must keep exactly the first attempts of the unfiltered one with those plans
     task = {"type": "path_planning", "max_seconds": 6.0}
     recipe = write_recipe(tmp_path, "pp", task, episodes=6, keep_failed=True)
@@ -117,9 +117,19 @@ def test_plans_keep_the_scenes_planned_so_with_the_frames_an_unfiltered_build_gi
     # at 6 s most of these scenes are RRT plans (the budget); keep a kind the first attempt does not have
     want = next(p for p in plans_all if p != plans_all[0])
     n = min(2, plans_all.count(want))
-    build_ok(recipe, f"--root={tmp_path / 'some'}", f"--plans=[{want}]", f"--episodes={n}")
-    meta = json.loads((tmp_path / "some" / ARMDATA_META).read_text())
     first = [e for e in meta_all["episodes"] if e["plan"] == want][:n]
+    # too few attempts: the error counts the skipped ones; the rerun plans none of them again
+    k = first[0]["attempt"]
+    capsys.readouterr()
+    assert main([str(recipe), f"--root={tmp_path / 'some'}", f"--plans=[{want}]", "--episodes=1",
+                 f"--max_attempts={k}"]) == 1
+    err = capsys.readouterr().err
+    assert "only 0 of the 1 episodes" in err and f"{k} attempts skipped as planned" in err, err
+    build_ok(recipe, f"--root={tmp_path / 'some'}", f"--plans=[{want}]", f"--episodes={n}")
+    new_skips = sum(e["plan"] != want for e in meta_all["episodes"] if k <= e["attempt"] < first[-1]["attempt"])
+    planned_more = f" (and planned {new_skips} more" if new_skips else " in "
+    assert f"simulated {n} episodes{planned_more}" in capsys.readouterr().err
+    meta = json.loads((tmp_path / "some" / ARMDATA_META).read_text())
     assert [(e["attempt"], e["seed"], e["plan"]) for e in meta["episodes"]] == \
         [(e["attempt"], e["seed"], e["plan"]) for e in first]
     skipped = {p: sum(e["plan"] == p and e["attempt"] < first[-1]["attempt"] for e in meta_all["episodes"])
