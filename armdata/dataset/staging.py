@@ -14,6 +14,7 @@ reused for a different recipe or simulator.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
@@ -125,9 +126,7 @@ class EpisodeStore:
 
     def save(self, attempt: int, episode, fps: int, video: dict | None = None) -> StagedEpisode:
         """Write `episode` (an armdata.rollout.Episode) atomically; `video`: encoder settings for its cameras."""
-        self.directory.mkdir(parents=True, exist_ok=True)
-        tmp = Path(tempfile.mkdtemp(prefix=f".tmp-ep-{attempt:06d}-", dir=self.directory))
-        try:
+        with self._writing(attempt) as tmp:
             arrays = {k: np.asarray(getattr(episode, k)) for k in ARRAY_FIELDS}
             T = len(arrays["action"])
             stats = {k: frame_stats(v) for k, v in arrays.items()}  # here, in parallel, not in the writer
@@ -151,37 +150,36 @@ class EpisodeStore:
                     "image_shapes": {c: list(v.shape[1:3]) for c, v in episode.images.items()},
                     "image_stats": image_stats, "plan": episode.plan}
             (tmp / "meta.json").write_text(json.dumps(meta))
-            self._publish(tmp, attempt)
-        except BaseException:
-            shutil.rmtree(tmp, ignore_errors=True)
-            raise
         return self._load(self._dir(attempt))
 
     def skip(self, attempt: int, skipped) -> StagedEpisode:
         """Record an attempt stopped after planning (an armdata.rollout.SkippedAttempt), so that a resumed build
         does not plan it again; it has no frames and is never kept."""
-        self.directory.mkdir(parents=True, exist_ok=True)
-        tmp = Path(tempfile.mkdtemp(prefix=f".tmp-ep-{attempt:06d}-", dir=self.directory))
-        try:
+        with self._writing(attempt) as tmp:
             meta = {"attempt": attempt, "seed": int(skipped.seed), "task": "", "success": False,
                     "reason": f"plan {skipped.plan!r} not asked for", "length": 0, "sensor_names": [],
                     "cameras": [], "image_shapes": {}, "image_stats": {}, "plan": skipped.plan, "skipped": True}
             (tmp / "meta.json").write_text(json.dumps(meta))
-            self._publish(tmp, attempt)
+        return self._load(self._dir(attempt))
+
+    @contextlib.contextmanager
+    def _writing(self, attempt: int):
+        """A temporary directory for attempt `attempt`, renamed into place (atomic) once the block completes and
+        removed if it raises."""
+        self.directory.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=f".tmp-ep-{attempt:06d}-", dir=self.directory))
+        try:
+            yield tmp
+            final = self._dir(attempt)
+            try:
+                os.rename(tmp, final)
+            except OSError:
+                if not (final / "meta.json").is_file():  # a stale incomplete copy cannot exist; re-raise
+                    raise
+                shutil.rmtree(tmp)  # another process staged the same (identical) episode first
         except BaseException:
             shutil.rmtree(tmp, ignore_errors=True)
             raise
-        return self._load(self._dir(attempt))
-
-    def _publish(self, tmp: Path, attempt: int) -> None:
-        """Rename a complete temporary episode directory into place (atomic)."""
-        final = self._dir(attempt)
-        try:
-            os.rename(tmp, final)
-        except OSError:
-            if not (final / "meta.json").is_file():  # a stale incomplete copy cannot exist; re-raise
-                raise
-            shutil.rmtree(tmp)  # another process staged the same (identical) episode first
 
     def remove(self) -> None:
         shutil.rmtree(self.directory, ignore_errors=True)
