@@ -7,6 +7,7 @@ epochs: 60                    # Figure 3 / Table 1 span 15; closed-loop precisio
 lanes: 16                     # episodes in parallel (the batch)
 segment_len: 32               # steps per segment; the memory carries mem_len steps across segments
 val_fraction: 0.1             # validation episodes (split by episode)
+dataset_repeat: []            # per dataset, times its training episodes play per epoch ([] = once each)
 seed: 0
 lr: 0.001                     # Adam
 lr_schedule: plateau          # halve after lr_patience epochs without validation improvement (Table 1)

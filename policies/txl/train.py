@@ -57,6 +57,10 @@ class PretrainConfig:
     lanes: int = 16  # episodes processed in parallel: the batch
     segment_len: int = 32  # steps per segment; the memory carries mem_len steps across segments
     val_fraction: float = 0.1  # share of each dataset's episodes held out for validation (split by episode)
+    # how many times each dataset's training episodes play per epoch, one integer per `dataset` in order ([] = once
+    # each): weighs a dataset of hard scenes more. Listing it twice instead would hold out two validation splits of
+    # it, one of them among the other's training episodes; here its validation episodes count once
+    dataset_repeat: list[int] = field(default_factory=list)
     seed: int = 0
     lr: float = 1e-3  # Adam (paper 3.2.3)
     lr_schedule: str = "plateau"  # "plateau" | "step" | "constant" (see the module docstring)
@@ -109,6 +113,12 @@ class PretrainConfig:
             self.dataset = [self.dataset]
         check(isinstance(self.dataset, list) and all(isinstance(d, str) and d for d in self.dataset),
               "dataset", self.dataset, "one or more dataset paths (--dataset=PATH, repeatable)")
+        if isinstance(self.dataset_repeat, int) and not isinstance(self.dataset_repeat, bool):
+            self.dataset_repeat = [self.dataset_repeat]
+        check(isinstance(self.dataset_repeat, list) and all(isinstance(r, int) and not isinstance(r, bool) and r >= 1
+                                                            for r in self.dataset_repeat)
+              and len(self.dataset_repeat) in (0, len(self.dataset)), "dataset_repeat", self.dataset_repeat,
+              f"[] or {len(self.dataset)} integer(s) >= 1, one per dataset in order (--dataset_repeat=[1,2])")
         for name in ("epochs", "lanes", "segment_len", "lr_patience"):
             v = getattr(self, name)
             check(isinstance(v, int) and not isinstance(v, bool) and v >= 1, name, v, "an integer >= 1")
@@ -379,12 +389,23 @@ def latest_checkpoint(out: Path) -> Path | None:
     return ckpts[-1] if ckpts else None
 
 
+def epoch_order(train_eps: list, repeat: list[int], seed: int, epoch: int) -> np.ndarray:
+    """The epoch's training order: indices into `train_eps`, shuffled per (seed, epoch), each episode of dataset i
+    `repeat[i]` times (`PretrainConfig.dataset_repeat`; [] or datasets past its end, the veto ones: once). With
+    every repeat 1 it is the permutation the runs before `dataset_repeat` used."""
+    plays = np.array([repeat[e.dataset] if e.dataset < len(repeat) else 1 for e in train_eps], dtype=np.int64)
+    rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(2, epoch)))
+    return rng.permutation(np.repeat(np.arange(len(train_eps)), plays))
+
+
 def _comparable(cfg: PretrainConfig) -> dict:
     import draccus
 
     d = draccus.encode(cfg)
     for k in ("epochs", "resume", "progress", "threads", "keep_checkpoints"):
         d.pop(k, None)
+    if not d.get("dataset_repeat"):  # checkpoints from before the field resume as they did
+        d.pop("dataset_repeat", None)
     return json.loads(json.dumps(d))  # tuples -> lists, as read back from JSON
 
 
@@ -620,6 +641,9 @@ def pretrain(cfg: PretrainConfig) -> list[dict]:
               f"({sum(len(e) for eps in per_veto for e in eps)} steps, in the train count below)", file=sys.stderr)
     print(f"[pretrain] {len(train_eps)} train / {len(val_eps)} val episodes "
           f"({sum(map(len, train_eps))} / {sum(map(len, val_eps))} steps) from {len(cfg.dataset)} dataset(s); "
+          + (f"training episodes played {cfg.dataset_repeat} times per epoch "
+             f"({sum(len(train_eps[i]) for i in epoch_order(train_eps, cfg.dataset_repeat, 0, 0))} steps); "
+             if cfg.dataset_repeat else "") +
           f"TXL {pcfg.n_layers}x{pcfg.d_model}, mem_len {pcfg.mem_len} (receptive field {pcfg.receptive_field} "
           f"steps), {n_params / 1e3:.0f}k parameters; lanes {cfg.lanes} x segment {cfg.segment_len}"
           + (f"; sets {pcfg.set_inputs}: {len(pcfg.set_index)} elements of {len(pcfg.set_index[0])} channels"
@@ -628,8 +652,7 @@ def pretrain(cfg: PretrainConfig) -> list[dict]:
     for epoch in range(start, cfg.epochs):
         for g in optimizer.param_groups:
             g["lr"] = sched.lr
-        order = np.random.default_rng(np.random.SeedSequence(cfg.seed, spawn_key=(2, epoch))).permutation(
-            len(train_eps))
+        order = epoch_order(train_eps, cfg.dataset_repeat, cfg.seed, epoch)
         tr = run_epoch(policy, train_eps, lanes=cfg.lanes, seg_len=cfg.segment_len, optimizer=optimizer,
                        grad_clip=cfg.grad_clip, order=order, epoch=epoch, progress=cfg.progress,
                        change_weight=cfg.change_weight, clearance_weight=cfg.clearance_weight,

@@ -15,7 +15,7 @@ from policy_helpers import tiny_policy_config
 from armdata.cli import main as armdata_main
 from armdata.constants import TASKS
 from policies.txl.data import Episode, iterate_segments, load_datasets, split_episodes
-from policies.txl.train import LRSchedule, PretrainConfig, TrainingDivergedError, run_epoch
+from policies.txl.train import LRSchedule, PretrainConfig, TrainingDivergedError, epoch_order, run_epoch
 
 ROOT = Path(__file__).resolve().parents[2]
 TINY = ["--policy.d_model=32", "--policy.n_layers=2", "--policy.n_heads=2", "--policy.d_head=8",
@@ -301,6 +301,39 @@ def test_several_datasets_share_the_reference_cleaning(synthetic_dataset, synthe
     assert rc == 0
     meta = json.loads((out / "training/dataset_meta.json").read_text())
     assert meta["datasets"] == [str(synthetic_dataset), str(synthetic_dataset_b)]
+
+
+def test_dataset_repeat_plays_a_datasets_training_episodes_more_and_validates_them_once(
+        synthetic_dataset, synthetic_dataset_b, tmp_path, capsys):
+    eps = [Episode(np.zeros((n, 2), np.float32), np.zeros((n, 7), np.int64), d, i)
+           for i, (n, d) in enumerate([(5, 0), (6, 1), (7, 0), (8, 1), (9, 2)])]  # dataset 2: a veto dataset
+    old = np.random.default_rng(np.random.SeedSequence(4, spawn_key=(2, 3))).permutation(len(eps))
+    np.testing.assert_array_equal(epoch_order(eps, [], 4, 3), old)  # runs before the field keep their order
+    np.testing.assert_array_equal(epoch_order(eps, [1, 1], 4, 3), old)
+    order = epoch_order(eps, [1, 3], 4, 3)
+    assert sorted(order.tolist()) == [0, 1, 1, 1, 2, 3, 3, 3, 4]
+    assert order.tolist() != epoch_order(eps, [1, 3], 4, 4).tolist()  # reshuffled every epoch
+    # end to end: the second dataset's training steps count twice per epoch, the validation split is unchanged
+    recipe, data = str(ROOT / "recipes/pretrain_grasp.yaml"), [f"--dataset={synthetic_dataset}",
+                                                               f"--dataset={synthetic_dataset_b}"]
+    runs = {}
+    for rep in ("[]", "[1,2]"):
+        out = tmp_path / f"run{len(runs)}"
+        assert armdata_main(["pretrain", recipe, *data, f"--dataset_repeat={rep}", "--epochs=1", f"--output={out}",
+                             *TINY]) == 0
+        runs[rep] = (json.loads((out / "training/history.json").read_text())[0],
+                     json.loads((out / "training/pretrain_config.json").read_text()))
+    _, per = load_datasets([synthetic_dataset, synthetic_dataset_b])
+    train, _ = split_episodes(per, runs["[]"][1]["val_fraction"], seed=runs["[]"][1]["seed"])
+    steps = [sum(len(e) for e in train if e.dataset == d) for d in (0, 1)]
+    assert runs["[]"][0]["train_samples"] == steps[0] + steps[1]
+    assert runs["[1,2]"][0]["train_samples"] == steps[0] + 2 * steps[1]
+    assert runs["[1,2]"][1]["dataset_repeat"] == [1, 2]  # recorded with the run
+    assert "played [1, 2] times per epoch" in capsys.readouterr().err
+    for bad in ("[2]", "[1,0]", "[1,2,1]"):
+        assert armdata_main(["pretrain", recipe, *data, f"--dataset_repeat={bad}", "--epochs=1", *TINY,
+                             f"--output={tmp_path / 'x'}"]) == 2
+        assert "dataset_repeat=" in capsys.readouterr().err
 
 
 def test_bad_recipe_input_is_rejected_with_the_field_named(synthetic_dataset, tmp_path, capsys):
