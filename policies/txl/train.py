@@ -389,13 +389,17 @@ def latest_checkpoint(out: Path) -> Path | None:
     return ckpts[-1] if ckpts else None
 
 
+def episode_plays(train_eps: list, repeat: list[int]) -> np.ndarray:
+    """(N,) int64: how many times each training episode plays per epoch, `repeat[i]` for dataset i
+    (`PretrainConfig.dataset_repeat`; [] or datasets past its end, the veto ones: once)."""
+    return np.array([repeat[e.dataset] if e.dataset < len(repeat) else 1 for e in train_eps], dtype=np.int64)
+
+
 def epoch_order(train_eps: list, repeat: list[int], seed: int, epoch: int) -> np.ndarray:
-    """The epoch's training order: indices into `train_eps`, shuffled per (seed, epoch), each episode of dataset i
-    `repeat[i]` times (`PretrainConfig.dataset_repeat`; [] or datasets past its end, the veto ones: once). With
-    every repeat 1 it is the permutation the runs before `dataset_repeat` used."""
-    plays = np.array([repeat[e.dataset] if e.dataset < len(repeat) else 1 for e in train_eps], dtype=np.int64)
+    """The epoch's training order: indices into `train_eps`, shuffled per (seed, epoch), each as many times as
+    `episode_plays` says. With every repeat 1 it is the permutation the runs before `dataset_repeat` used."""
     rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(2, epoch)))
-    return rng.permutation(np.repeat(np.arange(len(train_eps)), plays))
+    return rng.permutation(np.repeat(np.arange(len(train_eps)), episode_plays(train_eps, repeat)))
 
 
 def _comparable(cfg: PretrainConfig) -> dict:
@@ -642,7 +646,7 @@ def pretrain(cfg: PretrainConfig) -> list[dict]:
     print(f"[pretrain] {len(train_eps)} train / {len(val_eps)} val episodes "
           f"({sum(map(len, train_eps))} / {sum(map(len, val_eps))} steps) from {len(cfg.dataset)} dataset(s); "
           + (f"training episodes played {cfg.dataset_repeat} times per epoch "
-             f"({sum(len(train_eps[i]) for i in epoch_order(train_eps, cfg.dataset_repeat, 0, 0))} steps); "
+             f"({int(np.dot([len(e) for e in train_eps], episode_plays(train_eps, cfg.dataset_repeat)))} steps); "
              if cfg.dataset_repeat else "") +
           f"TXL {pcfg.n_layers}x{pcfg.d_model}, mem_len {pcfg.mem_len} (receptive field {pcfg.receptive_field} "
           f"steps), {n_params / 1e3:.0f}k parameters; lanes {cfg.lanes} x segment {cfg.segment_len}"
