@@ -93,6 +93,9 @@ CART_UP_FIRST = True
 # has been passed (a progress index a memoryless policy cannot see); False: for each via in turn until VIA_REACHED
 CART_PURSUIT = True
 CART_LOOKAHEAD = 0.06  # m
+# stop simulating a Cartesian candidate at its first command that no margin in CART_MARGINS accepts (the same plans,
+# bit for bit: such a candidate is rejected at every margin anyway); False simulates every candidate to its end
+CART_STOP_DOOMED = True
 # the reactive field first (`ObstacleField`): every command a continuous function of the command, the goal and the
 # obstacles, simulated from the start and kept when it reaches the goal keeping FIELD_MARGIN; else a plan as below.
 # Off by default: a memoryless policy imitated it worse than the plans (3/100 against 24/100 at 6000 episodes; the
@@ -161,15 +164,19 @@ class PathPlanningExpert(Expert):
             seen = {np.round(v, 6).tobytes() for v in cands}
             wide = [pts for pts, _ in detour_points(p_start, task.goal, CART_WIDE_OFFSETS, CART_WIDE_DIRECTIONS,
                                                     up_first=CART_UP_FIRST) if np.round(pts, 6).tobytes() not in seen]
+        checker.set_spheres(centres, radii)
+        # a candidate's simulation stops where it collides at every margin (3/4 of them do, a third of the way in)
+        doomed = checker.invalid_at_all(CART_MARGINS, start) if CART_STOP_DOOMED else None
         for stage in (cands, wide):
-            simulated: dict[int, np.ndarray | None] = {}  # candidate -> its commands (margin-independent)
+            # candidate -> its commands (margin-independent), None if there are none or none valid at any margin
+            simulated: dict[int, np.ndarray | None] = {}
             for margin in CART_MARGINS:
                 checker.set_spheres(centres, radii)
                 checker.margin = margin
                 checker.relax_near(start)
                 for i, vias in enumerate(stage):
                     if i not in simulated:
-                        simulated[i] = self._cartesian(start, np.vstack([vias, task.goal[None]]), budget)
+                        simulated[i] = self._cartesian(start, np.vstack([vias, task.goal[None]]), budget, doomed=doomed)
                     if simulated[i] is not None and checker.path_valid(simulated[i]):
                         self.margin, self.plan, self.method = margin, simulated[i], "cartesian"
                         self.targets = np.vstack([vias, task.goal[None]])
@@ -256,10 +263,11 @@ class PathPlanningExpert(Expert):
         tolerance, or None when it stalls or does not get there within `budget` steps."""
         return self._feedback_path(start, budget, self._field_step)
 
-    def _feedback_path(self, start: np.ndarray, budget: float, step_fn) -> np.ndarray | None:
+    def _feedback_path(self, start: np.ndarray, budget: float, step_fn, doomed=None) -> np.ndarray | None:
         """The commands (T, 6) of feedback `step_fn(cmd) -> (quantised step (6,), TCP distance to the goal, or inf
         while heading for a via)` from `start` until that distance is within STOP_SHORT of the goal tolerance, or
-        None when a step is zero first (stuck: a joint limit, a singularity, a stall) or `budget` steps pass."""
+        None when a step is zero first (stuck: a joint limit, a singularity, a stall), `budget` steps pass, or a
+        command is `doomed` (`ValidityChecker.invalid_at_all`: no margin would accept the path)."""
         p = self.env.physics
         tol = STOP_SHORT * self.env.task.cfg.goal_tolerance
         cmd = np.array(start, dtype=float)
@@ -270,7 +278,11 @@ class PathPlanningExpert(Expert):
                 return np.array(out)
             if not step.any():
                 return None
-            cmd = np.clip(cmd + step, p.joint_low, p.joint_high)
+            new = np.clip(cmd + step, p.joint_low, p.joint_high)
+            # cmd + (new - cmd), not new: bit for bit the point `path_valid`'s densify puts at the segment's end
+            if doomed is not None and doomed(cmd + (new - cmd)):
+                return None
+            cmd = new
             out.append(cmd.copy())
         return None
 
@@ -302,10 +314,10 @@ class PathPlanningExpert(Expert):
         return ti, self._quantised(dq), dist
 
     def _cartesian(self, start: np.ndarray, targets: np.ndarray, budget: float, ti: int = 0,
-                   pursuit: Pursuit | None = None) -> np.ndarray | None:
+                   pursuit: Pursuit | None = None, doomed=None) -> np.ndarray | None:
         """The commands (T, 6) of the Cartesian controller from `start` through `targets` (along `pursuit`'s path;
         by default, with CART_PURSUIT, the one from the TCP at `start`) until the TCP is within STOP_SHORT of the
-        goal tolerance, or None when it does not get there within `budget` steps."""
+        goal tolerance, or None when it does not get there within `budget` steps (or a command is `doomed`)."""
         if pursuit is None and CART_PURSUIT:
             pursuit = self._pursuit(targets, self.ik.fk(start)[0])
         last = len(targets) - 1
@@ -315,7 +327,7 @@ class PathPlanningExpert(Expert):
             ti, dq, dist = self._cart_step(cmd, ti, targets, pursuit)
             return dq, dist if ti == last else np.inf
 
-        return self._feedback_path(start, budget, step)
+        return self._feedback_path(start, budget, step, doomed)
 
     def _ptp_valid(self, path: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
         """(per-step command targets, path) of the point-to-point motion along a joint path, or None where that

@@ -223,10 +223,33 @@ class ValidityChecker:
 
     def required(self, q: np.ndarray) -> float:
         """The clearance (m) configuration q must keep: `margin`, or less near a `relax_near` anchor."""
-        req = self.margin
-        for qa, ca, slope in self.anchors:
+        return self._required(q, self.margin, self.anchors)
+
+    @staticmethod
+    def _required(q: np.ndarray, margin: float, anchors: list[tuple[np.ndarray, float, float]]) -> float:
+        req = margin
+        for qa, ca, slope in anchors:
             req = min(req, ca + slope * float(np.abs(q - qa).max()))
         return req
+
+    def invalid_at_all(self, margins: tuple[float, ...], near: np.ndarray):
+        """A test `doomed(q)`, True only where configuration q is invalid at every one of `margins`, each with
+        `relax_near(near)` (as a planner that tries those margins in turn sets them): a path through such a q is
+        rejected at all of them, so its simulation can stop there. The checker's own margin and anchors are left
+        as they were; the obstacles must stay as they are while the test is used."""
+        margin, anchors = self.margin, self.anchors
+        per_margin = []
+        for m in margins:  # relax_near decides per margin whether near is an anchor
+            self.margin, self.anchors = m, []
+            self.relax_near(near)
+            per_margin.append((m, self.anchors))
+        self.margin, self.anchors = margin, anchors
+
+        def doomed(q: np.ndarray) -> bool:
+            hit, clear = self.probe(q)
+            return hit or all(clear < self._required(q, m, a) for m, a in per_margin)
+
+        return doomed
 
     def probe(self, q: np.ndarray) -> tuple[bool, float]:
         """(touches the world or itself, smallest obstacle clearance up to the obstacle margin) at q."""

@@ -494,3 +494,61 @@ def test_cartesian_plans_end_at_the_goal_even_past_sharp_vias():
         if cmds is not None:
             ends.append(float(np.linalg.norm(expert.ik.fk(cmds[-1])[0] - goal)))
     assert len(ends) >= 10 and max(ends) <= tol + 1e-9, ends
+
+
+def test_invalid_at_all_is_exactly_invalid_at_every_margin():
+    # the early stop of Cartesian candidates relies on doomed(q) == "valid at none of the margins", each with its
+    # own relax_near anchor; margins either side of the anchor's clearance, and one just below it (there an anchor
+    # at the larger margin asks less near it than the smaller margin does: the smallest margin alone is not enough)
+    env = make_env(EnvConfig(task=task_config("path_planning")))
+    expert = make_expert(env)
+    env.reset(seed=0)
+    checker = expert.checker
+    checker.set_spheres(*expert._obstacles())
+    rng = np.random.default_rng(0)
+    p = env.physics
+    qs = np.clip(env.task.start_q + rng.normal(0.0, 0.6, (400, 6)), p.joint_low, p.joint_high)
+    near = next(q for q in qs if not checker.probe(q)[0] and 0.01 < checker.probe(q)[1] < 0.05)
+    c0 = checker.probe(near)[1]
+    margins = (c0 + 0.02, c0 - 0.0005)
+    doomed = checker.invalid_at_all(margins, near)
+    tried = np.concatenate([near + rng.normal(0.0, s, (150, 6)) for s in (0.0005, 0.002, 0.03, 0.3)])
+    seen = set()
+    for q in tried:
+        valid = []
+        for m in margins:
+            checker.set_spheres(*expert._obstacles())
+            checker.margin = m
+            checker.relax_near(near)
+            valid.append(checker.valid(q))
+        assert doomed(q) == (not any(valid)), (q, valid)
+        seen.add(tuple(valid))
+    assert {(False, False), (True, False), (True, True)} <= seen, seen
+
+
+def test_stopping_doomed_cartesian_candidates_changes_no_plan(monkeypatch):
+    # the same plan, bit for bit, with and without the early stop, for a Cartesian scene and two joint-space ones
+    # (whose every Cartesian candidate is rejected), and the stop does cut the simulated steps there
+    env = make_env(EnvConfig(task=task_config("path_planning")))
+    expert = make_expert(env)
+    steps = {}
+    cart_step = expert._cart_step
+
+    def counted(*a, **k):
+        steps[key] = steps.get(key, 0) + 1
+        return cart_step(*a, **k)
+
+    monkeypatch.setattr(expert, "_cart_step", counted)
+    plans = {}
+    for stop in (False, True):
+        monkeypatch.setattr(pp, "CART_STOP_DOOMED", stop)
+        for seed in (0, 1000002, 1000016):
+            key = stop, seed
+            env.reset(seed=seed)
+            expert.reset()
+            plans[key] = expert.method, expert.margin, expert.plan.tobytes()
+    for seed in (0, 1000002, 1000016):
+        assert plans[True, seed] == plans[False, seed], seed
+    assert plans[True, 0][0] == "cartesian" and {plans[True, s][0] for s in (1000002, 1000016)} <= {"detour", "rrt"}
+    for seed in (1000002, 1000016):
+        assert steps[True, seed] < 0.6 * steps[False, seed], (seed, steps)
