@@ -47,6 +47,8 @@ one (straight, a detour, or OMPL RRTConnect).
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 
 from armdata.envs.path_planning import PathPlanningEnv
@@ -263,7 +265,8 @@ class PathPlanningExpert(Expert):
         tolerance, or None when it stalls or does not get there within `budget` steps."""
         return self._feedback_path(start, budget, self._field_step)
 
-    def _feedback_path(self, start: np.ndarray, budget: float, step_fn, doomed=None) -> np.ndarray | None:
+    def _feedback_path(self, start: np.ndarray, budget: float, step_fn,
+                       doomed: Callable[[np.ndarray], bool] | None = None) -> np.ndarray | None:
         """The commands (T, 6) of feedback `step_fn(cmd) -> (quantised step (6,), TCP distance to the goal, or inf
         while heading for a via)` from `start` until that distance is within STOP_SHORT of the goal tolerance, or
         None when a step is zero first (stuck: a joint limit, a singularity, a stall), `budget` steps pass, or a
@@ -314,7 +317,8 @@ class PathPlanningExpert(Expert):
         return ti, self._quantised(dq), dist
 
     def _cartesian(self, start: np.ndarray, targets: np.ndarray, budget: float, ti: int = 0,
-                   pursuit: Pursuit | None = None, doomed=None) -> np.ndarray | None:
+                   pursuit: Pursuit | None = None, doomed: Callable[[np.ndarray], bool] | None = None
+                   ) -> np.ndarray | None:
         """The commands (T, 6) of the Cartesian controller from `start` through `targets` (along `pursuit`'s path;
         by default, with CART_PURSUIT, the one from the TCP at `start`) until the TCP is within STOP_SHORT of the
         goal tolerance, or None when it does not get there within `budget` steps (or a command is `doomed`)."""

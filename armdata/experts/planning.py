@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import math
 import zlib
+from collections.abc import Callable
 
 import mujoco
 import numpy as np
@@ -232,7 +233,7 @@ class ValidityChecker:
             req = min(req, ca + slope * float(np.abs(q - qa).max()))
         return req
 
-    def invalid_at_all(self, margins: tuple[float, ...], near: np.ndarray):
+    def invalid_at_all(self, margins: tuple[float, ...], near: np.ndarray) -> Callable[[np.ndarray], bool]:
         """A test `doomed(q)`, True only where configuration q is invalid at every one of `margins`, each with
         `relax_near(near)` (as a planner that tries those margins in turn sets them): a path through such a q is
         rejected at all of them, so its simulation can stop there. The checker's own margin and anchors are left
