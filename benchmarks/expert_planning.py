@@ -6,9 +6,10 @@
 Planning (`expert.reset()`) is most of what `armdata build` spends on this task, and nearly all of what a
 `--plans=[direct,detour,rrt]` build spends on the scenes it skips: every scene tries the Cartesian candidates first,
 and a joint-space scene is one where all of them (about 200) fail. `CART_STOP_DOOMED` stops simulating a candidate
-at its first command that no Cartesian margin accepts. Both settings plan the same scenes in one process, one core,
+at its first command that none of the margins it could still be chosen at accepts (every Cartesian margin until a
+candidate is valid at one, then only the wider ones). Both settings plan the same scenes in one process, one core,
 one after the other; the table gives mean seconds per scene by the kind of plan, the totals and their ratio, and
-whether every plan came out bit for bit the same (it must: the stop only drops candidates no margin accepts).
+whether every plan came out bit for bit the same (it must: the stop only drops candidates that cannot be chosen).
 """
 
 from __future__ import annotations

@@ -95,8 +95,9 @@ CART_UP_FIRST = True
 # has been passed (a progress index a memoryless policy cannot see); False: for each via in turn until VIA_REACHED
 CART_PURSUIT = True
 CART_LOOKAHEAD = 0.06  # m
-# stop simulating a Cartesian candidate at its first command that no margin in CART_MARGINS accepts (the same plans,
-# bit for bit: such a candidate is rejected at every margin anyway); False simulates every candidate to its end
+# stop simulating a Cartesian candidate at its first command that none of the margins it could still be chosen at
+# accepts (the same plans, bit for bit: it is rejected at all of them anyway); False simulates every candidate to
+# its end
 CART_STOP_DOOMED = True
 # the reactive field first (`ObstacleField`): every command a continuous function of the command, the goal and the
 # obstacles, simulated from the start and kept when it reaches the goal keeping FIELD_MARGIN; else a plan as below.
@@ -163,27 +164,37 @@ class PathPlanningExpert(Expert):
                                                                      DETOUR_DIRECTIONS, up_first=CART_UP_FIRST))]
         wide = []  # the wider vias not among cands (off by default: nothing to build)
         if CART_WIDE_OFFSETS:
-            seen = {np.round(v, 6).tobytes() for v in cands}
+            known = {np.round(v, 6).tobytes() for v in cands}
             wide = [pts for pts, _ in detour_points(p_start, task.goal, CART_WIDE_OFFSETS, CART_WIDE_DIRECTIONS,
-                                                    up_first=CART_UP_FIRST) if np.round(pts, 6).tobytes() not in seen]
-        checker.set_spheres(centres, radii)
-        # a candidate's simulation stops where it collides at every margin (3/4 of them do, a third of the way in)
-        doomed = checker.invalid_at_all(CART_MARGINS, start) if CART_STOP_DOOMED else None
+                                                    up_first=CART_UP_FIRST) if np.round(pts, 6).tobytes() not in known]
         for stage in (cands, wide):
-            # candidate -> its commands (margin-independent), None if there are none or none valid at any margin
-            simulated: dict[int, np.ndarray | None] = {}
-            for margin in CART_MARGINS:
-                checker.set_spheres(centres, radii)
-                checker.margin = margin
-                checker.relax_near(start)
-                for i, vias in enumerate(stage):
-                    if i not in simulated:
-                        simulated[i] = self._cartesian(start, np.vstack([vias, task.goal[None]]), budget, doomed=doomed)
-                    if simulated[i] is not None and checker.path_valid(simulated[i]):
-                        self.margin, self.plan, self.method = margin, simulated[i], "cartesian"
-                        self.targets = np.vstack([vias, task.goal[None]])
-                        self.pursuit = self._pursuit(self.targets, p_start)
-                        return
+            # the plan is the first candidate valid at the widest margin any candidate is valid at: once one is
+            # valid at CART_MARGINS[k], a later one matters only at a wider margin, and its simulation stops at
+            # its first command that none of those accepts (CART_STOP_DOOMED; three in four stop a third of the
+            # way in). The same plan, bit for bit, as simulating every candidate and trying each margin in turn.
+            best: tuple[int, np.ndarray, np.ndarray] | None = None  # (index of its margin, vias, commands)
+            doomed: dict[int, Callable[[np.ndarray], bool] | None] = {}  # per number of margins still open
+            for vias in stage:
+                wider = CART_MARGINS if best is None else CART_MARGINS[:best[0]]
+                if not wider:
+                    break
+                if len(wider) not in doomed:
+                    checker.set_spheres(centres, radii)
+                    doomed[len(wider)] = checker.invalid_at_all(wider, start) if CART_STOP_DOOMED else None
+                cmds = self._cartesian(start, np.vstack([vias, task.goal[None]]), budget, doomed=doomed[len(wider)])
+                for k, margin in enumerate(wider if cmds is not None else ()):
+                    checker.set_spheres(centres, radii)
+                    checker.margin = margin
+                    checker.relax_near(start)
+                    if checker.path_valid(cmds):
+                        best = k, vias, cmds
+                        break
+            if best is not None:
+                k, vias, self.plan = best
+                self.margin, self.method = CART_MARGINS[k], "cartesian"
+                self.targets = np.vstack([vias, task.goal[None]])
+                self.pursuit = self._pursuit(self.targets, p_start)
+                return
         for margin in (*MARGINS, 0.0):
             checker.set_spheres(centres, radii)
             checker.margin = margin
