@@ -527,8 +527,10 @@ def test_invalid_at_all_is_exactly_invalid_at_every_margin():
 
 
 def test_stopping_doomed_cartesian_candidates_changes_no_plan(monkeypatch):
-    # the same plan, bit for bit, with and without the early stop, for a Cartesian scene and two joint-space ones
-    # (whose every Cartesian candidate is rejected), and the stop does cut the simulated steps there
+    # the same plan, bit for bit, with and without the early stop, for Cartesian scenes planned at each margin
+    # (0: the widest, 5: the middle, 1: the narrowest, where later candidates are simulated only while a wider
+    # margin could take them) and two joint-space ones (every Cartesian candidate rejected), and the stop does cut
+    # the simulated steps
     env = make_env(EnvConfig(task=task_config("path_planning")))
     expert = make_expert(env)
     steps = {}
@@ -542,13 +544,14 @@ def test_stopping_doomed_cartesian_candidates_changes_no_plan(monkeypatch):
     plans = {}
     for stop in (False, True):
         monkeypatch.setattr(pp, "CART_STOP_DOOMED", stop)
-        for seed in (0, 1000002, 1000016):
+        for seed in (0, 5, 1, 1000002, 1000016):
             key = stop, seed
             env.reset(seed=seed)
             expert.reset()
             plans[key] = expert.method, expert.margin, expert.plan.tobytes()
-    for seed in (0, 1000002, 1000016):
+    for seed in (0, 5, 1, 1000002, 1000016):
         assert plans[True, seed] == plans[False, seed], seed
-    assert plans[True, 0][0] == "cartesian" and {plans[True, s][0] for s in (1000002, 1000016)} <= {"detour", "rrt"}
-    for seed in (1000002, 1000016):
+    assert [plans[True, s][:2] for s in (0, 5, 1)] == [("cartesian", m) for m in pp.CART_MARGINS]
+    assert {plans[True, s][0] for s in (1000002, 1000016)} <= {"detour", "rrt"}
+    for seed in (5, 1, 1000002, 1000016):
         assert steps[True, seed] < 0.6 * steps[False, seed], (seed, steps)
