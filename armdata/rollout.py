@@ -105,9 +105,7 @@ def run_expert_episode(env_cfg: EnvConfig, seed: int, cameras: tuple[str, ...] =
         if plans and not asks_expert:
             raise ValueError(f"plans={list(plans)!r} with label={label!r} and expert_prob={expert_prob}: the expert "
                              "never plans these episodes, so there is no plan to filter by")
-        if asks_expert:
-            expert.reset()
-        plan = str(getattr(expert, "method", "")) if asks_expert and expert.PLANS else ""
+        plan = expert.reset_keeping(plans) if asks_expert else ""
         if plans and plan not in plans:
             return SkippedAttempt(seed=seed, plan=plan)
         d = env.physics.data

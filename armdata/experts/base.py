@@ -30,6 +30,13 @@ class Expert(abc.ABC):
     def reset(self) -> None:
         """Plan for the episode the env has just been reset to."""
 
+    def reset_keeping(self, keep: tuple[str, ...]) -> str:
+        """`reset()` for a caller that keeps only scenes planned as one of `keep` (all, when empty), then the kind
+        of plan made (`method`, "" for an expert with one kind). An expert may stop planning a scene as soon as it
+        knows that its kind is not kept; such a scene has no plan to act on."""
+        self.reset()
+        return str(getattr(self, "method", "")) if self.PLANS else ""
+
     @abc.abstractmethod
     def desired(self) -> tuple[np.ndarray, bool]:
         """(desired joint targets (6,), gripper closed) for the current control step."""

@@ -130,6 +130,7 @@ class PathPlanningExpert(Expert):
         self.ti = 0  # index of the target being approached
         self.pursuit: Pursuit | None = None  # Cartesian plans with CART_PURSUIT: the path from the start TCP
         self.field = ObstacleField(env.physics)
+        self.classified_only = False  # reset_keeping stopped at knowing the scene is Cartesian: nothing to act on
 
     @property
     def planned(self) -> bool:
@@ -139,10 +140,20 @@ class PathPlanningExpert(Expert):
         self.replans = 0
         self._plan_from(self.env.command.copy())
 
-    def _plan_from(self, start: np.ndarray) -> None:
+    def reset_keeping(self, keep: tuple[str, ...]) -> str:
+        # a build keeping joint-space scenes only needs to know that a scene has a Cartesian plan: its first valid
+        # candidate says so, without the search for the widest margin (about 1 in 5 of the ~200 candidates)
+        self.replans = 0
+        self._plan_from(self.env.command.copy(), classify=bool(keep) and "cartesian" not in keep)
+        return self.method
+
+    def _plan_from(self, start: np.ndarray, classify: bool = False) -> None:
+        """Plan from command `start`. `classify`: a Cartesian scene is only told apart (`method`), with no plan to
+        act on (`desired` refuses), at the first candidate valid at any margin; any other scene is planned in full."""
         task, checker = self.env.task, self.checker
         centres, radii = self._obstacles()
         self._k = 0
+        self.classified_only = False
         self.margin, self.plan, self.method = np.nan, np.array([start]), "none"
         self.waypoints, self.wp, self.targets, self.ti, self.pursuit = None, 1, None, 0, None
         if FIELD_FIRST and (cmds := self._field_plan(start)) is not None:
@@ -189,6 +200,9 @@ class PathPlanningExpert(Expert):
                     if checker.path_valid(cmds):
                         best = k, vias, cmds
                         break
+                if best is not None and classify:
+                    self.classified_only = True
+                    break
             if best is not None:
                 k, vias, self.plan = best
                 self.margin, self.method = CART_MARGINS[k], "cartesian"
@@ -420,6 +434,9 @@ class PathPlanningExpert(Expert):
         return None
 
     def desired(self) -> tuple[np.ndarray, bool]:
+        if self.classified_only:
+            raise RuntimeError("this scene was only classified as Cartesian by reset_keeping(), not planned: "
+                               "reset() the expert to act in it")
         # feedback on the targets or waypoints, not on time: the same commands as the checked plan when every
         # command is executed as given, and the expert's answer from wherever a perturbed command left the arm
         cmd = self.env.command

@@ -555,3 +555,37 @@ def test_stopping_doomed_cartesian_candidates_changes_no_plan(monkeypatch):
     assert {plans[True, s][0] for s in (1000002, 1000016)} <= {"detour", "rrt"}
     for seed in (5, 1, 1000002, 1000016):
         assert steps[True, seed] < 0.6 * steps[False, seed], (seed, steps)
+
+
+def test_reset_keeping_joint_space_plans_only_classifies_cartesian_scenes_and_plans_the_rest(monkeypatch):
+    # a build keeping joint-space scenes asks only whether a scene is Cartesian: scene 5 (planned at the middle
+    # margin) is told apart with fewer simulated steps and nothing to act on; a joint-space scene (1000002) and any
+    # scene with nothing filtered get exactly reset()'s plan
+    env = make_env(EnvConfig(task=task_config("path_planning")))
+    expert = make_expert(env)
+    steps = [0]
+    cart_step = expert._cart_step
+
+    def counted(*a, **k):
+        steps[0] += 1
+        return cart_step(*a, **k)
+
+    monkeypatch.setattr(expert, "_cart_step", counted)
+    joint = ("direct", "detour", "rrt")
+
+    def plan(seed, keep=None):
+        env.reset(seed=seed)
+        steps[0] = 0
+        if keep is None:
+            expert.reset()
+        kind = expert.method if keep is None else expert.reset_keeping(keep)
+        return kind, expert.margin, expert.plan.tobytes(), steps[0]
+
+    full, only = plan(5), plan(5, joint)
+    assert only[0] == full[0] == "cartesian" and only[3] < full[3], (full[3], only[3])
+    assert expert.classified_only
+    with pytest.raises(RuntimeError, match="only classified"):
+        expert.act()
+    assert plan(5, ())[:3] == full[:3] and not expert.classified_only
+    assert plan(1000002, joint)[:3] == plan(1000002)[:3]
+    assert plan(1000002)[0] in joint
