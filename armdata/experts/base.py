@@ -37,6 +37,12 @@ class Expert(abc.ABC):
         self.reset()
         return str(getattr(self, "method", "")) if self.PLANS else ""
 
+    def plan_kind(self) -> str:
+        """The kind of plan `reset()` would make for this scene ("" for an expert with one kind), for a caller that
+        never lets the expert act in it (a diagnostic by kind of scene); an expert may tell it apart without a
+        plan to act on."""
+        return self.reset_keeping(())
+
     @abc.abstractmethod
     def desired(self) -> tuple[np.ndarray, bool]:
         """(desired joint targets (6,), gripper closed) for the current control step."""

@@ -147,6 +147,11 @@ class PathPlanningExpert(Expert):
         self._plan_from(self.env.command.copy(), classify=bool(keep) and "cartesian" not in keep)
         return self.method
 
+    def plan_kind(self) -> str:
+        self.replans = 0
+        self._plan_from(self.env.command.copy(), classify=True)
+        return self.method
+
     def _plan_from(self, start: np.ndarray, classify: bool = False) -> None:
         """Plan from command `start`. `classify`: a Cartesian scene is only told apart (`method`), with no plan to
         act on (`desired` refuses), at the first candidate valid at any margin; any other scene is planned in full."""

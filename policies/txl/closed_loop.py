@@ -10,9 +10,9 @@ Diagnostics for imitation: `--agreement` also runs the task's scripted expert be
 joint, how often the policy's command equals the expert's answer in the states the *policy* reached (on-policy,
 unlike the teacher-forced validation loss); `--expert_steps=K` lets the expert act for the first K steps (the
 policy sees every observation, so its memory fills) and hands over: success that rises with K says the policy
-can finish what it could not start; `--by_plan` has the expert plan each scene at reset (it never acts) and breaks the
-success rate down by how it planned (PathPlanning: "cartesian", "detour", "rrt", ...): which kinds of scene the
-policy has not learnt. Several `--policy` folders act as one ensemble (`EnsembleController`).
+can finish what it could not start; `--by_plan` has the expert tell how it would plan each scene (it never acts)
+and breaks the success rate down by that (PathPlanning: "cartesian", "detour", "rrt", ...): which kinds of scene
+the policy has not learnt. Several `--policy` folders act as one ensemble (`EnsembleController`).
 
 The environment defaults to the one the policy's training dataset was recorded in (its recipe's `env` block, kept
 in <policy>/training/dataset_meta.json); `--env.<field>=value` overrides any field. Seeds are held out: they start
@@ -320,8 +320,10 @@ def evaluate_closed_loop(policy_dir: str | Path | list, env_config=None, seeds: 
         for seed in seeds:
             obs, info = env.reset(seed=seed)
             ctrl.reset()
-            if expert is not None:
+            if expert is not None and (agreement or expert_steps):
                 expert.reset()
+            elif expert is not None:  # by_plan alone: only the kind of plan, the expert never acts
+                expert.plan_kind()
             plan = str(getattr(expert, "method", "")) if by_plan else ""
             steps, terminated, truncated = 0, False, False
             same = []

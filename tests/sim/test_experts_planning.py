@@ -589,3 +589,6 @@ def test_reset_keeping_joint_space_plans_only_classifies_cartesian_scenes_and_pl
     assert plan(5, ())[:3] == full[:3] and not expert.classified_only
     assert plan(1000002, joint)[:3] == plan(1000002)[:3]
     assert plan(1000002)[0] in joint
+    for seed in (5, 1000002):  # plan_kind (closed_loop --by_plan): the kind alone, Cartesian scenes classified
+        env.reset(seed=seed)
+        assert expert.plan_kind() == plan(seed)[0]
