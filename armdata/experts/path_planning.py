@@ -142,7 +142,8 @@ class PathPlanningExpert(Expert):
 
     def reset_keeping(self, keep: tuple[str, ...]) -> str:
         # a build keeping joint-space scenes only needs to know that a scene has a Cartesian plan: its first valid
-        # candidate says so, without the search for the widest margin (about 1 in 5 of the ~200 candidates)
+        # candidate says so (on average the 23rd of ~200 over scenes 0-59), without the search for the widest
+        # margin (126 simulated there)
         self.replans = 0
         self._plan_from(self.env.command.copy(), classify=bool(keep) and "cartesian" not in keep)
         return self.method
@@ -440,8 +441,8 @@ class PathPlanningExpert(Expert):
 
     def desired(self) -> tuple[np.ndarray, bool]:
         if self.classified_only:
-            raise RuntimeError("this scene was only classified as Cartesian by reset_keeping(), not planned: "
-                               "reset() the expert to act in it")
+            raise RuntimeError("this scene was only classified as Cartesian (reset_keeping, plan_kind), not "
+                               "planned: reset() the expert to act in it")
         # feedback on the targets or waypoints, not on time: the same commands as the checked plan when every
         # command is executed as given, and the expert's answer from wherever a perturbed command left the arm
         cmd = self.env.command
