@@ -137,20 +137,20 @@ class PathPlanningExpert(Expert):
         return bool(np.isfinite(self.margin))
 
     def reset(self) -> None:
-        self.replans = 0
-        self._plan_from(self.env.command.copy())
+        self._reset(classify=False)
 
     def reset_keeping(self, keep: tuple[str, ...]) -> str:
         # a build keeping joint-space scenes only needs to know that a scene has a Cartesian plan: its first valid
         # candidate says so (on average the 23rd of ~200 over scenes 0-59), without the search for the widest
         # margin (126 simulated there)
-        self.replans = 0
-        self._plan_from(self.env.command.copy(), classify=bool(keep) and "cartesian" not in keep)
-        return self.method
+        return self._reset(classify=bool(keep) and "cartesian" not in keep)
 
     def plan_kind(self) -> str:
+        return self._reset(classify=True)
+
+    def _reset(self, classify: bool) -> str:
         self.replans = 0
-        self._plan_from(self.env.command.copy(), classify=True)
+        self._plan_from(self.env.command.copy(), classify=classify)
         return self.method
 
     def _plan_from(self, start: np.ndarray, classify: bool = False) -> None:
