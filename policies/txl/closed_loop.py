@@ -245,9 +245,10 @@ def policy_env_config(policy_dir: str | Path, overrides: list[str] | None = None
 
 
 def training_seeds(policy_dir: str | Path | list) -> set[int]:
-    """Episode seeds of the training dataset (meta/episodes column "seed"), when the dataset is still there; of
-    every folder's, for a list."""
-    import pyarrow.parquet as pq
+    """Episode seeds of every training dataset: those the folder records (`seeds`, written by pretraining), the
+    first dataset's recipe episodes, and the datasets' meta/episodes where they are still there; of every
+    folder's, for a list."""
+    from policies.txl.data import episode_seeds
 
     if isinstance(policy_dir, (list, tuple)):
         return set().union(*[training_seeds(d) for d in policy_dir])
@@ -256,11 +257,8 @@ def training_seeds(policy_dir: str | Path | list) -> set[int]:
         return set()
     meta = json.loads(meta_file.read_text())
     seeds: set[int] = {int(e["seed"]) for e in meta.get("armdata", {}).get("episodes", []) if "seed" in e}
-    for root in meta.get("datasets", []):
-        for f in sorted((Path(root) / "meta" / "episodes").glob("**/*.parquet")):
-            t = pq.read_table(f)
-            if "seed" in t.column_names:
-                seeds.update(int(s) for s in t.column("seed").to_pylist())
+    seeds.update(int(s) for s in meta.get("seeds", []))
+    seeds.update(episode_seeds(meta.get("datasets", [])))
     return seeds
 
 
@@ -393,8 +391,11 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(str(e))
     print(res.summary())
     if args.json:
+        # how it was run, too: a folder's recorded figure can then be rerun exactly (tests/policies/test_pretrained_folders.py)
         Path(args.json).write_text(json.dumps({"task": res.task, "success_rate": res.success_rate,
                                                "decision_ms": res.decision_ms, "seconds": res.seconds,
+                                               "policies": args.policy, "seed": args.seed,
+                                               "policy_overrides": policy_overrides, "env_overrides": env_overrides,
                                                "expert_steps": args.expert_steps, "agreement": res.agreement,
                                                "episodes": [e.__dict__ for e in res.episodes]}, indent=1))
     return 0

@@ -109,6 +109,18 @@ class Episode:
         return len(self.states)
 
 
+def episode_seeds(roots: list[str | Path]) -> list[int]:
+    """Every episode's simulation seed in the datasets at `roots` (meta/episodes column "seed"), sorted: kept in a
+    policy folder so that closed-loop evaluation holds them out without the datasets at hand."""
+    seeds: set[int] = set()
+    for root in roots:
+        for f in sorted((Path(root) / "meta" / "episodes").glob("**/*.parquet")):
+            t = pq.read_table(f)
+            if "seed" in t.column_names:
+                seeds.update(int(s) for s in t.column("seed").to_pylist())
+    return sorted(seeds)
+
+
 def _fixed_list(col, dtype) -> np.ndarray:
     col = col.combine_chunks()
     width = col.type.list_size

@@ -538,7 +538,7 @@ def pretrain(cfg: PretrainConfig) -> list[dict]:
 
     from armdata.constants import ACTION, OBS_STATE
     from policies.txl.configuration_txl import set_fields_from_names, set_index_from_names
-    from policies.txl.data import load_datasets, split_episodes
+    from policies.txl.data import episode_seeds, load_datasets, split_episodes
     from policies.txl.modeling_txl import TXLPolicy
     from policies.txl.processor_txl import make_txl_pre_post_processors
 
@@ -638,7 +638,8 @@ def pretrain(cfg: PretrainConfig) -> list[dict]:
     (out / TRAINING_REPORT_DIR / "pretrain_config.json").write_text(json.dumps(draccus.encode(cfg), indent=1))
     (out / TRAINING_REPORT_DIR / "dataset_meta.json").write_text(json.dumps(
         {"root": str(ref.root), "fps": ref.fps, "task": ref.task, "state_names": ref.state_names,
-         "datasets": [str(d) for d in cfg.dataset + cfg.veto_datasets], "armdata": ref.armdata}, indent=1))
+         "datasets": [str(d) for d in cfg.dataset + cfg.veto_datasets], "armdata": ref.armdata,
+         "seeds": episode_seeds(cfg.dataset + cfg.veto_datasets)}, indent=1))
     n_params = sum(p.numel() for p in policy.parameters())
     if per_veto:
         print(f"[pretrain] veto loss also on {sum(map(len, per_veto))} episodes of {len(per_veto)} veto dataset(s) "

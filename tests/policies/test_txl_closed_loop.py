@@ -25,6 +25,23 @@ def test_policy_folder_drives_the_env_on_held_out_seeds(armdata_dataset, trained
     assert "grasp: " in res.summary()
 
 
+def test_a_folder_holds_out_its_training_seeds_without_its_datasets(armdata_dataset, trained_policy, tmp_path):
+    """A folder moved away from its datasets (committed, shared) still knows which seeds it was trained on."""
+    import shutil
+
+    recorded = {e["seed"] for e in json.loads((armdata_dataset / "meta/armdata.json").read_text())["episodes"]}
+    moved = tmp_path / "moved"
+    shutil.copytree(trained_policy, moved, ignore=shutil.ignore_patterns("checkpoints"))
+    meta_file = moved / "training" / "dataset_meta.json"
+    meta = json.loads(meta_file.read_text())
+    assert sorted(meta["seeds"]) == meta["seeds"] and set(meta["seeds"]) == recorded
+    meta["datasets"] = [str(tmp_path / "gone")]
+    meta["armdata"]["episodes"] = []
+    meta_file.write_text(json.dumps(meta))
+    assert training_seeds(moved) == recorded
+    assert not set(held_out_seeds(3, start=min(recorded), exclude=training_seeds(moved))) & recorded
+
+
 def test_expert_handover_and_on_policy_agreement(armdata_dataset, trained_policy):
     out = trained_policy
     env_cfg = policy_env_config(out, ["--task.max_seconds=1.5"])
