@@ -245,9 +245,9 @@ def policy_env_config(policy_dir: str | Path, overrides: list[str] | None = None
 
 
 def training_seeds(policy_dir: str | Path | list) -> set[int]:
-    """Episode seeds of every training dataset: those the folder records (`seeds`, written by pretraining), the
-    first dataset's recipe episodes, and the datasets' meta/episodes where they are still there; of every
-    folder's, for a list."""
+    """Episode seeds of every training dataset, as the folder records them (`seeds`, written by pretraining); for a
+    folder from before that record, its first dataset's recipe episodes and the datasets' meta/episodes where
+    they are still there. Of every folder's, for a list."""
     from policies.txl.data import episode_seeds
 
     if isinstance(policy_dir, (list, tuple)):
@@ -256,10 +256,10 @@ def training_seeds(policy_dir: str | Path | list) -> set[int]:
     if not meta_file.is_file():
         return set()
     meta = json.loads(meta_file.read_text())
+    if "seeds" in meta:
+        return {int(s) for s in meta["seeds"]}
     seeds: set[int] = {int(e["seed"]) for e in meta.get("armdata", {}).get("episodes", []) if "seed" in e}
-    seeds.update(int(s) for s in meta.get("seeds", []))
-    seeds.update(episode_seeds(meta.get("datasets", [])))
-    return seeds
+    return seeds | set(episode_seeds(meta.get("datasets", [])))
 
 
 def held_out_seeds(n: int, start: int = HELD_OUT_SEED, exclude: set[int] | None = None) -> list[int]:
@@ -391,7 +391,7 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(str(e))
     print(res.summary())
     if args.json:
-        # how it was run, too: a folder's recorded figure can then be rerun exactly (tests/policies/test_pretrained_folders.py)
+        # how it was run, too, so that a recorded figure can be rerun exactly (test_pretrained_folders.py)
         Path(args.json).write_text(json.dumps({"task": res.task, "success_rate": res.success_rate,
                                                "decision_ms": res.decision_ms, "seconds": res.seconds,
                                                "policies": args.policy, "seed": args.seed,
