@@ -15,6 +15,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "inspect": ("armdata.dataset.inspect", "box plots and a summary of raw vs cleaned sensor data"),
     "view": ("armdata.viz.view", "show episodes in rerun (or --save a .rrd)"),
     "pretrain": ("policies.txl.train", "pretrain a Transformer-XL policy with cross-entropy on a dataset"),
+    "ensemble": ("policies.txl.ensemble", "join trained policy folders of one model into one ensemble folder"),
     "experts": ("armdata.experts.evaluate", "measure scripted-expert success over many seeds"),
 }
 

@@ -24,7 +24,7 @@ for task in grasp path_planning; do
     echo "== closed loop: the pretrained $task policy alone on 10 held-out seeds (small default: expect little)"
     python -m policies.txl.closed_loop --policy="$OUT/policies/$task" --episodes=10 --json="$OUT/policies/$task/closed_loop.json"
 done
-for task in grasp path_planning; do  # what the full recipes reach (pretrained/README.md), next to the small default
+for task in grasp path_planning path_planning_ensemble; do  # what the full recipes reach (pretrained/README.md), next to the small default
     echo "== closed loop: the shipped pretrained/$task folder alone on 10 held-out seeds"
     python -m policies.txl.closed_loop --policy="pretrained/$task" --episodes=10 --policy.shield=false
 done

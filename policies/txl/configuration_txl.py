@@ -66,6 +66,14 @@ class TXLConfig(PreTrainedConfig):
     chunk_ensemble: bool = True
     chunk_decay: float = 0.0  # > 0 trusts the newer predictions more, < 0 the older (ACT weighs the oldest most)
 
+    # --- ensemble (acting only; optional) --------------------------------------------------------------------------
+    # > 1: the folder holds this many networks of this one config, trained apart and joined by `armdata ensemble`.
+    # Every step each network scores the step with its own memory and chunk votes, and the command is decoded from
+    # the mean of their per-head probabilities (state-dict keys model.* for the first, members.<i>.model.* for the
+    # others). Why: the closed loop's failures differ between training seeds more than their success rates do.
+    # Training takes ensemble 1: train the members one by one
+    ensemble: int = 1
+
     # --- camera input (optional) -----------------------------------------------------------------------------------
     # dataset cameras whose frames the policy sees, e.g. [front]: each frame passes a small CNN (`ImageEncoder`)
     # and its `image_dim` features join the state vector before the input projection. [] = state only
@@ -199,6 +207,12 @@ class TXLConfig(PreTrainedConfig):
         check(isinstance(self.chunk_decay, int | float) and not isinstance(self.chunk_decay, bool)
               and abs(self.chunk_decay) < 1e3, "policy.chunk_decay", self.chunk_decay,
               "a number (0: equal weights; > 0 favours newer predictions)")
+        check(isinstance(self.ensemble, int) and not isinstance(self.ensemble, bool) and self.ensemble >= 1,
+              "policy.ensemble", self.ensemble, "an integer >= 1 (1: one network; more: armdata ensemble joins them)")
+        if self.ensemble > 1 and self.action_head != "factorised":
+            raise ConfigError(f"policy.ensemble={self.ensemble} is invalid with policy.action_head="
+                              f"{self.action_head!r}: an ensemble averages per-head probabilities, so it needs "
+                              "'factorised'")
         check(isinstance(self.action_nvec, list) and all(isinstance(k, int) and k >= 2 for k in self.action_nvec),
               "policy.action_nvec", self.action_nvec, "a list of class counts >= 2 (e.g. [11]*6 + [2])")
         check(isinstance(self.cameras, list) and all(isinstance(c, str) and c for c in self.cameras)

@@ -76,6 +76,13 @@ class TXLPolicy(PreTrainedPolicy):
         self._chunk_votes: tuple[Tensor, Tensor] | None = None  # (B, chunk, C) weighted probabilities, (B, chunk)
         self._residual: Tensor | None = None  # (B, 6) rad: decode="expected"'s rounding left over, this episode
         self._decode_key: tuple | None = None  # the setting expected_commands' constants were built for
+        # ensemble > 1: the other networks, each a one-network TXLPolicy of this config (its own stepper and chunk
+        # votes), acting with this one's acting fields (`step_scores`)
+        self.members: nn.ModuleList | None = None
+        if config.ensemble > 1:
+            one = copy.copy(config)
+            one.ensemble = 1
+            self.members = nn.ModuleList(TXLPolicy(one) for _ in range(config.ensemble - 1))
 
     # --- LeRobot interface -------------------------------------------------------------------------------------
     def get_optim_params(self):
@@ -87,6 +94,8 @@ class TXLPolicy(PreTrainedPolicy):
         self._shield_history = None
         self._chunk_votes = None
         self._residual = None
+        for m in self.members or ():
+            m.reset()
         if self._stepper is not None and self._stepper_version == self._weights_version():
             self._stepper.reset()
         else:
@@ -104,9 +113,18 @@ class TXLPolicy(PreTrainedPolicy):
     def step_scores(self, batch: dict[str, Tensor]) -> Tensor:
         """The first half of `select_action`: one step with the cached memory (and the chunk ensemble's votes) ->
         (B, C) scores whose per-head argmax is the greedy command: logits, or with action chunks the ensembled
-        log-probabilities. An ensemble of policies (`closed_loop.EnsembleController`) averages these."""
+        log-probabilities. An ensemble of policies (`closed_loop.EnsembleController`) averages these; so does an
+        ensemble folder (config.ensemble > 1): the log of its networks' mean per-head probabilities."""
         logits = self.step_logits(batch[OBS_STATE], self.images_of(batch))
-        return self.chunk_logits(logits) if self.config.chunk > 1 else logits
+        scores = self.chunk_logits(logits) if self.config.chunk > 1 else logits
+        if self.members is None:
+            return scores
+        nvec = self.config.action_nvec
+        probs = [head_log_probs(scores, nvec).exp()]  # (B, C) each
+        for m in self.members:
+            m.config = self.config  # the acting fields set on the ensemble (chunk_decay, ...) hold for every network
+            probs.append(head_log_probs(m.step_scores(batch), nvec).exp())
+        return torch.stack(probs).mean(0).clamp_min(1e-30).log()  # (B, C)
 
     @torch.no_grad()
     def commands_from(self, states: Tensor, scores: Tensor) -> Tensor:
@@ -172,6 +190,7 @@ class TXLPolicy(PreTrainedPolicy):
 
         batch[OBS_STATE] (B, T, D) or (B, D); batch[ACTION] (B, T, A) or (B, A); optional "action_is_pad" (B, T).
         """
+        self._check_trainable()
         states, actions, images = batch[OBS_STATE], batch[ACTION], self.images_of(batch)
         if states.dim() == 2:
             states, actions = states[:, None], actions[:, None]
@@ -212,6 +231,7 @@ class TXLPolicy(PreTrainedPolicy):
         imitate (B, T) bool: the steps whose commands the cross-entropy (and per_head) counts, of the valid ones
         (the others train the veto alone; with none, per_head is zeros).
         """
+        self._check_trainable()
         if memory is None:
             memory = TXLMemory.empty(self.config, states.size(0), states.device, states.dtype)
         logits, memory = self.model(states, memory, valid, images, actions)
@@ -227,6 +247,11 @@ class TXLPolicy(PreTrainedPolicy):
         if veto_weight > 0:
             loss = loss + veto_weight * self.veto_loss(states, logits, valid, veto_margin)
         return loss, per_head, memory
+
+    def _check_trainable(self) -> None:
+        if self.members is not None:
+            raise ConfigError(f"policy.ensemble={self.config.ensemble}: an ensemble folder acts but does not train; "
+                              "train one-network folders (policy.ensemble=1) and join them with `armdata ensemble`")
 
     def veto_loss(self, states: Tensor, logits: Tensor, valid: Tensor | None, margin: float) -> Tensor:
         """The shield's corrections as a loss: states (B, T, D), logits (B, T, >= C) -> the cross-entropy towards the

@@ -479,7 +479,7 @@ def init_weights(policy, folder: Path) -> None:
     arch = ("d_model", "n_layers", "n_heads", "d_head", "d_inner", "gating", "action_nvec", "cameras", "image_dim",
             "set_inputs", "set_dim", "set_index", "kinematics", "kin_arm", "kin_goal",
             "kin_goal_step", "kin_goal_damping", "kin_clearance_gradient", "kin_capsules", "kin_frame",
-            "action_head", "ar_dim", "chunk")
+            "action_head", "ar_dim", "chunk", "ensemble")
     diff = [f"{k}: folder {getattr(init_cfg, k)!r}, recipe {getattr(policy.config, k)!r}" for k in arch
             if getattr(init_cfg, k) != getattr(policy.config, k)]
     ours, theirs = policy.config.input_features, init_cfg.input_features
@@ -546,6 +546,9 @@ def pretrain(cfg: PretrainConfig) -> list[dict]:
         torch.set_num_threads(cfg.threads)
     out = Path(cfg.output)
     pcfg = cfg.policy
+    if pcfg.ensemble != 1:
+        raise ConfigError(f"policy.ensemble={pcfg.ensemble!r} is invalid for training: allowed 1 (train the networks "
+                          "one by one, then join their folders with `armdata ensemble`)")
     ref, per_ds = load_datasets(cfg.dataset + cfg.veto_datasets, pcfg.cameras)
     per_ds, per_veto = per_ds[:len(cfg.dataset)], per_ds[len(cfg.dataset):]
     train_eps, val_eps = split_episodes(per_ds, cfg.val_fraction, cfg.seed)
