@@ -63,9 +63,9 @@ def join_folders(dirs: list[str | Path], output: str | Path, force: bool = False
             raise PolicyFolderError(f"{d} does not fit an ensemble with {dirs[0]} (another model): "
                                     + "; ".join(diff[:6]) + (f"; and {len(diff) - 6} more" if len(diff) > 6 else ""))
         theirs, ours = processor_files(d), processor_files(dirs[0])
-        if sorted(theirs) != sorted(ours):
+        if theirs != ours:
             raise PolicyFolderError(f"{d} does not fit an ensemble with {dirs[0]}: processor files "
-                                    f"{sorted(theirs)} against {sorted(ours)}")
+                                    f"{theirs} against {ours}")
         for name in ours:
             if (d / name).read_bytes() != (dirs[0] / name).read_bytes():
                 raise PolicyFolderError(f"{d} does not fit an ensemble with {dirs[0]}: its {name} differs (other "
@@ -101,7 +101,7 @@ def join_folders(dirs: list[str | Path], output: str | Path, force: bool = False
             shutil.rmtree(out)
         out.parent.mkdir(parents=True, exist_ok=True)
         tmp.rename(out)
-    finally:
+    finally:  # (after the rename there is nothing left to remove)
         shutil.rmtree(tmp, ignore_errors=True)
     return out
 
@@ -116,9 +116,7 @@ def best_val_loss(folder: Path) -> float | None:
     history = Path(folder) / "training" / "history.json"
     if not history.is_file():
         return None
-    rows = json.loads(history.read_text())
-    rows = rows.get("epochs", rows) if isinstance(rows, dict) else rows
-    vals = [r["val_loss"] for r in rows if isinstance(r, dict) and r.get("val_loss") is not None]
+    vals = [r["val_loss"] for r in json.loads(history.read_text()) if r.get("val_loss") is not None]
     return min(vals) if vals else None
 
 
