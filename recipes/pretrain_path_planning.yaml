@@ -26,6 +26,7 @@ avoid_margin: 0.02
 veto_weight: 0.0               # > 0: the shield's veto trained in, on veto_datasets' states too: 604 -> 577 (1), 588 (10) / 800, off
 veto_margin: 0.005
 veto_datasets: []
+mirror_augment: false          # true: each epoch a seeded half of the episodes plays mirrored (y -> -y): 698 -> 697 / 800, off
 policy:
   d_model: 128
   n_layers: 4
@@ -47,6 +48,9 @@ policy:
   # argmax keeps the likelier of two alternating bins and drifts off the path. Alone 896 -> 965 / 1200 on the
   # first 400 held-out seeds, 868 -> 933 on the next 400 (p ~ 1e-7)
   decode: expected
+  # acting only: also score the scene's mirror image (y -> -y; joints 1, 4, 6 turned the other way) with the same
+  # weights, and decode from the mean of both views' probabilities. One network alone 698 -> 725 / 800 (p ~ 1e-4)
+  mirror: true
   cameras: []                 # dataset cameras whose frames the policy sees, e.g. [front] (datasets built with
                               # --camera.enabled=true); each passes a small CNN into image_dim features
   image_dim: 32

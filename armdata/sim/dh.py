@@ -53,3 +53,29 @@ def forward_kinematics(table: DHTable, q: np.ndarray) -> list[np.ndarray]:
         T = T @ dh_transform(q[i], table.d[i], table.a[i], table.alpha[i])
         frames.append(T)
     return frames
+
+
+def mirror_signs(table: DHTable, trials: int = 8) -> tuple[int, ...] | None:
+    """Joint signs s (+1 or -1 each) under which the arm is its own mirror image in the base's x-z plane:
+    forward_kinematics(s * q) is the reflection (y -> -y) of forward_kinematics(q), every frame's origin and the
+    flange's axes included (R_6(s * q) = M R_6(q) M, M = diag(1, -1, 1)), for all q. None if no signs do.
+
+    Found by trying the 2^n sign vectors on a few fixed random configurations: a chain of z-turns and x-offsets
+    has at most a few candidates, and the check is exact (1e-9) where they hold."""
+    import itertools
+
+    rng = np.random.default_rng(0)
+    qs = rng.uniform(-np.pi, np.pi, (trials, table.n))
+    M = np.diag([1.0, -1.0, 1.0])
+    ref = [forward_kinematics(table, q) for q in qs]
+    for s in itertools.product((1, -1), repeat=table.n):
+        ok = True
+        for q, frames in zip(qs, ref):
+            mirrored = forward_kinematics(table, np.asarray(s) * q)
+            ok = all(np.allclose(M @ a[:3, 3], b[:3, 3], atol=1e-9) for a, b in zip(frames, mirrored)) and \
+                np.allclose(M @ frames[-1][:3, :3] @ M, mirrored[-1][:3, :3], atol=1e-9)
+            if not ok:
+                break
+        if ok:
+            return tuple(int(x) for x in s)
+    return None

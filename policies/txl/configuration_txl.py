@@ -26,7 +26,7 @@ GATINGS = ("residual", "gru")
 ACTION_HEADS = ("factorised", "autoregressive")  # policy.action_head
 # fields that change how a trained policy acts, not what it learnt: a saved folder may act with other values
 ACTING_FIELDS = ("decode", "shield", "shield_margin", "shield_topk", "shield_history", "shield_unstick",
-                 "shield_fresh", "chunk_ensemble", "chunk_decay")
+                 "shield_fresh", "chunk_ensemble", "chunk_decay", "mirror")
 DECODES = ("argmax", "expected")  # policy.decode
 KIN_FRAMES = ("world", "base")  # policy.kin_frame
 KIN_JOINTS = tuple(f"joint_cmd.j{k}" for k in range(1, 7))  # the joint-target channels policy.kinematics reads
@@ -132,6 +132,21 @@ class TXLConfig(PreTrainedConfig):
     kin_frame: str = "world"
     kin_frame_pairs: list[list[int]] = field(default_factory=list)
     kin_frame_angles: list[int] = field(default_factory=list)
+
+    # --- mirror image (acting only; optional) ------------------------------------------------------------------
+    # True: every step also scores the scene reflected in the base's x-z plane (y -> -y), as more lanes of the same
+    # network(s), and decodes from the mean of the two views' per-head probabilities, each joint's bins of the
+    # mirror view reversed where the reflection turns that joint the other way. The arm, the table and the task's
+    # scene distribution are their own mirror images (armdata.sim.dh.mirror_signs), so the mirror view is a second
+    # opinion that costs no training; `armdata pretrain --mirror_augment` trains on mirror images too.
+    # Needs mirror_signs (filled by armdata pretrain where every state channel has a known mirror image), no
+    # cameras and command bins symmetric about holding
+    mirror: bool = False
+    # per state channel, the sign of its raw value in the mirror image (-1: a y coordinate or velocity, sin4 of a
+    # yaw, a joint the reflection turns the other way), filled by `armdata pretrain`; [] where some channel has none
+    mirror_signs: list[int] = field(default_factory=list)
+    # per joint command head, -1 where the mirror image turns the joint the other way (its bins reversed)
+    mirror_joint_signs: list[int] = field(default_factory=list)
 
     # --- decoding (acting only) ------------------------------------------------------------------------------
     # How a step's per-joint probabilities become command bins. "argmax": each joint's most likely bin.
@@ -270,6 +285,11 @@ class TXLConfig(PreTrainedConfig):
                                                             for i in self.kin_goal_index),
               "policy.kin_goal_index", self.kin_goal_index, "the state indices of the kin_goal channels .x .y .z "
               "(filled by armdata pretrain)")
+        check(isinstance(self.mirror, bool), "policy.mirror", self.mirror, "true or false")
+        for name in ("mirror_signs", "mirror_joint_signs"):
+            v = getattr(self, name)
+            check(isinstance(v, list) and all(x in (1, -1) and not isinstance(x, bool) for x in v), f"policy.{name}",
+                  v, "a list of +1 / -1 (filled by armdata pretrain)")
         check_choice("policy.decode", self.decode, DECODES)
         check(self.decode == "argmax" or self.action_head == "factorised", "policy.decode", self.decode,
               f'"argmax" with action_head {self.action_head!r} ("expected" averages independent per-joint '
@@ -321,6 +341,32 @@ class TXLConfig(PreTrainedConfig):
         inside = {i for row in self.set_index for i in row}
         return [i for i in range(self.state_dim) if i not in inside]
 
+    def mirror_problems(self) -> list[str]:
+        """Why policy.mirror cannot act with this config ([] if it can)."""
+        problems = []
+        d = (self.input_features or {}).get(OBS_STATE)
+        n = int(d.shape[0]) if d is not None and len(d.shape) == 1 else None
+        if not self.mirror_signs or not self.mirror_joint_signs:
+            problems.append("mirror needs mirror_signs and mirror_joint_signs, which armdata pretrain fills when the "
+                            "arm has a mirror symmetry and every state channel a known mirror image (they are empty)")
+        elif n is not None and len(self.mirror_signs) != n:
+            problems.append(f"mirror_signs has {len(self.mirror_signs)} entries, the state {n} channels")
+        if n is not None and len(self.state_range) != n:
+            problems.append(f"mirror needs state_range for the state's {n} channels (has {len(self.state_range)} "
+                            "rows; armdata pretrain fills it)")
+        if self.cameras:
+            problems.append(f"mirror reflects the state only: allowed without cameras (policy.cameras "
+                            f"{self.cameras})")
+        deltas = list(self.command_deltas)
+        if not deltas or any(abs(a + b) > 1e-9 for a, b in zip(deltas, deltas[::-1])):
+            problems.append(f"mirror needs command bins symmetric about holding (command_deltas {deltas})")
+        n_joints = len(self.mirror_joint_signs)
+        if self.mirror_joint_signs and (len(self.action_nvec) < n_joints
+                                        or any(k != len(deltas) for k in self.action_nvec[:n_joints])):
+            problems.append(f"mirror_joint_signs {self.mirror_joint_signs} needs that many joint heads of "
+                            f"{len(deltas)} bins first in action_nvec {self.action_nvec}")
+        return problems
+
     @property
     def receptive_field(self) -> int:
         """Steps of history one decision can depend on: mem_len per layer, plus the current step."""
@@ -353,6 +399,8 @@ class TXLConfig(PreTrainedConfig):
             bad = sorted(i for row in self.set_index for i in row if i >= ins[OBS_STATE].shape[0])
             if bad:
                 problems.append(f"set_index holds {bad}, beyond the state's {ins[OBS_STATE].shape[0]} channels")
+        if self.mirror:
+            problems += self.mirror_problems()
         if self.kinematics:
             if not self.kin_arm:
                 problems.append(f"kin_arm is empty: allowed one of {sorted(TABLES)} (armdata pretrain fills it)")
@@ -477,3 +525,35 @@ def frame_channels_from_names(names: list[str]) -> tuple[list[list[int]], list[i
             if prefix and fld == fx and f"{prefix}.{fy}" in names:
                 pairs.append([i, names.index(f"{prefix}.{fy}"), k])
     return pairs, [names.index(n) for n in FRAME_ANGLES if n in names]
+
+
+# policy.mirror: how each state channel's raw value changes when the scene is reflected in the base's x-z plane.
+# World-frame vectors lose the sign of y (positions, velocities: P.y, P.vy), a yaw psi becomes -psi (cos4 stays,
+# sin4 turns), joint angles and their rates follow the arm's joint signs; heights, radii, x, the gripper, cues stay.
+MIRROR_NEGATED_FIELDS = ("y", "vy", "sin4")
+MIRROR_KEPT_FIELDS = ("x", "z", "r", "vx", "vz", "cos4")
+MIRROR_JOINT_PREFIXES = ("joint_cmd", "joint_pos", "joint_vel")
+MIRROR_KEPT_PREFIXES = ("gripper", "cue", "go")
+# sensor-frame readings (the gyroscope's and accelerometer's axes turn with the TCP): no fixed sign per channel
+MIRROR_UNKNOWN_PREFIXES = ("tcp_angvel", "tcp_acc")
+
+
+def mirror_signs_from_names(names: list[str], joint_signs: tuple[int, ...] | list[int]) -> tuple[list[int],
+                                                                                                     list[str]]:
+    """(per-channel signs under the mirror image, the channels without one). `joint_signs`: the arm's
+    (armdata.sim.dh.mirror_signs), joint k's at index k - 1."""
+    signs, unknown = [], []
+    for name in names:
+        prefix, _, fld = name.rpartition(".")
+        head = re.sub(r"\d+$", "", prefix)
+        if head in MIRROR_JOINT_PREFIXES and re.fullmatch(r"j\d+", fld) and 1 <= int(fld[1:]) <= len(joint_signs):
+            signs.append(int(joint_signs[int(fld[1:]) - 1]))
+        elif head in MIRROR_UNKNOWN_PREFIXES:
+            unknown.append(name)
+        elif fld in MIRROR_NEGATED_FIELDS:
+            signs.append(-1)
+        elif fld in MIRROR_KEPT_FIELDS or (head or name) in MIRROR_KEPT_PREFIXES:
+            signs.append(1)
+        else:
+            unknown.append(name)
+    return (signs if not unknown else []), unknown

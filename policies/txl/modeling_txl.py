@@ -76,6 +76,8 @@ class TXLPolicy(PreTrainedPolicy):
         self._chunk_votes: tuple[Tensor, Tensor] | None = None  # (B, chunk, C) weighted probabilities, (B, chunk)
         self._residual: Tensor | None = None  # (B, 6) rad: decode="expected"'s rounding left over, this episode
         self._decode_key: tuple | None = None  # the setting expected_commands' constants were built for
+        self._mirror_key: tuple | None = None  # the setting the mirror image's constants were built for
+        self._mirror_cache: tuple[Tensor, Tensor, Tensor] | None = None  # (D,) scale, (D,) shift, (C,) columns
         # ensemble > 1: the other networks, each a one-network TXLPolicy of this config (its own stepper and chunk
         # votes), acting with this one's acting fields (`step_scores`)
         self.members: nn.ModuleList | None = None
@@ -115,16 +117,78 @@ class TXLPolicy(PreTrainedPolicy):
         (B, C) scores whose per-head argmax is the greedy command: logits, or with action chunks the ensembled
         log-probabilities. An ensemble of policies (`closed_loop.EnsembleController`) averages these; so does an
         ensemble folder (config.ensemble > 1): the log of its networks' mean per-head probabilities."""
-        logits = self.step_logits(batch[OBS_STATE], self.images_of(batch))
-        scores = self.chunk_logits(logits) if self.config.chunk > 1 else logits
-        if self.members is None:
-            return scores
-        nvec = self.config.action_nvec
-        probs = [head_log_probs(scores, nvec).exp()]  # (B, C) each
-        for m in self.members:
-            m.config = self.config  # the acting fields set on the ensemble (chunk_decay, ...) hold for every network
-            probs.append(head_log_probs(m.step_scores(batch), nvec).exp())
-        return torch.stack(probs).mean(0).clamp_min(1e-30).log()  # (B, C)
+        states, images = batch[OBS_STATE], self.images_of(batch)
+        if self.members is None and not self.config.mirror:
+            return self.network_scores(states, images)
+        B, nvec = states.size(0), self.config.action_nvec
+        if self.config.mirror:  # the mirror image as B more lanes, each with its own memory and chunk votes
+            states = torch.cat([states, self.mirror_states(states)])  # (2B, D)
+        probs = []  # (B or 2B, C) per network
+        for net in (self, *(self.members or ())):
+            net.config = self.config  # the acting fields set on the ensemble (chunk_decay, ...) hold for every network
+            probs.append(head_log_probs(net.network_scores(states, images), nvec).exp())
+        p = torch.stack(probs).mean(0)
+        if self.config.mirror:
+            p = 0.5 * (p[:B] + p[B:, self.mirror_columns()])  # the mirror view's bins back in this scene's frame
+        return p.clamp_min(1e-30).log()  # (B, C)
+
+    @torch.no_grad()
+    def network_scores(self, states: Tensor, images: Tensor | None = None) -> Tensor:
+        """This one network's step (its memory, its chunk votes): states (B, D) -> (B, C) logits, or with action
+        chunks the ensembled log-probabilities."""
+        logits = self.step_logits(states, images)
+        return self.chunk_logits(logits) if self.config.chunk > 1 else logits
+
+    # --- mirror image (policy.mirror, armdata pretrain --mirror_augment) -------------------------------------------
+    def _mirror_tools(self, device) -> tuple[Tensor, Tensor, Tensor]:
+        cfg = self.config
+        key = (tuple(cfg.mirror_signs), tuple(cfg.mirror_joint_signs), tuple(map(tuple, cfg.state_range)),
+               tuple(cfg.action_nvec), str(device))
+        if self._mirror_key != key:
+            problems = cfg.mirror_problems()
+            if problems:
+                raise ConfigError("policy.mirror / mirror_augment cannot act with this policy: " + "; ".join(problems))
+            s = torch.tensor(cfg.mirror_signs, dtype=torch.float32)
+            low, high = torch.tensor(cfg.state_range, dtype=torch.float32).unbind(-1)
+            span = high - low
+            # the cleaning's x = (raw - low) / span (0 where span is 0): raw -> -raw is x -> -x - 2 low / span
+            flip = (s < 0) & (span > 0)
+            scale = torch.where(flip, -1.0, 1.0)
+            shift = torch.where(flip, -2 * low / torch.where(span > 0, span, 1.0), 0.0)
+            cols = torch.arange(sum(cfg.action_nvec))
+            start = 0
+            for j, k in enumerate(cfg.action_nvec):
+                if j < len(cfg.mirror_joint_signs) and cfg.mirror_joint_signs[j] < 0:
+                    cols[start:start + k] = cols[start:start + k].flip(0)  # bin i <-> bin K - 1 - i
+                start += k
+            self._mirror_cache = (scale.to(device), shift.to(device), cols.to(device))
+            self._mirror_key = key
+        return self._mirror_cache
+
+    def mirror_states(self, states: Tensor) -> Tensor:
+        """(..., D) normalised states -> those of the scene reflected in the base's x-z plane (y -> -y, the arm's
+        mirrored joints turned the other way): what the cleaning makes of the reflected raw readings, clamped to
+        [0, 1] as it clamps a reading beyond its dataset's range."""
+        scale, shift, _ = self._mirror_tools(states.device)
+        return torch.addcmul(shift, states, scale).clamp_(0.0, 1.0)
+
+    def mirror_columns(self) -> Tensor:
+        """(C,) column order that turns per-head scores of the mirror image into this scene's (and back)."""
+        return self._mirror_tools(self.model_device)[2]
+
+    def mirror_bins(self, actions: Tensor) -> Tensor:
+        """(..., A) command bins -> the mirror image's (a mirrored joint's bin i becomes K - 1 - i)."""
+        cfg = self.config
+        self._mirror_tools(actions.device)
+        out = actions.clone()
+        for j, sgn in enumerate(cfg.mirror_joint_signs):
+            if sgn < 0:
+                out[..., j] = cfg.action_nvec[j] - 1 - actions[..., j]
+        return out
+
+    @property
+    def model_device(self) -> torch.device:
+        return next(self.model.parameters()).device
 
     @torch.no_grad()
     def commands_from(self, states: Tensor, scores: Tensor) -> Tensor:

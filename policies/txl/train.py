@@ -99,6 +99,12 @@ class PretrainConfig:
     # datasets whose states train the veto loss only (their commands are not imitated and none are validated on):
     # the states a policy reaches by itself, e.g. built with --dagger.policy. Needs veto_weight > 0
     veto_datasets: list[str] = field(default_factory=list)
+    # each epoch, a seeded half of the training episodes plays as its mirror image: the scene reflected in the base's
+    # x-z plane, with the commands that mirror the expert's (`TXLPolicy.mirror_states` / `mirror_bins`). The arm, the
+    # table and the scene distribution are their own mirror images, so these are demonstrations as good as the
+    # originals, for free. Needs what policy.mirror needs (an arm with a mirror symmetry, state channels with
+    # known mirror images, no cameras); validation stays unmirrored
+    mirror_augment: bool = False
     # start from this policy folder's weights (fine-tuning, e.g. on DAgger data); `policy` must describe the same
     # model. List the folder's own training datasets first, so the normalisation it learned stays the same
     init_policy: str | None = None
@@ -157,6 +163,7 @@ class PretrainConfig:
               "veto_datasets", self.veto_datasets, "dataset paths (--veto_datasets=[A,B])")
         check(not self.veto_datasets or self.veto_weight > 0, "veto_datasets", self.veto_datasets,
               f"[] unless veto_weight > 0 (it is {self.veto_weight}): they train nothing else")
+        check(isinstance(self.mirror_augment, bool), "mirror_augment", self.mirror_augment, "true or false")
         check(isinstance(self.threads, int) and self.threads >= 0, "threads", self.threads, "an integer >= 0")
         check(isinstance(self.keep_checkpoints, int) and self.keep_checkpoints >= 1, "keep_checkpoints",
               self.keep_checkpoints, "an integer >= 1")
@@ -410,6 +417,13 @@ def _comparable(cfg: PretrainConfig) -> dict:
         d.pop(k, None)
     if not d.get("dataset_repeat"):  # checkpoints from before the field resume as they did
         d.pop("dataset_repeat", None)
+    if not d.get("mirror_augment"):  # likewise
+        d.pop("mirror_augment", None)
+    pol = d.get("policy") or {}
+    for k in ("mirror_signs", "mirror_joint_signs"):  # filled from the dataset, which is compared already
+        pol.pop(k, None)
+    if not pol.get("mirror"):
+        pol.pop("mirror", None)
     return json.loads(json.dumps(d))  # tuples -> lists, as read back from JSON
 
 
@@ -528,6 +542,62 @@ def fill_kinematics(pcfg, ref) -> None:
         pcfg.kin_frame_pairs, pcfg.kin_frame_angles = pairs, angles
 
 
+def fill_mirror(pcfg, ref, required: bool) -> None:
+    """policy.mirror_signs and mirror_joint_signs (and state_range) from the dataset's arm and state names. Left empty
+    where the arm has no mirror symmetry or a state channel no known mirror image: a ConfigError saying which if
+    `required` (policy.mirror or mirror_augment asked for)."""
+    from armdata.sim.dh import TABLES, mirror_signs
+    from policies.txl.configuration_txl import mirror_signs_from_names
+
+    arm = (((ref.armdata or {}).get("recipe") or {}).get("env") or {}).get("sim", {}).get("arm")
+    joints = mirror_signs(TABLES[arm]) if arm in TABLES else None
+    signs, why = [], None
+    if arm not in TABLES:
+        why = f"its meta/armdata.json names no known arm (got {arm!r}; known: {sorted(TABLES)})"
+    elif joints is None:
+        why = f"the dataset's arm {arm!r} is not its own mirror image (armdata.sim.dh.mirror_signs)"
+    elif ref.cleaning is None or list(ref.cleaning.names_out) != list(ref.state_names):
+        why = "the dataset has no cleaning statistics of its state (meta/armdata.json)"
+    else:
+        signs, unknown = mirror_signs_from_names(ref.state_names, joints)
+        if unknown:
+            why = (f"the state channels {unknown} have no known mirror image (build the dataset without them: "
+                   "--cleaning.drop)")
+    if why:
+        if required:
+            raise ConfigError(f"policy.mirror / mirror_augment is invalid for this dataset: {why}")
+        pcfg.mirror_signs, pcfg.mirror_joint_signs = [], []
+        return
+    pcfg.mirror_signs, pcfg.mirror_joint_signs = signs, list(joints)
+    if not pcfg.state_range:
+        pcfg.state_range = [[float(lo), float(hi)] for lo, hi in zip(ref.cleaning.min, ref.cleaning.max)]
+
+
+def mirrored_episodes(policy, episodes: list, seed: int, epoch: int) -> list:
+    """`episodes` with a seeded half (per seed and epoch) replaced by their mirror images (`mirror_augment`)."""
+    import dataclasses
+
+    import torch
+
+    rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(3, epoch)))
+    flip = rng.random(len(episodes)) < 0.5
+    cols = None
+    out = []
+    for e, f in zip(episodes, flip):
+        if not f or not e.imitate:
+            out.append(e)
+            continue
+        states = policy.mirror_states(torch.from_numpy(e.states)).numpy()
+        actions = policy.mirror_bins(torch.from_numpy(e.actions)).numpy()
+        avoid = e.avoid
+        if avoid is not None:  # (T, 6, K): a mirrored joint's bins reversed
+            if cols is None:
+                cols = np.array(policy.config.mirror_joint_signs) < 0
+            avoid = np.where(cols[None, :, None], avoid[:, :, ::-1], avoid)
+        out.append(dataclasses.replace(e, states=states, actions=actions, avoid=avoid))
+    return out
+
+
 def pretrain(cfg: PretrainConfig) -> list[dict]:
     """Run (or resume) pretraining as configured; returns the per-epoch history."""
     import draccus
@@ -576,6 +646,10 @@ def pretrain(cfg: PretrainConfig) -> list[dict]:
     pcfg.set_fields = set_fields_from_names(index, ref.state_names)
     if pcfg.kinematics:
         fill_kinematics(pcfg, ref)
+    if pcfg.cameras and cfg.mirror_augment:
+        raise ConfigError(f"mirror_augment=True is invalid with policy.cameras={pcfg.cameras}: allowed for a "
+                          "state-only policy (the images are not mirrored)")
+    fill_mirror(pcfg, ref, required=cfg.mirror_augment or pcfg.mirror)
     pcfg.validate_features()
     if cfg.clearance_weight != 1.0 and not (pcfg.kinematics and pcfg.set_index):
         raise ConfigError(f"clearance_weight={cfg.clearance_weight!r} is invalid here: allowed only with "
@@ -661,7 +735,8 @@ def pretrain(cfg: PretrainConfig) -> list[dict]:
         for g in optimizer.param_groups:
             g["lr"] = sched.lr
         order = epoch_order(train_eps, cfg.dataset_repeat, cfg.seed, epoch)
-        tr = run_epoch(policy, train_eps, lanes=cfg.lanes, seg_len=cfg.segment_len, optimizer=optimizer,
+        eps = mirrored_episodes(policy, train_eps, cfg.seed, epoch) if cfg.mirror_augment else train_eps
+        tr = run_epoch(policy, eps, lanes=cfg.lanes, seg_len=cfg.segment_len, optimizer=optimizer,
                        grad_clip=cfg.grad_clip, order=order, epoch=epoch, progress=cfg.progress,
                        change_weight=cfg.change_weight, clearance_weight=cfg.clearance_weight,
                        start_weight=cfg.start_weight, start_steps=cfg.start_steps,

@@ -333,7 +333,8 @@ def test_a_trained_folder_acts_with_the_shield_from_the_command_line(path_planni
     cfg = json.loads((old / "config.json").read_text())
     assert cfg["command_deltas"] == pytest.approx(DELTAS)  # armdata pretrain fills them
     assert cfg["shield"] is True and cfg["shield_unstick"] is True  # the PathPlanning recipe acts with it
-    cfg.pop("command_deltas")  # as a folder saved before the shield
+    for k in ("command_deltas", "mirror", "mirror_signs", "mirror_joint_signs"):  # as a folder saved before them
+        cfg.pop(k)
     cfg["shield"] = cfg["shield_unstick"] = False
     (old / "config.json").write_text(json.dumps(cfg))
     policy, _, post = load_policy_folder(old)
