@@ -169,8 +169,8 @@ def acting_config(cfg, overrides: dict, post=None):
     new = dataclasses.replace(cfg, **changes)
     if new.shield:
         new.check_shield()
-    if new.mirror and new.mirror_problems():
-        raise ConfigError("policy.mirror=true is invalid for this folder: " + "; ".join(new.mirror_problems()))
+    if new.mirror:
+        new.check_mirror()
     return new
 
 

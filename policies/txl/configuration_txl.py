@@ -341,6 +341,13 @@ class TXLConfig(PreTrainedConfig):
         inside = {i for row in self.set_index for i in row}
         return [i for i in range(self.state_dim) if i not in inside]
 
+    def check_mirror(self) -> None:
+        """ConfigError naming what keeps policy.mirror (or mirror_augment) from working with this config, if anything
+        does."""
+        problems = self.mirror_problems()
+        if problems:
+            raise ConfigError("policy.mirror=true is invalid for this policy: " + "; ".join(problems))
+
     def mirror_problems(self) -> list[str]:
         """Why policy.mirror cannot act with this config ([] if it can)."""
         problems = []

@@ -145,9 +145,7 @@ class TXLPolicy(PreTrainedPolicy):
         key = (tuple(cfg.mirror_signs), tuple(cfg.mirror_joint_signs), tuple(map(tuple, cfg.state_range)),
                tuple(cfg.action_nvec), str(device))
         if self._mirror_key != key:
-            problems = cfg.mirror_problems()
-            if problems:
-                raise ConfigError("policy.mirror / mirror_augment cannot act with this policy: " + "; ".join(problems))
+            cfg.check_mirror()
             s = torch.tensor(cfg.mirror_signs, dtype=torch.float32)
             low, high = torch.tensor(cfg.state_range, dtype=torch.float32).unbind(-1)
             span = high - low

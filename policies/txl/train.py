@@ -506,6 +506,14 @@ def init_weights(policy, folder: Path) -> None:
     print(f"[pretrain] starting from the weights of {folder}", file=sys.stderr)
 
 
+def cleaned_state_range(ref) -> list[list[float]] | None:
+    """[min, max] of each state channel before the cleaning's normalisation (formula 5), from the dataset's cleaning
+    statistics; None if it has none that match its state channels."""
+    if ref.cleaning is None or list(ref.cleaning.names_out) != list(ref.state_names):
+        return None
+    return [[float(lo), float(hi)] for lo, hi in zip(ref.cleaning.min, ref.cleaning.max)]
+
+
 def fill_kinematics(pcfg, ref) -> None:
     """policy.kinematics: the dataset's arm, joint-target channels and state ranges into the policy config."""
     from policies.txl.configuration_txl import KIN_JOINTS, frame_channels_from_names
@@ -515,7 +523,8 @@ def fill_kinematics(pcfg, ref) -> None:
     if missing:
         raise ConfigError(f"policy.kinematics=True is invalid for this dataset: allowed with the joint-target "
                           f"channels {joints} in the state (missing {missing}; state: {ref.state_names})")
-    if ref.cleaning is None or list(ref.cleaning.names_out) != list(ref.state_names):
+    state_range = cleaned_state_range(ref)
+    if state_range is None:
         raise ConfigError("policy.kinematics=True is invalid for this dataset: allowed with the cleaning statistics "
                           "of its state (meta/armdata.json has none that match its state channels)")
     arm = ref.armdata["recipe"]["env"]["sim"]["arm"]
@@ -524,7 +533,7 @@ def fill_kinematics(pcfg, ref) -> None:
                           "(or leave it empty)")
     pcfg.kin_arm = arm
     pcfg.kin_joint_index = [ref.state_names.index(n) for n in joints]
-    pcfg.state_range = [[float(lo), float(hi)] for lo, hi in zip(ref.cleaning.min, ref.cleaning.max)]
+    pcfg.state_range = state_range
     if pcfg.kin_goal:
         goal = [f"{pcfg.kin_goal}.{c}" for c in "xyz"]
         if not set(goal) <= set(ref.state_names):
@@ -556,7 +565,7 @@ def fill_mirror(pcfg, ref, required: bool) -> None:
         why = f"its meta/armdata.json names no known arm (got {arm!r}; known: {sorted(TABLES)})"
     elif joints is None:
         why = f"the dataset's arm {arm!r} is not its own mirror image (armdata.sim.dh.mirror_signs)"
-    elif ref.cleaning is None or list(ref.cleaning.names_out) != list(ref.state_names):
+    elif cleaned_state_range(ref) is None:
         why = "the dataset has no cleaning statistics of its state (meta/armdata.json)"
     else:
         signs, unknown = mirror_signs_from_names(ref.state_names, joints)
@@ -570,7 +579,7 @@ def fill_mirror(pcfg, ref, required: bool) -> None:
         return
     pcfg.mirror_signs, pcfg.mirror_joint_signs = signs, list(joints)
     if not pcfg.state_range:
-        pcfg.state_range = [[float(lo), float(hi)] for lo, hi in zip(ref.cleaning.min, ref.cleaning.max)]
+        pcfg.state_range = cleaned_state_range(ref)
 
 
 def mirrored_episodes(policy, episodes: list, seed: int, epoch: int) -> list:
