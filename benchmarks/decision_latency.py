@@ -34,7 +34,8 @@ state width of the DelayedReach environment. Prints four tables:
    and with the goal features and chunks of 8 commands (`policy.chunk=8`: an 8x wider head, acting on the temporal
    ensemble of the last 8 steps' predictions), and with those chunks decoded by the expected change
    (`policy.decode=expected`), and with those and the scene's mirror image scored too (`policy.mirror`: two lanes
-   per decision), and with the goal features and the collision shield (`policy.shield`): when the
+   per decision), and with those and a mixture of 4 such heads (`policy.mixture=4`, the shipped PathPlanning folder),
+   and with the goal features and the collision shield (`policy.shield`): when the
    greedy command keeps the margin (one capsule check) and when it does not (all 3^6 candidates checked), with the
    recipe's acting settings (its decoding included).
 """
@@ -80,7 +81,7 @@ def make_policy(state_dim: int, mem_len: int, camera_px: int = 0, sets: list[str
                 names: list[str] | None = None, kinematics: bool = False, goal: str = "",
                 gradient: bool = False, goal_step: float = 0.0, frame: str = "world",
                 head: str = "factorised", shield: dict | None = None, chunk: int = 1,
-                decode: str = "argmax", mirror: bool = False) -> TXLPolicy:
+                decode: str = "argmax", mirror: bool = False, mixture: int = 1) -> TXLPolicy:
     """The default-size policy on random weights (seed 0); `sets` (with the state's channel `names`) adds the set
     encoder over those channel groups, `kinematics` the arm geometry of the joint targets (unit state ranges: the
     cost does not depend on them), `goal` its goal features for that channel prefix (policy.kin_goal), `gradient`
@@ -88,7 +89,8 @@ def make_policy(state_dim: int, mem_len: int, camera_px: int = 0, sets: list[str
     step (policy.kin_goal_step), `frame` the frame its inputs are seen from (policy.kin_frame), `head` the action
     head (policy.action_head), `shield` the collision shield's fields over the recipe's (policy.shield; None = off),
     `chunk` the commands predicted per step (policy.chunk, acting on their temporal ensemble), `decode` how the
-    probabilities become bins (policy.decode), `mirror` the scene's mirror image scored too (policy.mirror)."""
+    probabilities become bins (policy.decode), `mirror` the scene's mirror image scored too (policy.mirror),
+    `mixture` the factorised heads mixed per step (policy.mixture)."""
     from lerobot.configs.types import FeatureType, PolicyFeature
 
     from armdata.actions import ActionConfig, CommandCodec
@@ -126,7 +128,8 @@ def make_policy(state_dim: int, mem_len: int, camera_px: int = 0, sets: list[str
     if frame == "base":
         pairs, angles = frame_channels_from_names(names)
         kin.update(kin_frame="base", kin_frame_pairs=pairs, kin_frame_angles=angles)
-    cfg = TXLConfig(mem_len=mem_len, action_nvec=[11] * 6 + [2], action_head=head, chunk=chunk, cameras=["front"] if camera_px else [],
+    cfg = TXLConfig(mem_len=mem_len, action_nvec=[11] * 6 + [2], action_head=head, chunk=chunk, mixture=mixture,
+                    cameras=["front"] if camera_px else [],
                     set_inputs=sets, set_index=index, set_fields=set_fields_from_names(index, names), **kin,
                     input_features=feats, output_features={ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(7,))})
     return TXLPolicy(cfg).eval()
@@ -203,6 +206,7 @@ def set_table(episodes: int, steps: int = 150) -> None:
                 ("goal features, chunks of 8", ["obstacle"], True, "goal_pos", False, 0.0, "world", fact),
                 ("goal features, chunks of 8, expected", ["obstacle"], True, "goal_pos", False, 0.0, "world", fact),
                 ("the same + mirror image", ["obstacle"], True, "goal_pos", False, 0.0, "world", fact),
+                ("the same + mixture of 4 heads", ["obstacle"], True, "goal_pos", False, 0.0, "world", fact),
                 # the shield checks the greedy command (the state's obstacles are empty: it always passes), or, with
                 # a 1 m margin nothing keeps, searches all 3^6 candidates every step
                 ("goal features + shield, pass", ["obstacle"], True, "goal_pos", False, 0.0, "world", fact),
@@ -211,13 +215,14 @@ def set_table(episodes: int, steps: int = 150) -> None:
     shields = {"goal features + shield, pass": {"shield_unstick": False},
                "goal features + shield, search": {"shield_margin": 0.99}}
     chunks = {"goal features, chunks of 8": 8, "goal features, chunks of 8, expected": 8,  # temporal ensemble of 8
-              "the same + mirror image": 8}
+              "the same + mirror image": 8, "the same + mixture of 4 heads": 8}
     decodes = {"goal features, chunks of 8, expected": "expected",  # the bins nearest the expected changes
-               "the same + mirror image": "expected"}
+               "the same + mirror image": "expected", "the same + mixture of 4 heads": "expected"}
     policies = {label: make_policy(len(names), TXLConfig.mem_len, sets=sets, names=names, kinematics=kin, goal=goal,
                                    gradient=grad, goal_step=step, frame=frame, head=head,
                                    shield=shields.get(label), chunk=chunks.get(label, 1),
-                                   decode=decodes.get(label, "argmax"), mirror=label.endswith("mirror image"))
+                                   decode=decodes.get(label, "argmax"), mirror=label.startswith("the same +"),
+                                   mixture=4 if label.endswith("mixture of 4 heads") else 1)
                 for label, sets, kin, goal, grad, step, frame, head in variants}
     xs = torch.rand(1, steps, len(names), generator=torch.Generator().manual_seed(3))
     batches = [{OBS_STATE: xs[:, t]} for t in range(steps)]

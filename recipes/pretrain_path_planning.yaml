@@ -39,6 +39,10 @@ policy:
   gating: residual            # or gru (GTrXL, gate_bias 2)
   action_head: factorised     # or autoregressive: each joint also sees the bins chosen before it; 597 -> 482 / 800, off
   ar_dim: 64
+  # > 1: a mixture of that many factorised chunk heads, one way round the obstacles per component. The shipped
+  # folder grew 4 from a trained one-head folder (--init_policy, 6 epochs): 2137 -> 2181 / 2400 held-out seeds alone;
+  # 1 here, as a mixture trained from scratch has not been measured
+  mixture: 1
   # each step also predicts the next 7 commands (ACT); acting on their temporal ensemble (with argmax the newer
   # weighed exp(-0.5 age) more: alone 880 -> 896 / 1200, within noise; with the shield 1598 -> 1645 / 1800)
   chunk: 8

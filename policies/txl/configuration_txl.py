@@ -56,6 +56,11 @@ class TXLConfig(PreTrainedConfig):
     # acting), so the joints of one command are chosen together instead of each from its own marginal
     action_head: str = "factorised"
     ar_dim: int = 64  # width of the autoregressive head's hidden layer
+    # > 1 (factorised head): a mixture of this many factorised heads, each over the whole chunk, with per-step
+    # mixture weights, trained on the joint likelihood of the chunk (a mixture density head, as robomimic's GMM
+    # policies): a way round an obstacle on the left and one on the right stay two modes instead of averaging to
+    # the middle. Acting uses the likeliest component's heads, so decoding, chunks, mirror and shield are unchanged
+    mixture: int = 1
     # > 1: action chunks (ACT, Zhao et al. 2023). Each step also predicts the episode's next chunk - 1 commands (one
     # more factorised head per offset, trained on the later commands; the reported loss is the current step's
     # alone). Acting with chunk_ensemble, step t's command is the per-joint argmax of the mean of the probabilities
@@ -213,6 +218,11 @@ class TXLConfig(PreTrainedConfig):
         check_choice("policy.action_head", self.action_head, ACTION_HEADS)
         check(isinstance(self.ar_dim, int) and not isinstance(self.ar_dim, bool) and self.ar_dim >= 1,
               "policy.ar_dim", self.ar_dim, "an integer >= 1")
+        check(isinstance(self.mixture, int) and not isinstance(self.mixture, bool) and self.mixture >= 1,
+              "policy.mixture", self.mixture, "an integer >= 1 (1: one factorised head)")
+        if self.mixture > 1 and self.action_head != "factorised":
+            raise ConfigError(f"policy.mixture={self.mixture} is invalid with policy.action_head="
+                              f"{self.action_head!r}: allowed only with 'factorised' (or mixture 1)")
         check(isinstance(self.chunk, int) and not isinstance(self.chunk, bool) and self.chunk >= 1, "policy.chunk",
               self.chunk, "an integer >= 1 (1: the current command only)")
         if self.chunk > 1 and self.action_head != "factorised":

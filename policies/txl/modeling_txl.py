@@ -29,6 +29,7 @@ N cameras with frames of 3 x h x w (uint8, or float in [0, 1] as LeRobot passes 
 from __future__ import annotations
 
 import copy
+import itertools
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -294,6 +295,9 @@ class TXLPolicy(PreTrainedPolicy):
         (the others train the veto alone; with none, per_head is zeros).
         """
         self._check_trainable()
+        if self.config.mixture > 1 and (avoid_weight > 0 or veto_weight > 0):
+            raise ConfigError(f"policy.mixture={self.config.mixture} is invalid with avoid_weight={avoid_weight} / "
+                              f"veto_weight={veto_weight}: those losses read one factorised head (allowed: 0)")
         if memory is None:
             memory = TXLMemory.empty(self.config, states.size(0), states.device, states.dtype)
         logits, memory = self.model(states, memory, valid, images, actions)
@@ -363,6 +367,8 @@ class TXLPolicy(PreTrainedPolicy):
         eval mode without `ahead` (validation, which reports the current command's CE alone) that term is skipped."""
         nvec, n = self.config.action_nvec, self.config.chunk - 1
         C = sum(nvec)
+        if self.config.mixture > 1:
+            return self.mixture_loss(logits, actions, valid, weight, ahead, ahead_weight)
         loss, per_head = txl_cross_entropy(logits[..., :C], actions, nvec, valid, weight)
         if n == 0 or (ahead is None and not self.training):
             return loss, per_head
@@ -377,6 +383,45 @@ class TXLPolicy(PreTrainedPolicy):
             later_logits = logits[..., C:].reshape(B, T * n, C)  # (B, T * n, C): each step's offsets 1..n in turn
             aux, _ = txl_cross_entropy(later_logits, later.reshape(B, T * n, -1), nvec, ok.reshape(B, T * n))
             loss = loss + ahead_weight * aux
+        return loss, per_head
+
+    def mixture_loss(self, logits: Tensor, actions: Tensor, valid: Tensor | None, weight: Tensor | None,
+                     ahead: tuple[Tensor, Tensor] | None, ahead_weight: float = 1.0) -> tuple[Tensor, Tensor]:
+        """policy.mixture > 1: logits (B, T, M * chunk * C + M) -> (loss, per-head CE (A,) of the current step under
+        the mixture's marginals). Per step, -log sum_m pi_m exp(l_m0 + ahead_weight * mean_a l_ma): l_m0 the current
+        command's log-likelihood under component m, l_ma the later ones' that exist, so one component must explain
+        the whole chunk (with M = 1 this is `chunk_loss`'s factorised sum). In eval mode without `ahead`
+        (validation) the current command's alone, comparable to the factorised head's summed CE."""
+        if weight is not None:
+            raise ConfigError(f"policy.mixture={self.config.mixture} trains on each step's joint likelihood: per-head "
+                              "loss weights (change_weight, clearance_weight, start_weight) are allowed only at 1")
+        nvec, n = self.config.action_nvec, self.config.chunk - 1
+        C, B, T = sum(nvec), actions.size(0), actions.size(1)
+        comp, log_pi = self.mixture_parts(logits)  # (B, T, M, chunk * C), (B, T, M)
+        M = comp.size(2)
+        logp = head_log_probs(comp.unflatten(-1, (n + 1, C)), nvec)  # (B, T, M, chunk, C)
+        offsets = torch.tensor([0, *itertools.accumulate(nvec)][:-1], device=actions.device)  # (A,) first column
+        cols = (actions + offsets)[:, :, None, :].expand(B, T, M, -1)  # (B, T, M, A)
+        now = logp[:, :, :, 0].gather(-1, cols)  # (B, T, M, A) log p_m(current bin) per head
+        total = log_pi + now.sum(-1)  # (B, T, M)
+        if n and (ahead is not None or self.training):
+            if ahead is None:
+                raise ValueError(f"policy.chunk={self.config.chunk}: training needs the next {n} commands of each "
+                                 "step (ahead=(commands (B, T, chunk - 1, A), exist (B, T, chunk - 1)))")
+            later, ok = ahead  # (B, T, n, A), (B, T, n)
+            if valid is not None:
+                ok = ok & valid[..., None]
+            lcols = (later + offsets)[:, :, None].expand(B, T, M, n, -1)  # (B, T, M, n, A)
+            ll = logp[:, :, :, 1:].gather(-1, lcols).sum(-1)  # (B, T, M, n)
+            okf = ok[:, :, None].to(ll.dtype)
+            total = total + ahead_weight * (ll * okf).sum(-1) / okf.sum(-1).clamp_min(1)
+        nll = -torch.logsumexp(total, -1)  # (B, T)
+        keep = torch.ones(B, T, dtype=torch.bool, device=actions.device) if valid is None else valid
+        if not bool(keep.any()):
+            raise ValueError("mixture_loss: no valid steps in the batch")
+        loss = nll[keep].mean()
+        with torch.no_grad():  # per head: the mixture's marginal of the current bin
+            per_head = -torch.logsumexp(log_pi[..., None] + now, 2)[keep].mean(0)  # (A,)
         return loss, per_head
 
     @torch.no_grad()
@@ -566,7 +611,18 @@ class TXLPolicy(PreTrainedPolicy):
             self._stepper = TXLStepper(self.model, batch_size=states.size(0))
             self._stepper_version = self._weights_version()
         with torch.inference_mode():
-            return self._stepper.step(states, images)
+            logits = self._stepper.step(states, images)
+        if self.config.mixture > 1:  # the likeliest component's heads
+            comp, log_pi = self.mixture_parts(logits)  # (B, M, chunk * C), (B, M)
+            logits = comp[torch.arange(comp.size(0)), log_pi.argmax(-1)]
+        return logits
+
+    def mixture_parts(self, logits: Tensor) -> tuple[Tensor, Tensor]:
+        """policy.mixture > 1: the head's output (..., M * chunk * C + M) -> (component logits (..., M, chunk * C),
+        log mixture weights (..., M))."""
+        M, n = self.config.mixture, self.config.chunk * sum(self.config.action_nvec)
+        comp = logits[..., :M * n].unflatten(-1, (M, n))
+        return comp, torch.log_softmax(logits[..., M * n:], -1)
 
     def _weights_version(self) -> tuple:
         # Tensor._version counts in-place writes (optimizer steps, load_state_dict): a cheap "weights changed" test.
@@ -631,7 +687,9 @@ class TransformerXL(nn.Module):
         # GTrXL's reordering leaves the residual stream un-normalised: normalise it once before the heads
         self.out_norm = nn.LayerNorm(d) if config.gating == "gru" else nn.Identity()
         # all factorised heads in one matmul, split by nvec; with chunks, offset 0 (this step) first, then 1 .. chunk-1
-        self.head = nn.Linear(d, config.chunk * sum(config.action_nvec))
+        # mixture > 1: mixture * chunk * C component logits, then the mixture * 1 weights' logits (`mixture_parts`)
+        M = config.mixture
+        self.head = nn.Linear(d, M * config.chunk * sum(config.action_nvec) + (M if M > 1 else 0))
         self.ar = AutoregressiveHead(config) if config.action_head == "autoregressive" else None
 
     def inputs(self, states: Tensor, images: Tensor | None = None) -> Tensor:

@@ -424,6 +424,8 @@ def _comparable(cfg: PretrainConfig) -> dict:
         pol.pop(k, None)
     if not pol.get("mirror"):
         pol.pop("mirror", None)
+    if pol.get("mixture") == 1:  # likewise
+        pol.pop("mixture", None)
     return json.loads(json.dumps(d))  # tuples -> lists, as read back from JSON
 
 
@@ -493,17 +495,41 @@ def init_weights(policy, folder: Path) -> None:
     arch = ("d_model", "n_layers", "n_heads", "d_head", "d_inner", "gating", "action_nvec", "cameras", "image_dim",
             "set_inputs", "set_dim", "set_index", "kinematics", "kin_arm", "kin_goal",
             "kin_goal_step", "kin_goal_damping", "kin_clearance_gradient", "kin_capsules", "kin_frame",
-            "action_head", "ar_dim", "chunk", "ensemble")
+            "action_head", "ar_dim", "chunk", "ensemble", "mixture")
+    # a folder of one head may seed a mixture (`grown_mixture`); anything else must match
+    grow = init_cfg.mixture == 1 < policy.config.mixture
     diff = [f"{k}: folder {getattr(init_cfg, k)!r}, recipe {getattr(policy.config, k)!r}" for k in arch
-            if getattr(init_cfg, k) != getattr(policy.config, k)]
+            if getattr(init_cfg, k) != getattr(policy.config, k) and not (grow and k == "mixture")]
     ours, theirs = policy.config.input_features, init_cfg.input_features
     if {k: tuple(v.shape) for k, v in ours.items()} != {k: tuple(v.shape) for k, v in theirs.items()}:
         diff.append(f"input features: folder {theirs}, datasets {ours}")
+    if grow and init_cfg.ensemble > 1:
+        diff.append(f"mixture: folder 1, recipe {policy.config.mixture} (an ensemble folder's heads do not grow)")
     if diff:
         raise ConfigError(f"init_policy={str(folder)!r} is invalid: allowed a folder of the same model "
                           f"({'; '.join(diff)})")
-    policy.load_state_dict(TXLPolicy.from_pretrained(folder).state_dict())
-    print(f"[pretrain] starting from the weights of {folder}", file=sys.stderr)
+    state = TXLPolicy.from_pretrained(folder).state_dict()
+    if grow:
+        state = grown_mixture(state, policy.config.mixture)
+    policy.load_state_dict(state)
+    print(f"[pretrain] starting from the weights of {folder}"
+          + (f", its head copied into {policy.config.mixture} mixture components" if grow else ""), file=sys.stderr)
+
+
+def grown_mixture(state: dict, mixture: int, noise: float = 0.1, seed: int = 0) -> dict:
+    """A one-head state dict -> the same network with `mixture` components: each a copy of the head with seeded
+    noise (noise x the head's weight std; identical copies would get identical gradients forever), the mixture
+    weights uniform (their logits' weights and biases zero)."""
+    import torch
+
+    g = torch.Generator().manual_seed(seed)
+    w, b = state["model.head.weight"], state["model.head.bias"]  # (chunk * C, d), (chunk * C,)
+    scale = noise * float(w.std())
+    ws = [w + scale * torch.randn(w.shape, generator=g) for _ in range(mixture)]
+    out = dict(state)
+    out["model.head.weight"] = torch.cat([*ws, w.new_zeros(mixture, w.size(1))])
+    out["model.head.bias"] = torch.cat([*(b for _ in range(mixture)), b.new_zeros(mixture)])
+    return out
 
 
 def cleaned_state_range(ref) -> list[list[float]] | None:
