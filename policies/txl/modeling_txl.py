@@ -29,7 +29,6 @@ N cameras with frames of 3 x h x w (uint8, or float in [0, 1] as LeRobot passes 
 from __future__ import annotations
 
 import copy
-import itertools
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -155,11 +154,9 @@ class TXLPolicy(PreTrainedPolicy):
             scale = torch.where(flip, -1.0, 1.0)
             shift = torch.where(flip, -2 * low / torch.where(span > 0, span, 1.0), 0.0)
             cols = torch.arange(sum(cfg.action_nvec))
-            start = 0
-            for j, k in enumerate(cfg.action_nvec):
+            for j, (start, k) in enumerate(zip(head_offsets(cfg.action_nvec), cfg.action_nvec)):
                 if j < len(cfg.mirror_joint_signs) and cfg.mirror_joint_signs[j] < 0:
                     cols[start:start + k] = cols[start:start + k].flip(0)  # bin i <-> bin K - 1 - i
-                start += k
             self._mirror_cache = (scale.to(device), shift.to(device), cols.to(device))
             self._mirror_key = key
         return self._mirror_cache
@@ -367,14 +364,15 @@ class TXLPolicy(PreTrainedPolicy):
         eval mode without `ahead` (validation, which reports the current command's CE alone) that term is skipped."""
         nvec, n = self.config.action_nvec, self.config.chunk - 1
         C = sum(nvec)
-        if self.config.mixture > 1:
-            return self.mixture_loss(logits, actions, valid, weight, ahead, ahead_weight)
-        loss, per_head = txl_cross_entropy(logits[..., :C], actions, nvec, valid, weight)
-        if n == 0 or (ahead is None and not self.training):
-            return loss, per_head
-        if ahead is None:
+        with_later = n > 0 and (ahead is not None or self.training)
+        if with_later and ahead is None:
             raise ValueError(f"policy.chunk={self.config.chunk}: training needs the next {n} commands of each step "
                              "(ahead=(commands (B, T, chunk - 1, A), exist (B, T, chunk - 1)))")
+        if self.config.mixture > 1:
+            return self.mixture_loss(logits, actions, valid, weight, ahead if with_later else None, ahead_weight)
+        loss, per_head = txl_cross_entropy(logits[..., :C], actions, nvec, valid, weight)
+        if not with_later:
+            return loss, per_head
         later, ok = ahead
         if valid is not None:
             ok = ok & valid[..., None]
@@ -390,8 +388,8 @@ class TXLPolicy(PreTrainedPolicy):
         """policy.mixture > 1: logits (B, T, M * chunk * C + M) -> (loss, per-head CE (A,) of the current step under
         the mixture's marginals). Per step, -log sum_m pi_m exp(l_m0 + ahead_weight * mean_a l_ma): l_m0 the current
         command's log-likelihood under component m, l_ma the later ones' that exist, so one component must explain
-        the whole chunk (with M = 1 this is `chunk_loss`'s factorised sum). In eval mode without `ahead`
-        (validation) the current command's alone, comparable to the factorised head's summed CE."""
+        the whole chunk (with M = 1 this is `chunk_loss`'s factorised sum). Without `ahead` (validation; `chunk_loss`
+        decides) the current command's alone, comparable to the factorised head's summed CE."""
         if weight is not None:
             raise ConfigError(f"policy.mixture={self.config.mixture} trains on each step's joint likelihood: per-head "
                               "loss weights (change_weight, clearance_weight, start_weight) are allowed only at 1")
@@ -400,14 +398,11 @@ class TXLPolicy(PreTrainedPolicy):
         comp, log_pi = self.mixture_parts(logits)  # (B, T, M, chunk * C), (B, T, M)
         M = comp.size(2)
         logp = head_log_probs(comp.unflatten(-1, (n + 1, C)), nvec)  # (B, T, M, chunk, C)
-        offsets = torch.tensor([0, *itertools.accumulate(nvec)][:-1], device=actions.device)  # (A,) first column
+        offsets = torch.tensor(head_offsets(nvec), device=actions.device)  # (A,) each head's first column
         cols = (actions + offsets)[:, :, None, :].expand(B, T, M, -1)  # (B, T, M, A)
         now = logp[:, :, :, 0].gather(-1, cols)  # (B, T, M, A) log p_m(current bin) per head
         total = log_pi + now.sum(-1)  # (B, T, M)
-        if n and (ahead is not None or self.training):
-            if ahead is None:
-                raise ValueError(f"policy.chunk={self.config.chunk}: training needs the next {n} commands of each "
-                                 "step (ahead=(commands (B, T, chunk - 1, A), exist (B, T, chunk - 1)))")
+        if ahead is not None:
             later, ok = ahead  # (B, T, n, A), (B, T, n)
             if valid is not None:
                 ok = ok & valid[..., None]
@@ -783,7 +778,7 @@ class AutoregressiveHead(nn.Module):
         self.proj = nn.Linear(config.d_model, A * w)  # every P_j in one matmul
         self.emb = nn.Embedding(max(1, sum(nvec[:-1])), w)  # E_i[a] at row offset_i + a; the last dimension feeds none
         self.out = nn.Parameter(torch.zeros(A, w, kmax))  # W_j, padded to the widest dimension
-        offsets = [sum(nvec[:j]) for j in range(A)]
+        offsets = head_offsets(nvec)
         self.offsets = offsets
         self.register_buffer("emb_offset", torch.tensor(offsets[:-1], dtype=torch.long), persistent=False)
         # (j, k) of the padded (A, kmax) grid for each of the C logits, in the factorised layout
@@ -1479,6 +1474,11 @@ def txl_cross_entropy(logits: Tensor, target: Tensor, nvec: list[int], valid: Te
     per_head = ce.mean(0)
     loss = per_head.sum() if w is None else ((w * ce).sum(0) / w.sum(0).clamp_min(1e-12)).sum()
     return loss, per_head.detach()
+
+
+def head_offsets(nvec: list[int]) -> list[int]:
+    """Each head's first column in the factorised (..., C) layout: [0, K_1, K_1 + K_2, ...]."""
+    return [sum(nvec[:j]) for j in range(len(nvec))]
 
 
 def equal_heads(nvec: list[int]) -> tuple[int, int]:

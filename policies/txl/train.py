@@ -686,6 +686,14 @@ def pretrain(cfg: PretrainConfig) -> list[dict]:
                           "state-only policy (the images are not mirrored)")
     fill_mirror(pcfg, ref, required=cfg.mirror_augment or pcfg.mirror)
     pcfg.validate_features()
+    if pcfg.mixture > 1:  # found here, before any data is read, rather than at the first training batch
+        weighted = {k: v for k, v in (("change_weight", cfg.change_weight), ("clearance_weight", cfg.clearance_weight),
+                                      ("start_weight", cfg.start_weight)) if v != 1.0}
+        weighted.update({k: v for k, v in (("avoid_weight", cfg.avoid_weight), ("veto_weight", cfg.veto_weight))
+                         if v > 0})
+        if weighted:
+            raise ConfigError(f"policy.mixture={pcfg.mixture} is invalid with {weighted}: its loss is each step's "
+                              "joint likelihood of its chunk (allowed: the loss weights at 1, avoid and veto at 0)")
     if cfg.clearance_weight != 1.0 and not (pcfg.kinematics and pcfg.set_index):
         raise ConfigError(f"clearance_weight={cfg.clearance_weight!r} is invalid here: allowed only with "
                           "policy.kinematics=true and an obstacle set (policy.set_inputs=[obstacle]), which measure "

@@ -11,8 +11,9 @@ import math
 
 import pytest
 import torch
-from policy_helpers import tiny_policy_config
+from policy_helpers import REPO, TINY_TRAINING, tiny_policy_config
 
+from armdata.cli import main as armdata_main
 from armdata.errors import ConfigError
 from policies.txl import TXLPolicy
 from policies.txl.train import grown_mixture
@@ -150,3 +151,11 @@ def test_a_mixture_folder_round_trips_and_a_one_head_folder_seeds_it(tmp_path):
     cfg.mixture = 3
     with pytest.raises(ConfigError, match="mixture: folder 4, recipe 3"):
         init_weights(TXLPolicy(cfg), tmp_path / "four")
+
+
+def test_pretrain_refuses_loss_weights_with_a_mixture_before_reading_any_data(synthetic_dataset, tmp_path, capsys):
+    assert armdata_main(["pretrain", str(REPO / "recipes/pretrain_grasp.yaml"), f"--dataset={synthetic_dataset}",
+                         "--epochs=1", f"--output={tmp_path / 'p'}", *TINY_TRAINING, "--policy.mixture=2",
+                         "--change_weight=3"]) == 1
+    assert "policy.mixture=2 is invalid with {'change_weight': 3.0}" in capsys.readouterr().err
+    assert not (tmp_path / "p").exists()
