@@ -1,6 +1,10 @@
 """`armdata` command line: thin dispatch to each subcommand's `main(argv) -> int`.
 
 Subcommand modules are imported lazily, so `armdata validate` does not pay for torch and `armdata --help` is instant.
+
+This is the one module of `armdata` that may import `policies` (ruff's banned-api rule TID251 enforces it): it
+wires the policy package into armdata's seams, e.g. `armdata build --dagger.policy=...` and `armdata eval FOLDER`
+get `load_txl_controller` as their `controller_loader`.
 """
 
 from __future__ import annotations
@@ -17,6 +21,22 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "pretrain": ("policies.txl.train", "pretrain a Transformer-XL policy with cross-entropy on a dataset"),
     "ensemble": ("policies.txl.ensemble", "join trained policy folders of one model into one ensemble folder"),
     "experts": ("armdata.experts.evaluate", "measure scripted-expert success over many seeds"),
+    "eval": ("armdata.eval.command", "a policy folder or a baseline on held-out seeds -> eval_info.json"),
+}
+
+
+def load_txl_controller(path: str, acting: dict):
+    """`armdata.eval.ControllerLoader` for Transformer-XL folders (module-level: it pickles by reference into build
+    workers; policies is imported on the first load, so a build without DAgger never imports it)."""
+    from policies.txl.controller import load_controller
+
+    return load_controller(path, acting)
+
+
+# name -> keyword arguments its `main` takes besides argv: the policy side wired into armdata's seams
+WIRING: dict[str, dict] = {
+    "build": {"controller_loader": load_txl_controller},
+    "eval": {"controller_loader": load_txl_controller},
 }
 
 
@@ -37,7 +57,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"armdata: unknown command {name!r}; choose one of: {', '.join(COMMANDS)}", file=sys.stderr)
         return 2
     module = importlib.import_module(COMMANDS[name][0])
-    return int(module.main(rest) or 0)
+    return int(module.main(rest, **WIRING.get(name, {})) or 0)
 
 
 if __name__ == "__main__":

@@ -58,7 +58,9 @@ def episode_seed(base_seed: int, index: int) -> int:
 
 def _ask(controller, obs, env):
     """A driver's or teacher's command, with the frames of the cameras it sees."""
-    return controller(obs, controller.render(env)) if getattr(controller, "cameras", None) else controller(obs)
+    from armdata.eval.controller import render_frames
+
+    return controller(obs, render_frames(env, controller)) if getattr(controller, "cameras", None) else controller(obs)
 
 
 def run_expert_episode(env_cfg: EnvConfig, seed: int, cameras: tuple[str, ...] = (),

@@ -17,21 +17,15 @@ state width of the DelayedReach environment. Prints four tables:
       position keys precomputed;
    d. a preallocated, double-written ring buffer instead of torch.cat (no copy of the cache per step);
    e. fused projections: one matmul gives q+u, q+v, k, v (u, v and 1/sqrt(dh) folded in), scores by baddbmm,
-      residual adds folded into addmm (`TXLStepper`, what `select_action` uses);
-   f. e with the attention as one scaled_dot_product_attention call, the positional scores as its additive mask
-      (`TXLStepper(sdpa=True)`; kept as an option, it measured slower here).
+      residual adds folded into addmm (`TXLStepper`, what `select_action` uses).
 3. Camera input (`policy.cameras`, `--camera-px` square frames): one `select_action` with the frame's CNN features
    next to the state-only policy, both at the end of the episode, and what rendering that frame with MuJoCo
    (`render_camera`, offscreen EGL) costs on top.
 4. Set encoder (`policy.set_inputs=[obstacle]`, `--set-episodes`; `--only-sets` runs this table alone): one
    `select_action` on PathPlanning's state with and without it, and with it and the arm geometry
    (`policy.kinematics`: forward kinematics of the joint targets, per-obstacle link clearances), and with its goal
-   features too (`policy.kin_goal`: the goal's offset from the TCP and its Jacobian-transpose step), and with each
-   obstacle's clearance gradient (`policy.kin_clearance_gradient`), and with the goal's damped-least-squares step
-   instead (`policy.kin_goal_step`: one 3 x 3 solve per decision), and with the goal features seen from joint 1's
-   heading (`policy.kin_frame=base`: the state's points turned by -q1 first), and with the goal features and the
-   autoregressive action head (`policy.action_head=autoregressive`: the 7 dimensions decided one after another),
-   and with the goal features and chunks of 8 commands (`policy.chunk=8`: an 8x wider head, acting on the temporal
+   features too (`policy.kin_goal`: the goal's offset from the TCP and its Jacobian-transpose step), and with the
+   goal features and chunks of 8 commands (`policy.chunk=8`: an 8x wider head, acting on the temporal
    ensemble of the last 8 steps' predictions), and with those chunks decoded by the expected change
    (`policy.decode=expected`), and with those and the scene's mirror image scored too (`policy.mirror`: two lanes
    per decision), and with those and a mixture of 4 such heads (`policy.mixture=4`, the shipped PathPlanning folder),
@@ -51,7 +45,8 @@ import torch
 
 from armdata.constants import ACTION, OBS_IMAGES, OBS_STATE
 from policies.txl import TXLConfig, TXLPolicy
-from policies.txl.modeling_txl import TransformerXL, TXLMemory, TXLStepper
+from policies.txl.network import TransformerXL, TXLMemory
+from policies.txl.stepper import TXLStepper
 
 
 def _state_dim() -> int:
@@ -79,15 +74,12 @@ def recipe_shield() -> dict:
 
 def make_policy(state_dim: int, mem_len: int, camera_px: int = 0, sets: list[str] | None = None,
                 names: list[str] | None = None, kinematics: bool = False, goal: str = "",
-                gradient: bool = False, goal_step: float = 0.0, frame: str = "world",
-                head: str = "factorised", shield: dict | None = None, chunk: int = 1,
+                shield: dict | None = None, chunk: int = 1,
                 decode: str = "argmax", mirror: bool = False, mixture: int = 1) -> TXLPolicy:
     """The default-size policy on random weights (seed 0); `sets` (with the state's channel `names`) adds the set
     encoder over those channel groups, `kinematics` the arm geometry of the joint targets (unit state ranges: the
-    cost does not depend on them), `goal` its goal features for that channel prefix (policy.kin_goal), `gradient`
-    the obstacles' clearance gradients (policy.kin_clearance_gradient), `goal_step` the goal's damped-least-squares
-    step (policy.kin_goal_step), `frame` the frame its inputs are seen from (policy.kin_frame), `head` the action
-    head (policy.action_head), `shield` the collision shield's fields over the recipe's (policy.shield; None = off),
+    cost does not depend on them), `goal` its goal features for that channel prefix (policy.kin_goal), `shield` the
+    collision shield's fields over the recipe's (policy.shield; None = off),
     `chunk` the commands predicted per step (policy.chunk, acting on their temporal ensemble), `decode` how the
     probabilities become bins (policy.decode), `mirror` the scene's mirror image scored too (policy.mirror),
     `mixture` the factorised heads mixed per step (policy.mixture)."""
@@ -96,7 +88,6 @@ def make_policy(state_dim: int, mem_len: int, camera_px: int = 0, sets: list[str
     from armdata.actions import ActionConfig, CommandCodec
     from policies.txl.configuration_txl import (
         KIN_JOINTS,
-        frame_channels_from_names,
         set_fields_from_names,
         set_index_from_names,
     )
@@ -109,8 +100,7 @@ def make_policy(state_dim: int, mem_len: int, camera_px: int = 0, sets: list[str
     index = set_index_from_names(sets, names)
     kin = dict(kinematics=True, kin_arm="spherical_wrist", state_range=[[0.0, 1.0]] * state_dim,
                kin_joint_index=[names.index(n) for n in KIN_JOINTS], kin_goal=goal,
-               kin_goal_index=[names.index(f"{goal}.{c}") for c in "xyz"] if goal else [],
-               kin_goal_step=goal_step, kin_clearance_gradient=gradient) if kinematics else {}
+               kin_goal_index=[names.index(f"{goal}.{c}") for c in "xyz"] if goal else []) if kinematics else {}
     deltas = [float(x) for x in CommandCodec(ActionConfig()).deltas]
     if shield is not None:
         kin.update({**recipe_shield(), **shield, "shield": True, "command_deltas": deltas})
@@ -125,10 +115,7 @@ def make_policy(state_dim: int, mem_len: int, camera_px: int = 0, sets: list[str
         joints = mirror_signs(TABLES["spherical_wrist"])
         kin.update(mirror=True, command_deltas=deltas, mirror_joint_signs=list(joints),
                    mirror_signs=[(mirror_signs_from_names([n], joints)[0] or [1])[0] for n in names])
-    if frame == "base":
-        pairs, angles = frame_channels_from_names(names)
-        kin.update(kin_frame="base", kin_frame_pairs=pairs, kin_frame_angles=angles)
-    cfg = TXLConfig(mem_len=mem_len, action_nvec=[11] * 6 + [2], action_head=head, chunk=chunk, mixture=mixture,
+    cfg = TXLConfig(mem_len=mem_len, action_nvec=[11] * 6 + [2], chunk=chunk, mixture=mixture,
                     cameras=["front"] if camera_px else [],
                     set_inputs=sets, set_index=index, set_fields=set_fields_from_names(index, names), **kin,
                     input_features=feats, output_features={ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(7,))})
@@ -194,23 +181,18 @@ def set_table(episodes: int, steps: int = 150) -> None:
     from armdata.envs import make_env
 
     names = make_env(EnvConfig(task=task_config("path_planning"))).sensor_names
-    fact, ar = "factorised", "autoregressive"
-    variants = (("flat state", [], False, "", False, 0.0, "world", fact),
-                ("state + set encoder", ["obstacle"], False, "", False, 0.0, "world", fact),
-                ("+ arm geometry", ["obstacle"], True, "", False, 0.0, "world", fact),
-                ("+ goal features", ["obstacle"], True, "goal_pos", False, 0.0, "world", fact),
-                ("+ clearance gradients", ["obstacle"], True, "goal_pos", True, 0.0, "world", fact),
-                ("goal features + DLS step", ["obstacle"], True, "goal_pos", False, 0.02, "world", fact),
-                ("goal features, base frame", ["obstacle"], True, "goal_pos", False, 0.0, "base", fact),
-                ("goal features, AR head", ["obstacle"], True, "goal_pos", False, 0.0, "world", ar),
-                ("goal features, chunks of 8", ["obstacle"], True, "goal_pos", False, 0.0, "world", fact),
-                ("goal features, chunks of 8, expected", ["obstacle"], True, "goal_pos", False, 0.0, "world", fact),
-                ("the same + mirror image", ["obstacle"], True, "goal_pos", False, 0.0, "world", fact),
-                ("the same + mixture of 4 heads", ["obstacle"], True, "goal_pos", False, 0.0, "world", fact),
+    variants = (("flat state", [], False, ""),
+                ("state + set encoder", ["obstacle"], False, ""),
+                ("+ arm geometry", ["obstacle"], True, ""),
+                ("+ goal features", ["obstacle"], True, "goal_pos"),
+                ("goal features, chunks of 8", ["obstacle"], True, "goal_pos"),
+                ("goal features, chunks of 8, expected", ["obstacle"], True, "goal_pos"),
+                ("the same + mirror image", ["obstacle"], True, "goal_pos"),
+                ("the same + mixture of 4 heads", ["obstacle"], True, "goal_pos"),
                 # the shield checks the greedy command (the state's obstacles are empty: it always passes), or, with
                 # a 1 m margin nothing keeps, searches all 3^6 candidates every step
-                ("goal features + shield, pass", ["obstacle"], True, "goal_pos", False, 0.0, "world", fact),
-                ("goal features + shield, search", ["obstacle"], True, "goal_pos", False, 0.0, "world", fact))
+                ("goal features + shield, pass", ["obstacle"], True, "goal_pos"),
+                ("goal features + shield, search", ["obstacle"], True, "goal_pos"))
     # pass: the margin alone decides (unstick off), so every decision is one check; search: the recipe's shield
     shields = {"goal features + shield, pass": {"shield_unstick": False},
                "goal features + shield, search": {"shield_margin": 0.99}}
@@ -219,11 +201,10 @@ def set_table(episodes: int, steps: int = 150) -> None:
     decodes = {"goal features, chunks of 8, expected": "expected",  # the bins nearest the expected changes
                "the same + mirror image": "expected", "the same + mixture of 4 heads": "expected"}
     policies = {label: make_policy(len(names), TXLConfig.mem_len, sets=sets, names=names, kinematics=kin, goal=goal,
-                                   gradient=grad, goal_step=step, frame=frame, head=head,
                                    shield=shields.get(label), chunk=chunks.get(label, 1),
                                    decode=decodes.get(label, "argmax"), mirror=label.startswith("the same +"),
                                    mixture=4 if label.endswith("mixture of 4 heads") else 1)
-                for label, sets, kin, goal, grad, step, frame, head in variants}
+                for label, sets, kin, goal in variants}
     xs = torch.rand(1, steps, len(names), generator=torch.Generator().manual_seed(3))
     batches = [{OBS_STATE: xs[:, t]} for t in range(steps)]
     radius = [i for i, n in enumerate(names) if n.startswith("obstacle") and n.endswith(".r")]
@@ -252,7 +233,7 @@ def _stats(ts) -> tuple[float, float]:
     return float(np.median(a)), float(np.percentile(a, 99))
 
 
-# --- levers b-d (benchmark-only implementations; e-f are TXLStepper) ---------------------------------------------
+# --- levers b-d (benchmark-only implementations; e is TXLStepper) ------------------------------------------------
 
 
 class HiddenStateMemoryStep:
@@ -428,8 +409,7 @@ def main(argv: list[str] | None = None) -> int:
             ("b. hidden-state memory, K/V re-projected", lambda: HiddenStateMemoryStep(policy.model)),
             ("c. + K/V cache (torch.cat), R keys precomputed", lambda: CatCacheStep(policy.model)),
             ("d. + preallocated ring buffer", lambda: RingBufferStep(policy.model)),
-            ("e. + fused projections, baddbmm, addmm (default)", lambda: TXLStepper(policy.model, 1, sdpa=False)),
-            ("f. e with fused attention (SDPA)", lambda: TXLStepper(policy.model, 1, sdpa=True)),
+            ("e. + fused projections, baddbmm, addmm (default)", lambda: TXLStepper(policy.model, 1)),
         ]
         print(f"\nTable 2 - levers, each added to the one above; ms per decision over the last {tail} steps of a "
               f"{T}-step episode")

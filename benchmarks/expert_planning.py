@@ -5,9 +5,9 @@
 
 Planning (`expert.reset()`) is most of what `armdata build` spends on this task, and nearly all of what a
 `--plans=[direct,detour,rrt]` build spends on the scenes it skips: every scene tries the Cartesian candidates first,
-and a joint-space scene is one where all of them (about 200) fail. `CART_STOP_DOOMED` stops simulating a candidate
-at its first command that none of the margins it could still be chosen at accepts (every Cartesian margin until a
-candidate is valid at one, then only the wider ones). Both settings plan the same scenes in one process, one core,
+and a joint-space scene is one where all of them (about 200) fail. The expert's `stop_doomed` stops simulating a
+candidate at its first command that none of the margins it could still be chosen at accepts (every Cartesian margin
+until a candidate is valid at one, then only the wider ones). Both settings plan the same scenes in one process, one core,
 one after the other; the table gives mean seconds per scene by the kind of plan, the totals and their ratio, and
 whether every plan came out bit for bit the same (it must: the stop only drops candidates that cannot be chosen).
 A third pass plans the scenes as a build keeping only joint-space plans does (`reset_keeping`): a Cartesian scene is
@@ -26,18 +26,17 @@ import numpy as np
 from armdata.dataset.recipe import parse_recipe
 from armdata.envs import make_env
 from armdata.experts import make_expert
-from armdata.experts import path_planning as pp
 
 JOINT_SPACE = ("direct", "detour", "rrt")
 
 
 def plan_all(recipe: str, seeds: range, stop: bool, keep: tuple[str, ...] = ()
              ) -> tuple[dict[int, tuple], dict[str, list[float]]]:
-    """({seed: (method, margin, plan digest)}, {method: seconds per scene}) with CART_STOP_DOOMED = stop, each scene
-    planned by `reset_keeping(keep)` (as a build with `plans=keep` plans it; () = reset())."""
-    pp.CART_STOP_DOOMED = stop
+    """({seed: (method, margin, plan digest)}, {method: seconds per scene}) with the expert's stop_doomed = stop,
+    each scene planned by `reset_keeping(keep)` (as a build with `plans=keep` plans it; () = reset())."""
     env = make_env(parse_recipe(recipe).env)
     expert = make_expert(env)
+    expert.stop_doomed = stop
     plans, times = {}, defaultdict(list)
     for seed in seeds:
         env.reset(seed=seed)
@@ -57,13 +56,9 @@ def main() -> None:
     if a.scenes < 1:
         ap.error(f"--scenes={a.scenes}: must be >= 1")
     seeds = range(a.seed, a.seed + a.scenes)
-    default = pp.CART_STOP_DOOMED
-    try:
-        base_plans, base = plan_all(a.recipe, seeds, False)
-        new_plans, new = plan_all(a.recipe, seeds, True)
-        kept_plans, kept = plan_all(a.recipe, seeds, True, JOINT_SPACE)
-    finally:
-        pp.CART_STOP_DOOMED = default
+    base_plans, base = plan_all(a.recipe, seeds, False)
+    new_plans, new = plan_all(a.recipe, seeds, True)
+    kept_plans, kept = plan_all(a.recipe, seeds, True, JOINT_SPACE)
     print(f"PathPlanning expert, {a.scenes} scenes from seed {a.seed} ({a.recipe}), one core\n")
     print("| plan | scenes | every candidate simulated (s/scene) | doomed ones stopped (s/scene) | ratio | "
           f"a build keeping {'/'.join(JOINT_SPACE)} (s/scene) | ratio |")

@@ -23,7 +23,8 @@ from torch import nn
 from armdata.constants import ACTION, OBS_STATE
 from policies.txl import TXLConfig, TXLPolicy
 from policies.txl.data import Episode, iterate_segments
-from policies.txl.modeling_txl import TXLMemory, txl_cross_entropy
+from policies.txl.losses import txl_cross_entropy
+from policies.txl.network import TXLMemory
 
 
 class EncoderBaseline(nn.Module):

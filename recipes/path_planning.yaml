@@ -4,7 +4,7 @@ name: path_planning
 episodes: 100
 seed: 0
 # DART (Laskey et al. 2017): on this share of joint-steps the executed command is one bin off, the label stays the
-# expert's answer, so the data shows how to recover; every PathPlanning policy in docs/path_planning.md used 0.1
+# expert's answer, so the data shows how to recover
 expert_noise: 0.1
 env:
   task:
@@ -27,7 +27,7 @@ cleaning:
   exempt: [joint_cmd, gripper.cmd, goal_pos, obstacle, start_pos]  # exact controller and task information: not outliers
   # left out of observation.state (kept raw in observation.sensors): the TCP's own channels, the measured joint
   # angles and velocities and the gripper opening show the lag behind the joint targets, i.e. the last command, which a
-  # policy then copies (docs/path_planning.md); every PathPlanning policy measured there was trained without them
+  # policy then copies (docs/experiments/path_planning.md, change 8)
   drop: [tcp_, joint_pos, joint_vel, gripper.opening]
 camera:
   enabled: false

@@ -13,7 +13,6 @@ lr_schedule: plateau          # halve after lr_patience epochs without validatio
 lr_patience: 5
 lr_factor: 0.5
 grad_clip: 1.0
-change_weight: 1.0             # > 1 weights the steps where a command changes (against the copycat shortcut)
 policy:
   d_model: 128
   n_layers: 4

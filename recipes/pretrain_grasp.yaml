@@ -13,7 +13,6 @@ lr_schedule: plateau          # halve after lr_patience epochs without validatio
 lr_patience: 5
 lr_factor: 0.5
 grad_clip: 1.0
-change_weight: 1.0             # > 1 weights the steps where a command changes (against the copycat shortcut)
 policy:
   d_model: 128
   n_layers: 4
@@ -24,7 +23,7 @@ policy:
   dropout: 0.1
   dropatt: 0.0
   gating: residual            # or gru (GTrXL, gate_bias 2)
-  decode: expected            # acting: the bins nearest the expected changes (error diffusion): 391 -> 393 / 400
+  decode: expected            # acting: the bins nearest the expected changes (error diffusion)
   cameras: []                 # dataset cameras whose frames the policy sees, e.g. [front] (datasets built with
                               # --camera.enabled=true); each passes a small CNN into image_dim features
   image_dim: 32

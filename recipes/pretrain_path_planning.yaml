@@ -14,63 +14,41 @@ lr_schedule: plateau          # halve after lr_patience epochs without validatio
 lr_patience: 5
 lr_factor: 0.5
 grad_clip: 1.0
-change_weight: 1.0             # > 1 weights the steps where a command changes (against the copycat shortcut)
-clearance_weight: 1.0          # > 1 weights the steps within clearance_near m of an obstacle: 310 -> 286 / 400, off
-clearance_near: 0.06
-ema_decay: 0.0                 # > 0 (e.g. 0.999): validate and save a moving average of the weights: 597 -> 593 / 800, off
-start_weight: 1.0              # > 1 weights each episode's first start_steps steps: 604 -> 596 / 800 at 5 (8 steps), off
-start_steps: 8
 chunk_weight: 1.0              # the later commands' loss weight (policy.chunk > 1), against 1 for the current one
-avoid_weight: 0.0              # > 0: unlikelihood of the single-joint bins that would collide: 604 -> 598 / 800, off
-avoid_margin: 0.02
-veto_weight: 0.0               # > 0: the shield's veto trained in, on veto_datasets' states too: 604 -> 577 (1), 588 (10) / 800, off
-veto_margin: 0.005
-veto_datasets: []
-mirror_augment: false          # true: each epoch a seeded half of the episodes plays mirrored (y -> -y): 698 -> 697 / 800, off
 policy:
   d_model: 128
   n_layers: 4
   n_heads: 4
   d_head: 32
   d_inner: 512
-  mem_len: 0                  # memoryless: with history in view the policy repeats its last command (copycat)
-  dropout: 0.1                # 0.2: 597 -> 579 / 800 closed loop
+  mem_len: 0                  # memoryless: each step attends to itself only, so no history shows the last command
+  dropout: 0.1
   dropatt: 0.0
   gating: residual            # or gru (GTrXL, gate_bias 2)
-  action_head: factorised     # or autoregressive: each joint also sees the bins chosen before it; 597 -> 482 / 800, off
-  ar_dim: 64
-  # > 1: a mixture of that many factorised chunk heads, one way round the obstacles per component. The shipped
-  # folder grew 4 from a trained one-head folder (--init_policy, 6 epochs): 2137 -> 2181 / 2400 held-out seeds alone;
-  # 1 here, as a mixture trained from scratch has not been measured
+  # > 1: a mixture of that many factorised chunk heads with per-step weights, acting on the likeliest component;
+  # grown from a one-head folder with --init_policy (how pretrained/path_planning was made: pretrained/README.md)
   mixture: 1
-  # each step also predicts the next 7 commands (ACT); acting on their temporal ensemble (with argmax the newer
-  # weighed exp(-0.5 age) more: alone 880 -> 896 / 1200, within noise; with the shield 1598 -> 1645 / 1800)
+  # each step also predicts the next 7 commands (ACT); acting on the temporal ensemble of the predictions for it
   chunk: 8
   chunk_ensemble: true
-  chunk_decay: 0.0            # equal weights: with decode expected, 0 gave 320 and 0.5 315 / 400 (seed 1)
+  chunk_decay: 0.0            # the votes' weight exp(-chunk_decay x age): 0 = equal weights
   # acting: each joint's bin nearest its expected change plus the last rounding's residual (error diffusion);
-  # argmax keeps the likelier of two alternating bins and drifts off the path. Alone 896 -> 965 / 1200 on the
-  # first 400 held-out seeds, 868 -> 933 on the next 400 (p ~ 1e-7)
+  # argmax would keep the likelier of two alternating bins every step
   decode: expected
   # acting only: also score the scene's mirror image (y -> -y; joints 1, 4, 6 turned the other way) with the same
-  # weights, and decode from the mean of both views' probabilities. One network alone 698 -> 725 / 800 (p ~ 1e-4)
+  # weights, and decode from the mean of both views' probabilities
   mirror: true
   cameras: []                 # dataset cameras whose frames the policy sees, e.g. [front] (datasets built with
                               # --camera.enabled=true); each passes a small CNN into image_dim features
   image_dim: 32
-  set_inputs: [obstacle]      # obstacle slots pooled by one shared encoder (DeepSets): 38 -> 55 / 200 closed loop
+  set_inputs: [obstacle]      # obstacle slots pooled by one shared encoder (DeepSets)
   set_dim: 64
-  kinematics: true            # D-H points of the joint targets, each obstacle's clearance to each link: 55 -> 93 / 200
-  kin_goal: goal_pos          # the goal's offset from the TCP and its Jacobian-transpose step: 93 -> 145 / 200
-  kin_goal_step: 0.0          # > 0 (e.g. 0.02 m): also the goal's damped-least-squares step; 597 -> 562 / 800, off
-  kin_clearance_gradient: false  # each obstacle's clearance gradient in joint space: 145 -> 154 / 200, within noise
-  kin_capsules: false           # each obstacle's clearance to each arm capsule (palm, pads...): 597 -> 560 / 800, off
-  kin_frame: world              # or base: the scene seen from joint 1's heading; 597 -> 538 / 800, off
+  kinematics: true            # D-H points of the joint targets, each obstacle's clearance to each link
+  kin_goal: goal_pos          # the goal's offset from the TCP and its Jacobian-transpose step
   # acting only: a greedy command that brings the arm's capsules within shield_margin m of an obstacle is replaced
   # by the most likely command that keeps it (top-k bins per joint, or one joint moved), not back to one of the
-  # last shield_history joint targets; shield_unstick: a hold-still greedy command too. 597 -> 687 / 800.
-  # shield_fresh: a command that leaves the TCP within that many m of a recent one counts as going back too
-  # (a wrist turning about the TCP's axis gets nowhere): 1034 -> 1070 / 1200 over three training seeds
+  # last shield_history joint targets; shield_unstick: a greedy command that goes back is replaced too;
+  # shield_fresh: a command that leaves the TCP within that many m of a recent one counts as going back
   shield: true
   shield_margin: 0.005
   shield_topk: 3

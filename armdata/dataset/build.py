@@ -11,6 +11,10 @@ Steps (each recipe):
    the number of workers nor on interruptions: rerunning an interrupted build reuses every staged episode.
 3. Fit the cleaning stage (armdata.cleaning) on the raw sensors of the kept episodes, write the whole dataset
    into a temporary sibling of `root`, validate it, and rename it to `root`. `root` never holds a partial dataset.
+
+DAgger builds (`--dagger.policy=...`) drive with controllers (`armdata.eval.controller.Controller`) that a
+`controller_loader` (`ControllerLoader`: (folder, acting) -> Controller) loads; armdata never imports a policy
+package, so the command line (`armdata.cli`) passes one to `main`, and programmatic callers pass their own.
 """
 
 from __future__ import annotations
@@ -44,6 +48,7 @@ from armdata.constants import ARMDATA_META, OBS_SENSORS, OBS_STATE
 from armdata.dataset.recipe import DaggerConfig, RecipeConfig, load_build_plan, recipe_hash, recipe_to_dict
 from armdata.dataset.staging import EpisodeStore, StagedEpisode, simulation_key
 from armdata.errors import ConfigError
+from armdata.eval.controller import ControllerLoader
 
 USAGE = """usage: armdata build RECIPE [--field=value ...]
 
@@ -103,36 +108,47 @@ def _worker_init() -> None:
     os.environ.setdefault("SVT_LOG", "1")
 
 
-_DRIVERS: dict = {}  # per worker process: policy folder -> loaded controller (DAgger)
+_DRIVERS: dict = {}  # per worker process: (loader, policy folder, acting) -> loaded controller (DAgger)
 
 
-def _controller(policy: str, acting: dict):
-    """A policy folder as a controller with its `acting` fields (a DAgger driver or teacher), loaded once per
-    process; one torch thread (the workers fill the cores)."""
-    key = (str(policy), json.dumps(acting, sort_keys=True))
+def _controller(loader: ControllerLoader, policy: str, acting: dict):
+    """A policy folder as a controller with its `acting` fields (a DAgger driver or teacher), loaded by `loader`
+    once per process; one torch thread (the workers fill the cores)."""
+    key = (loader, str(policy), json.dumps(acting, sort_keys=True))
     if key not in _DRIVERS:
         import torch
 
-        from policies.txl.closed_loop import TXLController
-
         torch.set_num_threads(1)
-        _DRIVERS[key] = TXLController(str(policy), overrides=dict(acting))
+        _DRIVERS[key] = loader(str(policy), dict(acting))
     return _DRIVERS[key]
+
+
+def _require_loader(dagger: DaggerConfig, loader: ControllerLoader | None) -> ControllerLoader:
+    if loader is None:
+        raise ConfigError(f"dagger.policy={dagger.policy!r} needs a controller loader to drive with: run "
+                          "`armdata build` (its command line wires the policy package in), or pass "
+                          "controller_loader= (e.g. policies.txl.controller.load_controller)")
+    return loader
 
 
 def simulate_attempt(store_dir: str, env_cfg, seed_base: int, expert_noise: float, dagger: DaggerConfig | None,
                      attempt: int, cameras: tuple[str, ...], image_size: tuple[int, int], fps: int,
-                     video: dict | None, plans: tuple[str, ...] = ()) -> tuple[int, bool, int]:
+                     video: dict | None, plans: tuple[str, ...] = (),
+                     controller_loader: ControllerLoader | None = None) -> tuple[int, bool, int]:
     """Simulate and stage one attempt (the expert's, or with an active `dagger` the policy's, labelled by the
     expert or by itself; with `plans`, only a scene planned with one of those kinds); returns (attempt, success,
-    length)."""
+    length). `controller_loader` loads the DAgger driver and teacher (a module-level function: it is pickled into
+    the worker processes by reference)."""
     from armdata.rollout import SkippedAttempt, episode_seed, run_expert_episode
 
     dagger_kw = {}
     if dagger:
-        teacher = _controller(dagger.teacher_folder, dagger.teacher_acting) if dagger.teacher_folder else None
-        dagger_kw = dict(driver=_controller(dagger.policy, dagger.acting), expert_prob=float(dagger.expert_prob),
-                         replan=dagger.replan, label=dagger.label, teacher=teacher)
+        load = _require_loader(dagger, controller_loader)
+        teacher = (_controller(load, dagger.teacher_folder, dagger.teacher_acting) if dagger.teacher_folder
+                   else None)
+        dagger_kw = dict(driver=_controller(load, dagger.policy, dagger.acting),
+                         expert_prob=float(dagger.expert_prob), replan=dagger.replan, label=dagger.label,
+                         teacher=teacher)
     ep = run_expert_episode(env_cfg, episode_seed(seed_base, attempt), cameras=cameras, image_size=image_size,
                             expert_noise=expert_noise, plans=plans, **dagger_kw)
     store = EpisodeStore(Path(store_dir))
@@ -179,8 +195,10 @@ def _progress(total: int, initial: int, enabled: bool):
                 file=sys.stderr)
 
 
-def simulate(recipe: RecipeConfig, store: EpisodeStore, *, progress: bool = True) -> list[StagedEpisode]:
-    """Stage attempts until the first `recipe.episodes` kept ones are known; returns them in attempt order."""
+def simulate(recipe: RecipeConfig, store: EpisodeStore, *, progress: bool = True,
+             controller_loader: ControllerLoader | None = None) -> list[StagedEpisode]:
+    """Stage attempts until the first `recipe.episodes` kept ones are known; returns them in attempt order.
+    `controller_loader`: loads a DAgger recipe's driver and teacher (see `simulate_attempt`)."""
     done = store.finished()
     target, limit = recipe.episodes, recipe.attempts_limit
 
@@ -231,7 +249,7 @@ def simulate(recipe: RecipeConfig, store: EpisodeStore, *, progress: bool = True
                 if len(pending) >= 2 * workers or not needed(a):
                     break
                 pending[executor.submit(simulate_attempt, *args, a, cameras, image_size, recipe.fps, video,
-                                        plans)] = a
+                                        plans, controller_loader)] = a
             if not pending:
                 ran = tried()
                 n_ok = sum(e.success for e in ran)
@@ -380,13 +398,13 @@ def behaviour_key(recipe: RecipeConfig) -> dict:
     return out
 
 
-def check_dagger_policy(recipe: RecipeConfig) -> None:
-    """The DAgger policy folder (and a teacher's) loads, takes its acting fields and reads this recipe's sensor
-    channels; ConfigError naming what is wrong."""
+def check_dagger_policy(recipe: RecipeConfig, controller_loader: ControllerLoader | None = None) -> None:
+    """The DAgger policy folder (and a teacher's) loads with `controller_loader`, takes its acting fields and reads
+    this recipe's sensor channels; ConfigError naming what is wrong."""
     from armdata.envs import make_env
-    from policies.txl.closed_loop import TXLController, acting_config
 
     dagger = recipe.dagger
+    load = _require_loader(dagger, controller_loader)
     roles = [("policy", dagger.policy, "acting", dagger.acting)]
     if dagger.teacher_folder:
         roles.append(("teacher", dagger.teacher_folder, "teacher_acting", dagger.teacher_acting))
@@ -394,13 +412,13 @@ def check_dagger_policy(recipe: RecipeConfig) -> None:
     try:
         for role, path, acting_name, acting in roles:
             try:
-                ctrl = TXLController(path)
+                ctrl = load(path, {})
             except Exception as e:  # noqa: BLE001 - reported as a recipe error, with the loader's reason
                 raise ConfigError(f"dagger.{role}={path!r} is invalid: allowed a policy folder written by "
                                   f"`armdata pretrain` ({type(e).__name__}: {e})") from None
-            if acting:
+            if acting:  # (loaded again as it will act: the folder loads, so a ConfigError is its acting fields')
                 try:
-                    acting_config(ctrl.policy.config, dict(acting), ctrl.post)
+                    load(path, dict(acting))
                 except ConfigError as e:
                     raise ConfigError(f"dagger.{acting_name}={acting!r} is invalid for {path!r}: {e}") from None
             try:
@@ -428,8 +446,10 @@ def _lock(partial: Path):
         fh.close()
 
 
-def build(recipe: RecipeConfig, *, progress: bool = True) -> Path:
-    """Build one recipe's dataset; returns its root. Idempotent: an up-to-date dataset is left as it is."""
+def build(recipe: RecipeConfig, *, progress: bool = True,
+          controller_loader: ControllerLoader | None = None) -> Path:
+    """Build one recipe's dataset; returns its root. Idempotent: an up-to-date dataset is left as it is.
+    `controller_loader`: loads a DAgger recipe's policy folders as controllers (needed only for those)."""
     state = output_state(recipe)
     root = recipe.root_path
     if state == "up_to_date":
@@ -442,7 +462,7 @@ def build(recipe: RecipeConfig, *, progress: bool = True) -> Path:
     cameras = recipe.camera.active
     image_size = (recipe.camera.width, recipe.camera.height)
     if recipe.dagger.active:
-        check_dagger_policy(recipe)
+        check_dagger_policy(recipe, controller_loader)
     key = simulation_key(draccus.encode(recipe.env), recipe.seed, cameras, image_size,
                          behaviour=behaviour_key(recipe))
     with _lock(partial):
@@ -454,7 +474,7 @@ def build(recipe: RecipeConfig, *, progress: bool = True) -> Path:
         if progress:
             print(f"building {root} ({recipe.episodes} {recipe.task} episodes, {n_workers(recipe)} workers)",
                   file=sys.stderr)
-        episodes = simulate(recipe, store, progress=progress)
+        episodes = simulate(recipe, store, progress=progress, controller_loader=controller_loader)
         preload.join()
         from armdata.dataset.validate import validate_dataset
         from armdata.dataset.writer import write_dataset
@@ -520,7 +540,8 @@ def build(recipe: RecipeConfig, *, progress: bool = True) -> Path:
     return root
 
 
-def main(argv: list[str]) -> int:
+def main(argv: list[str], controller_loader: ControllerLoader | None = None) -> int:
+    """`armdata build`; `controller_loader` (given by `armdata.cli`) loads DAgger policy folders as controllers."""
     if not argv or argv[0] in ("-h", "--help"):
         print(USAGE)
         return 0 if argv else 2
@@ -534,7 +555,7 @@ def main(argv: list[str]) -> int:
         return 2
     try:
         for r in recipes:
-            build(r)
+            build(r, controller_loader=controller_loader)
     except ConfigError as e:
         print(f"armdata build: error: {e}", file=sys.stderr)
         return 2

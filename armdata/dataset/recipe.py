@@ -127,7 +127,7 @@ class RecipeConfig:
     dagger: DaggerConfig = field(default_factory=DaggerConfig)
     max_attempts: int = 0  # expert episodes to try at most (0 = 3 x episodes + 10)
     # keep only the scenes the expert plans with one of these kinds of plan (its PLANS; PathPlanning: cartesian,
-    # direct, detour, rrt, field, none), e.g. [detour, rrt] for more of the scenes a policy finds hardest; the
+    # direct, detour, rrt, none), e.g. [detour, rrt] for more of the scenes a policy finds hardest; the
     # others stop once planned. [] keeps every scene
     plans: list[str] = field(default_factory=list)
     cleaning: CleaningConfig = field(default_factory=CleaningConfig)

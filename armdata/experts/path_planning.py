@@ -1,33 +1,22 @@
-"""PathPlanning expert: optionally a reactive field first, else a path around the (static) obstacles, preferably a
-Cartesian one (the TCP driven straight to the goal or through vias beside the start-goal line), else a joint-space
-one (straight, a detour, or OMPL RRTConnect).
-
-* The field (`method == "field"`, with `FIELD_FIRST`, off by default; `armdata.experts.field`): the TCP's
-  attractor to the goal, modulated around the obstacles, plus repulsion of every arm geom from obstacles, table
-  and the arm itself, one damped-least-squares step per control step. No plan, no choice among candidate paths:
-  each command is a continuous function of the command, the goal and the obstacles. It is simulated from the start
-  and kept when it reaches the goal keeping `FIELD_MARGIN` (93 % of scenes); it stalls where the arm is wedged
-  between obstacles, and those scenes are planned as below. Under `replan` a field episode is never replanned:
-  the field's answer is the label of every state. (Built to be easier to imitate than a choice among paths, it
-  was not: see FIELD_FIRST.)
+"""PathPlanning expert: a path around the (static) obstacles, preferably a Cartesian one (the TCP driven straight to
+the goal or through vias beside the start-goal line), else a joint-space one (straight, a detour, or OMPL
+RRTConnect).
 
 * Demonstrations a policy can learn: the policy sees the start, the goal position and the obstacles, so the plan
   must be a function of those. Vias (`detour_points`) are plain geometry of the start and goal TCP positions:
-  Cartesian plans take the first valid one going over the obstacles (`CART_UP_FIRST`), then beside, then under,
-  the shortest first within each; joint-space detours take the shortest valid one. Joint-space goal
-  configurations come from position-only IK from the start and IK seeded from it (the task's hidden `goal_q`
-  only as the last resort). (RRT's random paths to goal
-  configurations drawn at random left a Transformer-XL nothing to learn from: 0/50 closed loop after 2000
-  demonstrations.)
-* Cartesian plans (`method == "cartesian"`, tried first at every clearance in `CART_MARGINS`, then, if set, through
-  the wider vias `CART_WIDE_OFFSETS` x `CART_WIDE_DIRECTIONS` where none of the regular ones gives one): resolved-rate
+  Cartesian plans take the first valid one going over the obstacles, then beside, then under, the shortest first
+  within each (one way round in most scenes, where the shortest detour alone splits them among 8 directions, a
+  choice a policy would have to learn from the obstacles); joint-space detours take the shortest valid one.
+  Joint-space goal configurations come from position-only IK from the start and IK seeded from it (the task's
+  hidden `goal_q` only as the last resort), never drawn at random.
+* Cartesian plans (`method == "cartesian"`, tried first at every clearance in `CART_MARGINS`): resolved-rate
   control of the TCP position (`_cart_step`: damped least squares on joints 1-5, at most `CART_STEP` per step,
   quantised to the nearest bins, no joint above the cruise bin) along the path start -> vias -> goal, heading for
-  the pure-pursuit point `CART_LOOKAHEAD` ahead of the TCP's nearest point on it (`CART_PURSUIT`; else for each
-  via in turn until within `VIA_REACHED`). Every command is a function of the current command and visible
-  points: unlike a joint-space plan, no hidden joint waypoint to stop at, and with pursuit no hidden "which via
-  is next" either. The expert acts by the same feedback, so it replays the checked plan exactly and answers from
-  wherever a perturbed command left the arm.
+  the pure-pursuit point `CART_LOOKAHEAD` ahead of the TCP's nearest point on it (`Pursuit`). Every command is a
+  function of the current command and visible points: unlike a joint-space plan, no hidden joint waypoint to stop
+  at, and no hidden "which via is next" either (a progress index a memoryless policy cannot see). The expert acts
+  by the same feedback, so it replays the checked plan exactly and answers from wherever a perturbed command left
+  the arm.
 * Margin: the obstacles are avoided by `MARGINS[0]` (the servos lag the command, and an imitator wanders
   around the plan); a start configuration closer than that keeps its own clearance nearby (`relax_near`), and if no
   plan exists the next smaller margin is tried.
@@ -43,6 +32,9 @@ one (straight, a detour, or OMPL RRTConnect).
   own plan never visits. Every step it checks that the rest of the plan is still valid from the current command
   (the Cartesian controller's rest, point-to-point to the remaining waypoints, or back onto the RRT path,
   keeping `KEEP_MARGIN`); where not, it plans again from there, exactly as at reset.
+
+Past variants measured and dropped (the reactive field expert, wider Cartesian vias, via-by-via Cartesian
+control, the shortest via first): docs/experiments/experts.md.
 """
 
 from __future__ import annotations
@@ -53,7 +45,6 @@ import numpy as np
 
 from armdata.envs.path_planning import PathPlanningEnv
 from armdata.experts.base import Expert
-from armdata.experts.field import ObstacleField
 from armdata.experts.ik import IKSolver
 from armdata.experts.planning import (
     Pursuit,
@@ -80,38 +71,14 @@ DETOUR_OFFSETS = (0.1, 0.16, 0.23, 0.3, 0.4)  # m from the start-goal TCP line
 DETOUR_DIRECTIONS = 8  # around the line
 DETOUR_GOALS = 2  # goal configurations detours are tried towards, per margin
 CART_STEP = 0.02  # m: the Cartesian controller moves the TCP at most this far per control step
-VIA_REACHED = 0.02  # m: the Cartesian controller heads for the next target once this close to a via
 CART_MARGINS = MARGINS[:3]  # Cartesian plans are preferred at any of these clearances over joint-space plans
-# where no Cartesian plan through those vias exists at any of CART_MARGINS: also these wider ones (the new offsets and
-# directions only, the same order), before a joint-space plan. Off (()): (*DETOUR_OFFSETS, 0.5) gives 5 of 21 such
-# scenes a Cartesian plan, but the policies trained on its data did worse (857 against 896 / 1200 alone, p ~ 0.007)
-CART_WIDE_OFFSETS: tuple[float, ...] = ()
-CART_WIDE_DIRECTIONS = 16
-# Cartesian vias over the obstacles before beside them (then the shortest): one way round in most episodes, where
-# the shortest detour alone splits them among 8 directions, a choice a policy must learn from the obstacles
-CART_UP_FIRST = True
-# pure pursuit (`Pursuit`): the TCP heads for the point CART_LOOKAHEAD m along the path (start, vias, goal)
-# beyond its own nearest point, so each command is a function of where the arm is and the path, never of which via
-# has been passed (a progress index a memoryless policy cannot see); False: for each via in turn until VIA_REACHED
-CART_PURSUIT = True
-CART_LOOKAHEAD = 0.06  # m
-# stop simulating a Cartesian candidate at its first command that none of the margins it could still be chosen at
-# accepts (the same plans, bit for bit: it is rejected at all of them anyway); False simulates every candidate to
-# its end
-CART_STOP_DOOMED = True
-# the reactive field first (`ObstacleField`): every command a continuous function of the command, the goal and the
-# obstacles, simulated from the start and kept when it reaches the goal keeping FIELD_MARGIN; else a plan as below.
-# Off by default: a memoryless policy imitated it worse than the plans (3/100 against 24/100 at 6000 episodes; the
-# field's paths pass within 1 cm of obstacles where the plans keep 6 cm first, and its labels generalise no better)
-FIELD_FIRST = False
-FIELD_MARGIN = 0.01  # m
-FIELD_BUDGET = 0.9  # of the steps left: slower than LONG_PLAN's share, a field path is still preferred
+CART_LOOKAHEAD = 0.06  # m: the pure-pursuit point lies this far along the Cartesian path beyond the TCP's nearest point
 KEEP_MARGIN = 0.015  # m: under `replan`, the plan is kept while its rest keeps this much (or its own, if less)
 CRUISE = 0.03  # rad per control step: point-to-point motion moves joints at the largest bin not above this
 
 
 class PathPlanningExpert(Expert):
-    PLANS = ("cartesian", "direct", "detour", "rrt", "field", "none")
+    PLANS = ("cartesian", "direct", "detour", "rrt", "none")
 
     def __init__(self, env: PathPlanningEnv):
         super().__init__(env)
@@ -127,9 +94,11 @@ class PathPlanningExpert(Expert):
         self.replans = 0  # replans since reset
         self._k = 0  # RRT plans under `replan`: index of the plan step the command is at
         self.targets: np.ndarray | None = None  # Cartesian plans: the TCP targets (vias, then the goal)
-        self.ti = 0  # index of the target being approached
-        self.pursuit: Pursuit | None = None  # Cartesian plans with CART_PURSUIT: the path from the start TCP
-        self.field = ObstacleField(env.physics)
+        self.pursuit: Pursuit | None = None  # Cartesian plans: the path from the start TCP
+        # stop simulating a Cartesian candidate at its first command that none of the margins it could still be
+        # chosen at accepts: the same plans, bit for bit (it is rejected at all of them anyway); False simulates
+        # every candidate to its end (for the test and benchmark that check the two agree)
+        self.stop_doomed = True
         self.classified_only = False  # reset_keeping stopped at knowing the scene is Cartesian: nothing to act on
 
     @property
@@ -141,8 +110,7 @@ class PathPlanningExpert(Expert):
 
     def reset_keeping(self, keep: tuple[str, ...]) -> str:
         # a build keeping joint-space scenes only needs to know that a scene has a Cartesian plan: its first valid
-        # candidate says so (on average the 23rd of ~200 over scenes 0-59), without the search for the widest
-        # margin (126 simulated there)
+        # candidate says so, without the search for the widest margin
         return self._reset(classify=bool(keep) and "cartesian" not in keep)
 
     def plan_kind(self) -> str:
@@ -161,10 +129,7 @@ class PathPlanningExpert(Expert):
         self._k = 0
         self.classified_only = False
         self.margin, self.plan, self.method = np.nan, np.array([start]), "none"
-        self.waypoints, self.wp, self.targets, self.ti, self.pursuit = None, 1, None, 0, None
-        if FIELD_FIRST and (cmds := self._field_plan(start)) is not None:
-            self.margin, self.plan, self.method = FIELD_MARGIN, cmds, "field"
-            return
+        self.waypoints, self.wp, self.targets, self.pursuit = None, 1, None, None
         seed = episode_seed(start, task.goal, centres, radii)
         shift = GOAL_SHIFT * task.cfg.goal_tolerance
         rng = np.random.default_rng(seed)
@@ -174,47 +139,41 @@ class PathPlanningExpert(Expert):
         near[5] = start[5]
         seen = [near, *goal_configs(self.ik, start, near, task.goal, shift, rng, IK_SEEDS)[2:]]
         budget = LONG_PLAN * max(self.env.max_steps - self.env.step_count, 1)
-        # Cartesian first: straight, else the first valid detour (over the obstacles first with CART_UP_FIRST),
-        # at the widest clearance that has one
+        # Cartesian first: straight, else the first valid detour (over the obstacles first), at the widest
+        # clearance that has one
         p_start = self.ik.fk(start)[0]
         cands = [np.zeros((0, 3)), *(pts for pts, _ in detour_points(p_start, task.goal, DETOUR_OFFSETS,
-                                                                     DETOUR_DIRECTIONS, up_first=CART_UP_FIRST))]
-        wide = []  # the wider vias not among cands (off by default: nothing to build)
-        if CART_WIDE_OFFSETS:
-            known = {np.round(v, 6).tobytes() for v in cands}
-            wide = [pts for pts, _ in detour_points(p_start, task.goal, CART_WIDE_OFFSETS, CART_WIDE_DIRECTIONS,
-                                                    up_first=CART_UP_FIRST) if np.round(pts, 6).tobytes() not in known]
-        for stage in (cands, wide):
-            # the plan is the first candidate valid at the widest margin any candidate is valid at: once one is
-            # valid at CART_MARGINS[k], a later one matters only at a wider margin, and its simulation stops at
-            # its first command that none of those accepts (CART_STOP_DOOMED; three in four stop a third of the
-            # way in). The same plan, bit for bit, as simulating every candidate and trying each margin in turn.
-            best: tuple[int, np.ndarray, np.ndarray] | None = None  # (index of its margin, vias, commands)
-            doomed: dict[int, Callable[[np.ndarray], bool] | None] = {}  # per number of margins still open
-            for vias in stage:
-                wider = CART_MARGINS if best is None else CART_MARGINS[:best[0]]
-                if not wider:
+                                                                     DETOUR_DIRECTIONS, up_first=True))]
+        # the plan is the first candidate valid at the widest margin any candidate is valid at: once one is valid
+        # at CART_MARGINS[k], a later one matters only at a wider margin, and (with `stop_doomed`) its simulation
+        # stops at its first command that none of those accepts. The same plan, bit for bit, as simulating every
+        # candidate and trying each margin in turn.
+        best: tuple[int, np.ndarray, np.ndarray] | None = None  # (index of its margin, vias, commands)
+        doomed: dict[int, Callable[[np.ndarray], bool] | None] = {}  # per number of margins still open
+        for vias in cands:
+            wider = CART_MARGINS if best is None else CART_MARGINS[:best[0]]
+            if not wider:
+                break
+            if len(wider) not in doomed:
+                checker.set_spheres(centres, radii)
+                doomed[len(wider)] = checker.invalid_at_all(wider, start) if self.stop_doomed else None
+            cmds = self._cartesian(start, np.vstack([vias, task.goal[None]]), budget, doomed=doomed[len(wider)])
+            for k, margin in enumerate(wider if cmds is not None else ()):
+                checker.set_spheres(centres, radii)
+                checker.margin = margin
+                checker.relax_near(start)
+                if checker.path_valid(cmds):
+                    best = k, vias, cmds
                     break
-                if len(wider) not in doomed:
-                    checker.set_spheres(centres, radii)
-                    doomed[len(wider)] = checker.invalid_at_all(wider, start) if CART_STOP_DOOMED else None
-                cmds = self._cartesian(start, np.vstack([vias, task.goal[None]]), budget, doomed=doomed[len(wider)])
-                for k, margin in enumerate(wider if cmds is not None else ()):
-                    checker.set_spheres(centres, radii)
-                    checker.margin = margin
-                    checker.relax_near(start)
-                    if checker.path_valid(cmds):
-                        best = k, vias, cmds
-                        break
-                if best is not None and classify:
-                    self.classified_only = True
-                    break
-            if best is not None:
-                k, vias, self.plan = best
-                self.margin, self.method = CART_MARGINS[k], "cartesian"
-                self.targets = np.vstack([vias, task.goal[None]])
-                self.pursuit = self._pursuit(self.targets, p_start)
-                return
+            if best is not None and classify:
+                self.classified_only = True
+                break
+        if best is not None:
+            k, vias, self.plan = best
+            self.margin, self.method = CART_MARGINS[k], "cartesian"
+            self.targets = np.vstack([vias, task.goal[None]])
+            self.pursuit = self._pursuit(self.targets, p_start)
+            return
         for margin in (*MARGINS, 0.0):
             checker.set_spheres(centres, radii)
             checker.margin = margin
@@ -265,24 +224,6 @@ class PathPlanningExpert(Expert):
         centres = self.env.task.obstacles[0]
         return centres, p.model.geom_size[p.obstacle_geoms[: len(centres)], 0].copy()
 
-    def _field_plan(self, start: np.ndarray) -> np.ndarray | None:
-        """The field's commands from `start` when they reach the goal in FIELD_BUDGET of the steps left and keep
-        FIELD_MARGIN from the obstacles (or the start's own clearance near it), else None."""
-        centres, radii = self._obstacles()
-        self.field.set_obstacles(centres)
-        self.checker.set_spheres(centres, radii)
-        self.checker.margin = FIELD_MARGIN
-        self.checker.relax_near(start)
-        cmds = self._field_path(start, FIELD_BUDGET * max(self.env.max_steps - self.env.step_count, 1))
-        return cmds if cmds is not None and self.checker.path_valid(cmds) else None
-
-    def _field_step(self, cmd: np.ndarray) -> tuple[np.ndarray, float]:
-        """(the field's quantised joint step (6,) from command `cmd`, TCP distance to the goal)."""
-        dq5, dist = self.field.step(cmd, self.env.task.goal)
-        dq = np.zeros(6)
-        dq[:5] = dq5
-        return self._quantised(dq), dist
-
     def _quantised(self, dq: np.ndarray) -> np.ndarray:
         """A resolved-rate joint step (6,) as the bins nearest to it, scaled first so that no joint exceeds the
         cruise bin (near a singularity: slower, never a jump, as point-to-point plans)."""
@@ -290,11 +231,6 @@ class PathPlanningExpert(Expert):
         if n > self.cruise:
             dq = dq * (self.cruise / n)
         return self.codec.deltas[self.codec.encode(dq, False)[:-1]]
-
-    def _field_path(self, start: np.ndarray, budget: float) -> np.ndarray | None:
-        """The commands (T, 6) the field gives from `start` until the TCP is within STOP_SHORT of the goal
-        tolerance, or None when it stalls or does not get there within `budget` steps."""
-        return self._feedback_path(start, budget, self._field_step)
 
     def _feedback_path(self, start: np.ndarray, budget: float, step_fn,
                        doomed: Callable[[np.ndarray], bool] | None = None) -> np.ndarray | None:
@@ -321,45 +257,34 @@ class PathPlanningExpert(Expert):
         return None
 
     @staticmethod
-    def _pursuit(targets: np.ndarray, origin: np.ndarray) -> Pursuit | None:
-        return Pursuit(np.vstack([origin[None], targets]), CART_LOOKAHEAD) if CART_PURSUIT else None
+    def _pursuit(targets: np.ndarray, origin: np.ndarray) -> Pursuit:
+        return Pursuit(np.vstack([origin[None], targets]), CART_LOOKAHEAD)
 
-    def _cart_step(self, cmd: np.ndarray, ti: int, targets: np.ndarray, pursuit: Pursuit | None
-                   ) -> tuple[int, np.ndarray, float]:
-        """One step of the Cartesian controller from command `cmd` along the path to `targets`: (index of the
-        target being approached, the quantised joint step (6,), TCP distance to that target).
-        Resolved-rate control of the TCP position: what to do is a function of the arm's own command and points
-        a policy can see or place (the goal, vias beside the start-goal line). With a `pursuit` path the point
-        headed for is its pure-pursuit point (`ti` is ignored: the index of the segment it lies on), else
-        targets[ti] until within VIA_REACHED."""
-        last = len(targets) - 1
-        if pursuit is not None:  # the point depends on where the TCP is: one kinematics pass for both
-            tcp, J = self.ik.tcp_jacobian(cmd)
-            point, ti = pursuit.point(tcp)
-            _, dq = self.ik.dls_step(tcp, J, point, CART_STEP)
-            # not the distance to the pursuit point: where the TCP cuts a sharp via, that point can be right
-            # beside it while the goal is still far (a plan that ended there left the rest unchecked)
-            dist = float(np.linalg.norm(targets[ti] - tcp))
-        else:
-            dist, dq = self.ik.position_step(cmd, targets[ti], CART_STEP)
-            while ti < last and dist < VIA_REACHED:
-                ti += 1
-                dist, dq = self.ik.position_step(cmd, targets[ti], CART_STEP)
+    def _cart_step(self, cmd: np.ndarray, targets: np.ndarray, pursuit: Pursuit) -> tuple[int, np.ndarray, float]:
+        """One step of the Cartesian controller from command `cmd` along `pursuit`'s path to `targets`: (index of
+        the target being approached, the quantised joint step (6,), TCP distance to that target).
+        Resolved-rate control of the TCP position towards the path's pure-pursuit point: what to do is a function
+        of the arm's own command and points a policy can see or place (the goal, vias beside the start-goal line),
+        never of which via has been passed (the target index is the segment that point lies on)."""
+        tcp, J = self.ik.tcp_jacobian(cmd)  # the point depends on where the TCP is: one kinematics pass for both
+        point, ti = pursuit.point(tcp)
+        _, dq = self.ik.dls_step(tcp, J, point, CART_STEP)
+        # not the distance to the pursuit point: where the TCP cuts a sharp via, that point can be right beside it
+        # while the goal is still far (a plan that ended there left the rest unchecked)
+        dist = float(np.linalg.norm(targets[ti] - tcp))
         return ti, self._quantised(dq), dist
 
-    def _cartesian(self, start: np.ndarray, targets: np.ndarray, budget: float, ti: int = 0,
-                   pursuit: Pursuit | None = None, doomed: Callable[[np.ndarray], bool] | None = None
-                   ) -> np.ndarray | None:
+    def _cartesian(self, start: np.ndarray, targets: np.ndarray, budget: float, pursuit: Pursuit | None = None,
+                   doomed: Callable[[np.ndarray], bool] | None = None) -> np.ndarray | None:
         """The commands (T, 6) of the Cartesian controller from `start` through `targets` (along `pursuit`'s path;
-        by default, with CART_PURSUIT, the one from the TCP at `start`) until the TCP is within STOP_SHORT of the
-        goal tolerance, or None when it does not get there within `budget` steps (or a command is `doomed`)."""
-        if pursuit is None and CART_PURSUIT:
+        by default the one from the TCP at `start`) until the TCP is within STOP_SHORT of the goal tolerance, or
+        None when it does not get there within `budget` steps (or a command is `doomed`)."""
+        if pursuit is None:
             pursuit = self._pursuit(targets, self.ik.fk(start)[0])
         last = len(targets) - 1
 
         def step(cmd: np.ndarray) -> tuple[np.ndarray, float]:
-            nonlocal ti
-            ti, dq, dist = self._cart_step(cmd, ti, targets, pursuit)
+            ti, dq, dist = self._cart_step(cmd, targets, pursuit)
             return dq, dist if ti == last else np.inf
 
         return self._feedback_path(start, budget, step, doomed)
@@ -407,15 +332,12 @@ class PathPlanningExpert(Expert):
         """Whether the rest of the plan, from command `cmd`, keeps KEEP_MARGIN (or the plan's own smaller margin;
         close to an obstacle: moves away from it). Less than the plan's margin, so that a small deviation is
         answered by the same plan: labels stay consistent and replanning (~0.5 s) stays rare."""
-        if self.method == "field":  # the field answers every state: its labels stay one function of the state
-            return True
         c = self.checker
         c.anchors = c.anchors[:1]  # the plan's own start anchor, if any
         c.margin = min(self.margin, KEEP_MARGIN)
         c.relax_near(cmd)
         if self.targets is not None:
-            rest = self._cartesian(cmd, self.targets, max(self.env.max_steps - self.env.step_count, 1), self.ti,
-                                   self.pursuit)
+            rest = self._cartesian(cmd, self.targets, max(self.env.max_steps - self.env.step_count, 1), self.pursuit)
             return rest is not None and c.path_valid(rest)
         if self.waypoints is not None:
             return c.path_valid(self._ptp(np.array([cmd, *self.waypoints[self.wp:]])))
@@ -423,13 +345,10 @@ class PathPlanningExpert(Expert):
         return bool(np.abs(ahead[0] - cmd).max() <= 2 * self.max_step) and c.path_valid(np.array([cmd, *ahead]))
 
     def _advance(self, cmd: np.ndarray) -> np.ndarray | None:
-        """Move on to the target, waypoint or (under `replan`) RRT plan step that command `cmd` has reached;
-        returns the feedback step from there (None for a plan followed step by step)."""
-        if self.method == "field":
-            return self._field_step(cmd)[0]
+        """The feedback step from command `cmd`: the Cartesian controller's, or towards the waypoint `cmd` has not
+        reached yet; None for an RRT plan, followed step by step (under `replan`: from its step nearest to `cmd`)."""
         if self.targets is not None:
-            self.ti, step, _dist = self._cart_step(cmd, self.ti, self.targets, self.pursuit)
-            return step
+            return self._cart_step(cmd, self.targets, self.pursuit)[1]
         if self.waypoints is not None:
             while self.wp < len(self.waypoints) - 1 and not self._ptp_step(self.waypoints[self.wp], cmd).any():
                 self.wp += 1

@@ -2,16 +2,20 @@
 
 One dataclass, registered with LeRobot's policy registry as type "txl": it is the `config.json` of a saved policy
 folder, the `policy:` block of a pretraining recipe (recipes/pretrain_<task>.yaml) and `--policy.<field>=value` on
-the command line.
+the command line. Like LeRobot's ACTConfig its fields are flat (so `--policy.chunk=8` stays one flag), grouped
+below as network, heads, inputs, acting, and the fields `armdata pretrain` fills from the dataset. Every rule that
+ties fields together is checked once, in `check_rules` (run by `__post_init__`, so a recipe is refused before any
+data is read); the rules that need the dataset's features are in `validate_features`. docs/policy.md describes
+each option, when to use it and what it costs.
 
-The default size is chosen for a 2-core CPU (README, "Transformer-XL policy"): 4 layers x d_model 128 with
-mem_len 256 cached states per layer. Transformer-XL's receptive field grows by mem_len per layer
-(Dai et al. 3.2), so 4 x 256 = 1024 steps covers DelayedReach's longest episode (1 s cue + 90 s delay + 8 s
-reach at 10 Hz = 990 steps).
+The default size is chosen for a 2-core CPU: 4 layers x d_model 128 with mem_len 256 cached states per layer.
+Transformer-XL's receptive field grows by mem_len per layer (Dai et al. 3.2), so 4 x 256 = 1024 steps covers
+DelayedReach's longest episode (1 s cue + 90 s delay + 8 s reach at 10 Hz = 990 steps).
 """
 
 from __future__ import annotations
 
+import logging
 import re
 from dataclasses import dataclass, field
 
@@ -23,13 +27,38 @@ from armdata.errors import ConfigError, check, check_choice
 from armdata.sim.dh import TABLES
 
 GATINGS = ("residual", "gru")
-ACTION_HEADS = ("factorised", "autoregressive")  # policy.action_head
+DECODES = ("argmax", "expected")  # policy.decode
 # fields that change how a trained policy acts, not what it learnt: a saved folder may act with other values
 ACTING_FIELDS = ("decode", "shield", "shield_margin", "shield_topk", "shield_history", "shield_unstick",
                  "shield_fresh", "chunk_ensemble", "chunk_decay", "mirror")
-DECODES = ("argmax", "expected")  # policy.decode
-KIN_FRAMES = ("world", "base")  # policy.kin_frame
 KIN_JOINTS = tuple(f"joint_cmd.j{k}" for k in range(1, 7))  # the joint-target channels policy.kinematics reads
+
+# Options measured as no gain and deleted (docs/experiments/txl_options.md), with the value that meant "off". A
+# folder's config.json that holds one at that value loads without it (one log line); at any other value it is
+# refused, since the policy it describes can no longer be built.
+REMOVED_FIELDS: dict[str, object] = {
+    "action_head": "factorised", "ar_dim": 64, "kin_goal_step": 0.0, "kin_goal_damping": 0.05,
+    "kin_clearance_gradient": False, "kin_capsules": False, "kin_frame": "world", "kin_frame_pairs": [],
+    "kin_frame_angles": [],
+}
+
+log = logging.getLogger(__name__)
+
+
+def drop_removed_fields(raw: dict, where: str) -> dict:
+    """A config.json's dict without the keys of deleted options (`REMOVED_FIELDS`): each one at its old default is
+    dropped with a log line; one at another value is a ConfigError naming it."""
+    out = dict(raw)
+    for key, default in REMOVED_FIELDS.items():
+        if key not in out:
+            continue
+        value = out.pop(key)
+        if value != default and not (isinstance(default, float) and value == float(default)):
+            raise ConfigError(f"{where}: policy.{key}={value!r} is an option that no longer exists (it was measured "
+                              f"as no gain and removed; docs/experiments/txl_options.md). A folder trained with it "
+                              f"cannot be loaded; allowed only its old default {default!r}")
+        log.info("%s: dropping policy.%s=%r (a removed option, at its old default)", where, key, value)
+    return out
 
 
 @PreTrainedConfig.register_subclass("txl")
@@ -48,145 +77,84 @@ class TXLConfig(PreTrainedConfig):
     dropatt: float = 0.0  # on attention probabilities
     # "residual": Transformer-XL as published (post-LayerNorm residuals).
     # "gru": GTrXL, identity-map reordering (LayerNorm on each submodule's input, ReLU on its output) and a
-    #        GRU-type gate in place of each residual connection.
+    #        GRU-type gate in place of each residual connection (the trunk RL from scratch is stable with)
     gating: str = "residual"
     gate_bias: float = 2.0  # GTrXL's b_g: z starts near 0, so each layer starts close to the identity
-    # "factorised": one independent classifier per action dimension (paper 3.2.3). "autoregressive": dimension j's
-    # classifier also sees the bins chosen for dimensions < j (the expert's in training, its own greedy choices when
-    # acting), so the joints of one command are chosen together instead of each from its own marginal
-    action_head: str = "factorised"
-    ar_dim: int = 64  # width of the autoregressive head's hidden layer
-    # > 1 (factorised head): a mixture of this many factorised heads, each over the whole chunk, with per-step
-    # mixture weights, trained on the joint likelihood of the chunk (a mixture density head, as robomimic's GMM
-    # policies): a way round an obstacle on the left and one on the right stay two modes instead of averaging to
-    # the middle. Acting uses the likeliest component's heads, so decoding, chunks, mirror and shield are unchanged
+
+    # --- heads ---------------------------------------------------------------------------------------------------
+    # > 1: a mixture of this many factorised heads, each over the whole chunk, with per-step mixture weights,
+    # trained on the joint likelihood of the chunk (a mixture density head, as robomimic's GMM policies): a way
+    # round an obstacle on the left and one on the right stay two modes instead of averaging to the middle. Acting
+    # uses the likeliest component's heads, so decoding, chunks, mirror and shield are unchanged
     mixture: int = 1
     # > 1: action chunks (ACT, Zhao et al. 2023). Each step also predicts the episode's next chunk - 1 commands (one
-    # more factorised head per offset, trained on the later commands; the reported loss is the current step's
-    # alone). Acting with chunk_ensemble, step t's command is the per-joint argmax of the mean of the probabilities
-    # that steps t - chunk + 1 .. t predicted for it, weighted exp(-chunk_decay * age) (temporal ensembling): a way
-    # round an obstacle chosen a few steps ago keeps its say, without the policy reading its own past commands.
-    # chunk_ensemble false: each step acts on its own current-step head
+    # more factorised head per offset, trained on the later commands; the reported loss is the current step's alone)
     chunk: int = 1
-    chunk_ensemble: bool = True
-    chunk_decay: float = 0.0  # > 0 trusts the newer predictions more, < 0 the older (ACT weighs the oldest most)
 
-    # --- ensemble (acting only; optional) --------------------------------------------------------------------------
-    # > 1: the folder holds this many networks of this one config, trained apart and joined by `armdata ensemble`.
-    # Every step each network scores the step with its own memory and chunk votes, and the command is decoded from
-    # the mean of their per-head probabilities (state-dict keys model.* for the first, members.<i>.model.* for the
-    # others). Why: the closed loop's failures differ between training seeds more than their success rates do.
-    # Training takes ensemble 1: train the members one by one
-    ensemble: int = 1
-
-    # --- camera input (optional) -----------------------------------------------------------------------------------
+    # --- inputs (optional encoders) ------------------------------------------------------------------------------
     # dataset cameras whose frames the policy sees, e.g. [front]: each frame passes a small CNN (`ImageEncoder`)
     # and its `image_dim` features join the state vector before the input projection. [] = state only
     cameras: list[str] = field(default_factory=list)
     image_dim: int = 32  # features per camera frame
-
-    # --- unordered inputs (optional) ------------------------------------------------------------------------------
     # numbered state-channel groups that form a set, by name prefix: [obstacle] makes obstacle0.*, obstacle1.*, ...
     # the elements of one set. Each element, with the rest of the state as context, passes one shared encoder and
-    # the results are pooled (mean and max; DeepSets, Zaheer et al. 2017), so what is learnt about an obstacle in one
-    # slot holds in every slot. The pooled 2 * set_dim features join the input vector. [] = none
+    # the results are pooled (mean and max; DeepSets, Zaheer et al. 2017). The pooled 2 * set_dim features join the
+    # input vector. [] = none
     set_inputs: list[str] = field(default_factory=list)
     set_dim: int = 64  # features per element
-    # state indices of each element (one row per element), filled from the dataset's channel names by
-    # `armdata pretrain` (`set_index_from_names`)
-    set_index: list[list[int]] = field(default_factory=list)
-    set_fields: list[str] = field(default_factory=list)  # the fields of one element (e.g. [x, y, z, r]), filled likewise
-
-    # --- arm geometry (optional) ----------------------------------------------------------------------------------
     # True: the D-H forward kinematics (paper Table 2) of the joint-target channels joint_cmd.j1..j6 gives the
     # positions in metres of the frame origins {1..6} and of the TCP, which join the input vector; and each set
     # element with a centre (fields x, y, z; radius r where it has one) is encoded with its offset from, and its
-    # clearance to, every link segment. An MLP would otherwise have to learn the arm's kinematics from the scenes
+    # clearance to, every link segment
     kinematics: bool = False
-    # filled by `armdata pretrain`: the dataset's D-H table (armdata.sim.dh.TABLES), the state indices of
-    # joint_cmd.j1..j6, and every state channel's [min, max] of formula 5 (to read metres back from [0, 1])
-    kin_arm: str = ""
-    kin_joint_index: list[int] = field(default_factory=list)
-    state_range: list[list[float]] = field(default_factory=list)
     # with kinematics, a state-channel prefix whose .x .y .z are a point the TCP is to reach (e.g. goal_pos): its
-    # offset from the TCP (saturating: e / (|e| + KIN_GOAL_SOFT)), |e| in m, and that offset through the arm's
-    # Jacobian transpose (J^T e: how far turning each joint moves the TCP towards it, the resolved-rate step the
-    # expert takes) join the input. "" = none. Its state indices are filled by `armdata pretrain`
+    # saturated offset from the TCP, the distance, and that offset through the arm's Jacobian transpose (the
+    # resolved-rate step the expert takes) join the input. "" = none
     kin_goal: str = ""
-    kin_goal_index: list[int] = field(default_factory=list)
-    # with kin_goal, > 0: also the damped-least-squares joint step that moves the TCP at most this far (m) towards
-    # the goal, dq = J^T (J J^T + kin_goal_damping^2 I)^-1 v, in units of this step (rad / m). It is the step the
-    # Cartesian expert's resolved-rate controller takes (armdata.experts.ik.dls_step); J^T e alone can point a joint
-    # the other way. 0 = off
-    kin_goal_step: float = 0.0
-    kin_goal_damping: float = 0.05
-    # with kinematics and a set encoder: each element also gets the joint-space gradient of its clearance to the
-    # nearest link (d clearance / d q_i, m/rad): which way each joint turns the arm away from it
-    kin_clearance_gradient: bool = False
-    # with kinematics and a set of spheres (fields x, y, z, r): each element also gets its clearance (m) to each of
-    # the simulated arm's collision capsules (ArmCapsules: links, motors, palm and finger pads, the shield's check).
-    # The D-H segments show the gripper only as its axis; its palm and pads are centimetres wide and turn with
-    # joint 6, and they make most of the collisions
-    kin_capsules: bool = False
-    # with kinematics, the frame every Cartesian input is expressed in. "world": as the sensors give it. "base": the
-    # frame turned with joint 1's target q1 (Rz(-q1)): each channel pair P.x/P.y (and P.vx/P.vy) rotated, the yaw
-    # pair object_yaw.cos4/sin4 by 4 q1, and joint 1's angle channels shifted by -q1, before anything else reads the
-    # state. Turning the whole scene about the base's vertical axis then gives the same input: the policy cannot
-    # learn one behaviour per direction the scene lies in, and needs no example of each. Filled by `armdata
-    # pretrain`: kin_frame_pairs rows [index of x, index of y, multiple of q1]; kin_frame_angles joint 1's channels
-    kin_frame: str = "world"
-    kin_frame_pairs: list[list[int]] = field(default_factory=list)
-    kin_frame_angles: list[int] = field(default_factory=list)
 
-    # --- mirror image (acting only; optional) ------------------------------------------------------------------
-    # True: every step also scores the scene reflected in the base's x-z plane (y -> -y), as more lanes of the same
-    # network(s), and decodes from the mean of the two views' per-head probabilities, each joint's bins of the
-    # mirror view reversed where the reflection turns that joint the other way. The arm, the table and the task's
-    # scene distribution are their own mirror images (armdata.sim.dh.mirror_signs), so the mirror view is a second
-    # opinion that costs no training; `armdata pretrain --mirror_augment` trains on mirror images too.
-    # Needs mirror_signs (filled by armdata pretrain where every state channel has a known mirror image), no
-    # cameras and command bins symmetric about holding
-    mirror: bool = False
-    # per state channel, the sign of its raw value in the mirror image (-1: a y coordinate or velocity, sin4 of a
-    # yaw, a joint the reflection turns the other way), filled by `armdata pretrain`; [] where some channel has none
-    mirror_signs: list[int] = field(default_factory=list)
-    # per joint command head, -1 where the mirror image turns the joint the other way (its bins reversed)
-    mirror_joint_signs: list[int] = field(default_factory=list)
-
-    # --- decoding (acting only) ------------------------------------------------------------------------------
+    # --- acting (ACTING_FIELDS: a trained folder may act with other values) ----------------------------------------
+    # with chunk > 1: step t's command is the per-joint argmax of the mean of the probabilities that steps
+    # t - chunk + 1 .. t predicted for it, weighted exp(-chunk_decay * age) (ACT's temporal ensembling).
+    # chunk_ensemble false: each step acts on its own current-step head
+    chunk_ensemble: bool = True
+    chunk_decay: float = 0.0  # > 0 trusts the newer predictions more, < 0 the older
     # How a step's per-joint probabilities become command bins. "argmax": each joint's most likely bin.
     # "expected": the bin nearest to the expected joint-target change (sum_k p_k deltas_k) plus the residual the
-    # previous steps' rounding left (error diffusion, TXLPolicy.expected_commands), so the executed changes sum to
-    # the expected ones within half a bin. Why: the expert tracks a continuous path through coarse bins, so its
-    # labels alternate between neighbouring bins; argmax keeps the likelier one every step and drifts off the
-    # path. Needs the factorised head and command_deltas; the gripper keeps its argmax
+    # previous steps' rounding left (error diffusion), so the executed changes sum to the expected ones within half
+    # a bin. Needs command_deltas; the gripper keeps its argmax
     decode: str = "argmax"
-
-    # --- collision shield (acting only; optional) --------------------------------------------------------------
-    # True: a greedy command whose joint targets bring the arm within shield_margin m of an obstacle is replaced by
-    # the most likely command that keeps the margin, among the shield_topk bins of each joint (holding the joint
-    # always one of them) and the one-joint moves, preferring one that leads to joint targets not among the last
-    # shield_history (TXLPolicy.shielded_commands). The check is the policy's own: the capsules around the
-    # simulated arm's geoms (ArmCapsules) at the next joint targets, against the obstacle spheres of its state.
-    # Training ignores it; `python -m policies.txl.closed_loop --policy.shield=true` turns it on for a folder
-    # trained without it. Needs kinematics, an obstacle set with x, y, z, r and the factorised head
+    # True: every step also scores the scene reflected in the base's x-z plane (y -> -y) and decodes from the mean
+    # of the two views' per-head probabilities (a second opinion that costs no training). Needs mirror_signs, no
+    # cameras and command bins symmetric about holding
+    mirror: bool = False
+    # True: a greedy command whose joint targets bring the arm's collision capsules within shield_margin m of an
+    # obstacle is replaced by the most likely command that keeps the margin, among the shield_topk bins of each
+    # joint and the one-joint moves (`acting.CollisionShield`). Needs kinematics and an obstacle set with x, y, z, r
     shield: bool = False
     shield_margin: float = 0.005
     shield_topk: int = 3
-    shield_history: int = 30
+    shield_history: int = 30  # joint targets remembered as "been there"
     # True: a greedy command that keeps the margin but leads back to one of those targets (holding still included)
     # is replaced the same way: a memoryless policy whose state does not change would repeat it for ever
     shield_unstick: bool = False
     # > 0: a candidate whose TCP stays within shield_fresh m of the TCP of one of those targets also counts as going
-    # back (a wrist turning about the TCP's own axis, or a swing back and forth, changes the joint targets but
-    # gets nowhere); 0: the joint targets alone decide
+    # back; 0: the joint targets alone decide
     shield_fresh: float = 0.0
-    # the joint-target change of each command bin in rad (CommandCodec.deltas), filled by `armdata pretrain`
-    command_deltas: list[float] = field(default_factory=list)
+    # > 1: the folder holds this many networks of this one config, trained apart and joined by `armdata ensemble`;
+    # the command is decoded from the mean of their per-head probabilities. Training takes 1
+    ensemble: int = 1
 
-    # --- inputs and outputs (filled from the dataset by `armdata pretrain`, or by lerobot's make_policy) -------------
-    # Classes per action dimension: K command bins per joint, then 2 for the gripper (CommandCodec.nvec).
-    action_nvec: list[int] = field(default_factory=list)
+    # --- filled from the dataset by `armdata pretrain` (or by lerobot's make_policy) --------------------------------
+    action_nvec: list[int] = field(default_factory=list)  # classes per action dimension: K bins per joint, 2 gripper
+    command_deltas: list[float] = field(default_factory=list)  # rad per command bin (CommandCodec.deltas)
+    set_index: list[list[int]] = field(default_factory=list)  # state indices of each set element, a row each
+    set_fields: list[str] = field(default_factory=list)  # the fields of one element (e.g. [x, y, z, r])
+    kin_arm: str = ""  # the dataset's D-H table (armdata.sim.dh.TABLES)
+    kin_joint_index: list[int] = field(default_factory=list)  # state indices of joint_cmd.j1..j6
+    kin_goal_index: list[int] = field(default_factory=list)  # state indices of kin_goal's .x .y .z
+    state_range: list[list[float]] = field(default_factory=list)  # every channel's [min, max] of formula 5
+    mirror_signs: list[int] = field(default_factory=list)  # per state channel, its raw value's sign in the mirror
+    mirror_joint_signs: list[int] = field(default_factory=list)  # per joint head, -1 where the mirror reverses it
 
     # --- LeRobot integration -----------------------------------------------------------------------------------
     device: str | None = "cpu"
@@ -205,123 +173,102 @@ class TXLConfig(PreTrainedConfig):
 
     def __post_init__(self):
         super().__post_init__()
-        for name in ("d_model", "n_layers", "n_heads", "d_head", "d_inner"):
+        self.check_fields()
+        self.check_rules()
+
+    def check_fields(self) -> None:
+        """Each field on its own: type and range."""
+
+        def integer(name: str, low: int, allowed: str) -> None:
             v = getattr(self, name)
-            check(isinstance(v, int) and not isinstance(v, bool) and v >= 1, f"policy.{name}", v, "an integer >= 1")
-        check(isinstance(self.mem_len, int) and not isinstance(self.mem_len, bool) and self.mem_len >= 0,
-              "policy.mem_len", self.mem_len, "an integer >= 0 (0: no memory across segments)")
-        for name in ("dropout", "dropatt"):
+            check(isinstance(v, int) and not isinstance(v, bool) and v >= low, f"policy.{name}", v, allowed)
+
+        def number(name: str, ok, allowed: str) -> None:
             v = getattr(self, name)
-            check(isinstance(v, int | float) and 0 <= v < 1, f"policy.{name}", v, "a number in [0, 1)")
+            check(isinstance(v, int | float) and not isinstance(v, bool) and ok(v), f"policy.{name}", v, allowed)
+
+        def flag(name: str) -> None:
+            check(isinstance(getattr(self, name), bool), f"policy.{name}", getattr(self, name), "true or false")
+
+        def indices(name: str, allowed: str) -> None:
+            v = getattr(self, name)
+            check(isinstance(v, list) and all(isinstance(i, int) and not isinstance(i, bool) and i >= 0 for i in v),
+                  f"policy.{name}", v, allowed)
+
+        for name in ("d_model", "n_layers", "n_heads", "d_head", "d_inner", "image_dim", "set_dim"):
+            integer(name, 1, "an integer >= 1")
+        integer("mem_len", 0, "an integer >= 0 (0: no memory across segments)")
+        number("dropout", lambda v: 0 <= v < 1, "a number in [0, 1)")
+        number("dropatt", lambda v: 0 <= v < 1, "a number in [0, 1)")
         check_choice("policy.gating", self.gating, GATINGS)
-        check(isinstance(self.gate_bias, int | float), "policy.gate_bias", self.gate_bias, "a number (GTrXL: 2)")
-        check_choice("policy.action_head", self.action_head, ACTION_HEADS)
-        check(isinstance(self.ar_dim, int) and not isinstance(self.ar_dim, bool) and self.ar_dim >= 1,
-              "policy.ar_dim", self.ar_dim, "an integer >= 1")
-        check(isinstance(self.mixture, int) and not isinstance(self.mixture, bool) and self.mixture >= 1,
-              "policy.mixture", self.mixture, "an integer >= 1 (1: one factorised head)")
-        if self.mixture > 1 and self.action_head != "factorised":
-            raise ConfigError(f"policy.mixture={self.mixture} is invalid with policy.action_head="
-                              f"{self.action_head!r}: allowed only with 'factorised' (or mixture 1)")
-        check(isinstance(self.chunk, int) and not isinstance(self.chunk, bool) and self.chunk >= 1, "policy.chunk",
-              self.chunk, "an integer >= 1 (1: the current command only)")
-        if self.chunk > 1 and self.action_head != "factorised":
-            raise ConfigError(f"policy.chunk={self.chunk} is invalid with policy.action_head="
-                              f"{self.action_head!r}: allowed only with 'factorised' (or chunk 1)")
-        check(isinstance(self.chunk_ensemble, bool), "policy.chunk_ensemble", self.chunk_ensemble, "true or false")
-        check(isinstance(self.chunk_decay, int | float) and not isinstance(self.chunk_decay, bool)
-              and abs(self.chunk_decay) < 1e3, "policy.chunk_decay", self.chunk_decay,
-              "a number (0: equal weights; > 0 favours newer predictions)")
-        check(isinstance(self.ensemble, int) and not isinstance(self.ensemble, bool) and self.ensemble >= 1,
-              "policy.ensemble", self.ensemble, "an integer >= 1 (1: one network; more: armdata ensemble joins them)")
-        if self.ensemble > 1 and self.action_head != "factorised":
-            raise ConfigError(f"policy.ensemble={self.ensemble} is invalid with policy.action_head="
-                              f"{self.action_head!r}: an ensemble averages per-head probabilities, so it needs "
-                              "'factorised'")
-        check(isinstance(self.action_nvec, list) and all(isinstance(k, int) and k >= 2 for k in self.action_nvec),
-              "policy.action_nvec", self.action_nvec, "a list of class counts >= 2 (e.g. [11]*6 + [2])")
+        number("gate_bias", lambda v: True, "a number (GTrXL: 2)")
+        integer("mixture", 1, "an integer >= 1 (1: one factorised head)")
+        integer("chunk", 1, "an integer >= 1 (1: the current command only)")
+        flag("chunk_ensemble")
+        number("chunk_decay", lambda v: abs(v) < 1e3, "a number (0: equal weights; > 0 favours newer predictions)")
+        integer("ensemble", 1, "an integer >= 1 (1: one network; more: armdata ensemble joins them)")
         check(isinstance(self.cameras, list) and all(isinstance(c, str) and c for c in self.cameras)
               and len(set(self.cameras)) == len(self.cameras), "policy.cameras", self.cameras,
               "a list of distinct camera names of the dataset (e.g. [front]), or []")
-        check(isinstance(self.image_dim, int) and not isinstance(self.image_dim, bool) and self.image_dim >= 1,
-              "policy.image_dim", self.image_dim, "an integer >= 1")
         check(isinstance(self.set_inputs, list) and all(isinstance(p, str) and p for p in self.set_inputs),
               "policy.set_inputs", self.set_inputs, "a list of state-channel prefixes (e.g. [obstacle]), or []")
-        check(isinstance(self.set_dim, int) and not isinstance(self.set_dim, bool) and self.set_dim >= 1,
-              "policy.set_dim", self.set_dim, "an integer >= 1")
+        flag("kinematics")
+        check(isinstance(self.kin_goal, str), "policy.kin_goal", self.kin_goal,
+              "a state-channel prefix with .x .y .z (e.g. goal_pos), or \"\"")
+        check_choice("policy.decode", self.decode, DECODES)
+        flag("mirror")
+        flag("shield")
+        number("shield_margin", lambda v: 0 <= v < 1, "a distance in m in [0, 1)")
+        integer("shield_topk", 2, "an integer >= 2 (bins per joint tried; holding is always one)")
+        integer("shield_history", 1, "an integer >= 1 (joint targets remembered; 1 = only the current one)")
+        flag("shield_unstick")
+        number("shield_fresh", lambda v: 0 <= v < 1, "a distance in m in [0, 1)")
+        check(isinstance(self.action_nvec, list) and all(isinstance(k, int) and k >= 2 for k in self.action_nvec),
+              "policy.action_nvec", self.action_nvec, "a list of class counts >= 2 (e.g. [11]*6 + [2])")
+        check(isinstance(self.command_deltas, list) and all(isinstance(x, int | float) for x in self.command_deltas),
+              "policy.command_deltas", self.command_deltas, "a list of rad per bin (filled by armdata pretrain)")
         check(isinstance(self.set_index, list) and all(
             isinstance(r, list) and r and all(isinstance(i, int) and i >= 0 for i in r) for r in self.set_index)
               and len({len(r) for r in self.set_index}) <= 1, "policy.set_index", self.set_index,
               "rows of state indices, one per set element, all of one length (filled by armdata pretrain)")
         check(isinstance(self.set_fields, list) and all(isinstance(f, str) and f for f in self.set_fields),
               "policy.set_fields", self.set_fields, "a list of field names (filled by armdata pretrain)")
-        check(isinstance(self.kinematics, bool), "policy.kinematics", self.kinematics, "true or false")
         if self.kin_arm:
             check_choice("policy.kin_arm", self.kin_arm, tuple(TABLES))
-        check(isinstance(self.kin_joint_index, list) and all(isinstance(i, int) and i >= 0
-                                                             for i in self.kin_joint_index),
-              "policy.kin_joint_index", self.kin_joint_index, "state indices of joint_cmd.j1..j6 (filled by "
-              "armdata pretrain)")
+        indices("kin_joint_index", "state indices of joint_cmd.j1..j6 (filled by armdata pretrain)")
+        indices("kin_goal_index", "the state indices of the kin_goal channels .x .y .z (filled by armdata pretrain)")
         check(isinstance(self.state_range, list) and all(
             isinstance(r, list) and len(r) == 2 and all(isinstance(x, int | float) for x in r) and r[0] <= r[1]
             for r in self.state_range), "policy.state_range", self.state_range,
               "[min, max] per state channel (filled by armdata pretrain)")
-        check(isinstance(self.kin_goal, str), "policy.kin_goal", self.kin_goal,
-              "a state-channel prefix with .x .y .z (e.g. goal_pos), or \"\"")
-        check(not self.kin_goal or self.kinematics, "policy.kin_goal", self.kin_goal,
-              "\"\" unless policy.kinematics is true (the offset is taken from the TCP it computes)")
-        check(isinstance(self.kin_goal_step, int | float) and not isinstance(self.kin_goal_step, bool)
-              and self.kin_goal_step >= 0 and (not self.kin_goal_step or self.kin_goal), "policy.kin_goal_step",
-              self.kin_goal_step, "a step in m >= 0 (0 = off); > 0 only with policy.kin_goal")
-        check(isinstance(self.kin_goal_damping, int | float) and not isinstance(self.kin_goal_damping, bool)
-              and self.kin_goal_damping > 0, "policy.kin_goal_damping", self.kin_goal_damping, "> 0 (m)")
-        check(isinstance(self.kin_clearance_gradient, bool) and (not self.kin_clearance_gradient or (
-            self.kinematics and bool(self.set_inputs))), "policy.kin_clearance_gradient", self.kin_clearance_gradient,
-              "true or false; true only with policy.kinematics and policy.set_inputs")
-        check(isinstance(self.kin_capsules, bool) and (not self.kin_capsules or (
-            self.kinematics and bool(self.set_inputs))), "policy.kin_capsules", self.kin_capsules,
-              "true or false; true only with policy.kinematics and policy.set_inputs")
-        check_choice("policy.kin_frame", self.kin_frame, KIN_FRAMES)
-        check(self.kin_frame == "world" or self.kinematics, "policy.kin_frame", self.kin_frame,
-              '"world" unless policy.kinematics is true')
-        check(isinstance(self.kin_frame_pairs, list) and all(
-            isinstance(r, list) and len(r) == 3 and all(isinstance(i, int) and i >= 0 for i in r)
-            for r in self.kin_frame_pairs), "policy.kin_frame_pairs", self.kin_frame_pairs,
-              "rows [x index, y index, multiple of q1] (filled by armdata pretrain)")
-        check(isinstance(self.kin_frame_angles, list) and all(isinstance(i, int) and i >= 0
-                                                              for i in self.kin_frame_angles),
-              "policy.kin_frame_angles", self.kin_frame_angles, "state indices (filled by armdata pretrain)")
-        check(isinstance(self.kin_goal_index, list) and all(isinstance(i, int) and i >= 0
-                                                            for i in self.kin_goal_index),
-              "policy.kin_goal_index", self.kin_goal_index, "the state indices of the kin_goal channels .x .y .z "
-              "(filled by armdata pretrain)")
-        check(isinstance(self.mirror, bool), "policy.mirror", self.mirror, "true or false")
         for name in ("mirror_signs", "mirror_joint_signs"):
             v = getattr(self, name)
             check(isinstance(v, list) and all(x in (1, -1) and not isinstance(x, bool) for x in v), f"policy.{name}",
                   v, "a list of +1 / -1 (filled by armdata pretrain)")
-        check_choice("policy.decode", self.decode, DECODES)
-        check(self.decode == "argmax" or self.action_head == "factorised", "policy.decode", self.decode,
-              f'"argmax" with action_head {self.action_head!r} ("expected" averages independent per-joint '
-              "probabilities: action_head factorised)")
-        check(isinstance(self.shield, bool), "policy.shield", self.shield, "true or false")
-        check(isinstance(self.shield_margin, int | float) and not isinstance(self.shield_margin, bool)
-              and 0 <= self.shield_margin < 1, "policy.shield_margin", self.shield_margin, "a distance in m in [0, 1)")
-        check(isinstance(self.shield_topk, int) and not isinstance(self.shield_topk, bool)
-              and self.shield_topk >= 2, "policy.shield_topk", self.shield_topk,
-              "an integer >= 2 (bins per joint tried; holding is always one)")
-        check(isinstance(self.shield_history, int) and not isinstance(self.shield_history, bool)
-              and self.shield_history >= 1, "policy.shield_history", self.shield_history,
-              "an integer >= 1 (joint targets remembered; 1 = only the current one)")
-        check(isinstance(self.shield_unstick, bool), "policy.shield_unstick", self.shield_unstick, "true or false")
-        check(isinstance(self.shield_fresh, int | float) and not isinstance(self.shield_fresh, bool)
-              and 0 <= self.shield_fresh < 1, "policy.shield_fresh", self.shield_fresh, "a distance in m in [0, 1)")
-        check(isinstance(self.command_deltas, list) and all(isinstance(x, int | float) for x in self.command_deltas),
-              "policy.command_deltas", self.command_deltas, "a list of rad per bin (filled by armdata pretrain)")
         check(self.optimizer_lr > 0, "policy.optimizer_lr", self.optimizer_lr, "> 0")
         if self.n_obs_steps != 1:
             raise ConfigError(f"policy.n_obs_steps={self.n_obs_steps!r} is invalid: allowed 1 (the policy keeps "
                               "its own history in the Transformer-XL memory)")
+
+    def check_rules(self) -> None:
+        """Every rule that ties fields together and needs no dataset, in one place; one ConfigError naming all that
+        break. The ones that need the dataset's features are in `validate_features`."""
+        problems = []
+        if self.kin_goal and not self.kinematics:
+            problems.append(f"policy.kin_goal={self.kin_goal!r} needs policy.kinematics=true (the offset is taken from "
+                            "the TCP it computes)")
+        if self.kin_goal_index and not self.kin_goal:
+            problems.append(f"policy.kin_goal_index={self.kin_goal_index} is given without policy.kin_goal")
+        if self.set_index and not self.set_inputs:
+            problems.append(f"policy.set_index={self.set_index} is given without policy.set_inputs")
+        if self.shield and not (self.kinematics and self.set_inputs):
+            problems.append(f"policy.shield=true needs policy.kinematics=true and an obstacle set "
+                            f"(kinematics={self.kinematics}, set_inputs={self.set_inputs})")
+        if self.mirror and self.cameras:
+            problems.append(f"policy.mirror=true reflects the state only: allowed without cameras (policy.cameras "
+                            f"{self.cameras})")
+        if problems:
+            raise ConfigError("the policy config is invalid: " + "; ".join(problems))
 
     # --- derived sizes -----------------------------------------------------------------------------------------
     @property
@@ -351,9 +298,14 @@ class TXLConfig(PreTrainedConfig):
         inside = {i for row in self.set_index for i in row}
         return [i for i in range(self.state_dim) if i not in inside]
 
+    @property
+    def receptive_field(self) -> int:
+        """Steps of history one decision can depend on: mem_len per layer, plus the current step."""
+        return self.n_layers * self.mem_len + 1
+
+    # --- rules that need the dataset's features ----------------------------------------------------------------
     def check_mirror(self) -> None:
-        """ConfigError naming what keeps policy.mirror (or mirror_augment) from working with this config, if anything
-        does."""
+        """ConfigError naming what keeps policy.mirror from working with this config, if anything does."""
         problems = self.mirror_problems()
         if problems:
             raise ConfigError("policy.mirror=true is invalid for this policy: " + "; ".join(problems))
@@ -384,10 +336,25 @@ class TXLConfig(PreTrainedConfig):
                             f"{len(deltas)} bins first in action_nvec {self.action_nvec}")
         return problems
 
-    @property
-    def receptive_field(self) -> int:
-        """Steps of history one decision can depend on: mem_len per layer, plus the current step."""
-        return self.n_layers * self.mem_len + 1
+    def check_shield(self) -> None:
+        """ConfigError naming what keeps policy.shield from working with this config, if anything does."""
+        problems = self.shield_problems()
+        if problems:
+            raise ConfigError("policy.shield=true is invalid for this policy: " + "; ".join(problems))
+
+    def shield_problems(self) -> list[str]:
+        """What keeps policy.shield from working with this config ([] = nothing)."""
+        out = []
+        if not (self.kinematics and self.set_inputs and {"x", "y", "z", "r"} <= set(self.set_fields)):
+            out.append(f"shield needs policy.kinematics=true and an obstacle set with fields x, y, z, r "
+                       f"(kinematics={self.kinematics}, set_inputs={self.set_inputs}, set_fields={self.set_fields})")
+        joints = self.action_nvec[:-1]
+        if self.action_nvec and (len(joints) != 6 or len(set(joints)) != 1 or len(self.command_deltas) != joints[0]):
+            out.append(f"shield needs 6 joint heads of K bins and command_deltas of K values (action_nvec "
+                       f"{self.action_nvec}, {len(self.command_deltas)} command_deltas; armdata pretrain fills them)")
+        if joints and self.shield_topk > joints[0]:
+            out.append(f"shield_topk {self.shield_topk} exceeds the {joints[0]} bins per joint")
+        return out
 
     # --- PreTrainedConfig interface ----------------------------------------------------------------------------
     def validate_features(self) -> None:
@@ -410,8 +377,6 @@ class TXLConfig(PreTrainedConfig):
         if self.set_inputs and not self.set_index:
             problems.append(f"set_index is empty for set_inputs {self.set_inputs}: armdata pretrain fills it from "
                             "the dataset's state names (set_index_from_names)")
-        if not self.set_inputs and self.set_index:
-            problems.append(f"set_index {self.set_index} is given without set_inputs")
         if OBS_STATE in ins and len(ins[OBS_STATE].shape) == 1:
             bad = sorted(i for row in self.set_index for i in row if i >= ins[OBS_STATE].shape[0])
             if bad:
@@ -430,19 +395,8 @@ class TXLConfig(PreTrainedConfig):
             if self.kin_goal and len(self.kin_goal_index) != 3:
                 problems.append(f"kin_goal_index {self.kin_goal_index} must hold the 3 state indices of "
                                 f"{self.kin_goal}.x .y .z (armdata pretrain fills it)")
-            if not self.kin_goal and self.kin_goal_index:
-                problems.append(f"kin_goal_index {self.kin_goal_index} is given without kin_goal")
-            if self.kin_frame == "base" and self.kin_joint_index and self.kin_joint_index[0] not in \
-                    self.kin_frame_angles:
-                problems.append(f"kin_frame_angles {self.kin_frame_angles} must hold joint 1's target channel "
-                                f"{self.kin_joint_index[0]} for kin_frame base (armdata pretrain fills it)")
-            if self.kin_frame == "world" and (self.kin_frame_pairs or self.kin_frame_angles):
-                problems.append("kin_frame_pairs / kin_frame_angles are given with kin_frame world")
             if self.set_inputs and not {"x", "y", "z"} <= set(self.set_fields):
                 problems.append(f"kinematics needs set elements with a centre (fields x, y, z); set_fields are "
-                                f"{self.set_fields}")
-            if self.kin_capsules and self.set_fields and "r" not in self.set_fields:
-                problems.append(f"kin_capsules needs set elements with a radius (field r); set_fields are "
                                 f"{self.set_fields}")
         if self.shield:
             problems += self.shield_problems()
@@ -456,28 +410,6 @@ class TXLConfig(PreTrainedConfig):
                             f"{self.action_nvec} has {len(self.action_nvec)} entries")
         if problems:
             raise ConfigError("TXLConfig features are invalid: " + "; ".join(problems))
-
-    def check_shield(self) -> None:
-        """ConfigError naming what keeps policy.shield from working with this config, if anything does."""
-        problems = self.shield_problems()
-        if problems:
-            raise ConfigError("policy.shield=true is invalid for this policy: " + "; ".join(problems))
-
-    def shield_problems(self) -> list[str]:
-        """What keeps policy.shield from working with this config ([] = nothing)."""
-        out = []
-        if not (self.kinematics and self.set_inputs and {"x", "y", "z", "r"} <= set(self.set_fields)):
-            out.append(f"shield needs policy.kinematics=true and an obstacle set with fields x, y, z, r "
-                       f"(kinematics={self.kinematics}, set_inputs={self.set_inputs}, set_fields={self.set_fields})")
-        if self.action_head != "factorised":
-            out.append(f"shield needs action_head factorised (got {self.action_head!r})")
-        joints = self.action_nvec[:-1]
-        if self.action_nvec and (len(joints) != 6 or len(set(joints)) != 1 or len(self.command_deltas) != joints[0]):
-            out.append(f"shield needs 6 joint heads of K bins and command_deltas of K values (action_nvec "
-                       f"{self.action_nvec}, {len(self.command_deltas)} command_deltas; armdata pretrain fills them)")
-        if joints and self.shield_topk > joints[0]:
-            out.append(f"shield_topk {self.shield_topk} exceeds the {joints[0]} bins per joint")
-        return out
 
     def get_optimizer_preset(self) -> AdamConfig:
         return AdamConfig(lr=self.optimizer_lr)
@@ -524,24 +456,6 @@ def set_index_from_names(prefixes: list[str], names: list[str]) -> list[list[int
 def set_fields_from_names(index: list[list[int]], names: list[str]) -> list[str]:
     """The field names of one set element (`set_index_from_names` makes them equal for all): e.g. [x, y, z, r]."""
     return [names[i].split(".", 1)[1] for i in index[0]] if index else []
-
-
-# kin_frame "base": the channel pairs that turn with the scene about the base's vertical axis, as (x field, y field,
-# multiple of the angle); every other channel (heights, radii, joints 2-6, velocities of joints, cues) stays
-FRAME_PAIRS = (("x", "y", 1), ("vx", "vy", 1), ("cos4", "sin4", 4))
-FRAME_ANGLES = ("joint_cmd.j1", "joint_pos.j1")  # joint 1's angle channels: shifted by -q1
-
-
-def frame_channels_from_names(names: list[str]) -> tuple[list[list[int]], list[int]]:
-    """For policy.kin_frame "base": rows [x index, y index, multiple of q1] of every pair P.x/P.y, P.vx/P.vy and
-    P.cos4/P.sin4 in the state, and the indices of joint 1's angle channels."""
-    pairs = []
-    for i, name in enumerate(names):
-        prefix, _, fld = name.rpartition(".")
-        for fx, fy, k in FRAME_PAIRS:
-            if prefix and fld == fx and f"{prefix}.{fy}" in names:
-                pairs.append([i, names.index(f"{prefix}.{fy}"), k])
-    return pairs, [names.index(n) for n in FRAME_ANGLES if n in names]
 
 
 # policy.mirror: how each state channel's raw value changes when the scene is reflected in the base's x-z plane.

@@ -102,23 +102,9 @@ class Episode:
     dataset: int  # index of its dataset in the list given to pretraining
     index: int  # episode_index within its dataset
     images: np.ndarray | None = None  # (T, N, 3, h, w) uint8: the policy's cameras, in policy.cameras order
-    avoid: np.ndarray | None = None  # (T, 6, K) bool: the collision loss's negatives (`TXLPolicy.colliding_bins`)
-    imitate: bool = True  # False: its commands are not imitated (states for the veto loss only, `veto_datasets`)
 
     def __len__(self) -> int:
         return len(self.states)
-
-
-def episode_seeds(roots: list[str | Path]) -> list[int]:
-    """Every episode's simulation seed in the datasets at `roots` (meta/episodes column "seed"), sorted: kept in a
-    policy folder so that closed-loop evaluation holds them out without the datasets at hand."""
-    seeds: set[int] = set()
-    for root in roots:
-        for f in sorted((Path(root) / "meta" / "episodes").glob("**/*.parquet")):
-            t = pq.read_table(f)
-            if "seed" in t.column_names:
-                seeds.update(int(s) for s in t.column("seed").to_pylist())
-    return sorted(seeds)
 
 
 def _fixed_list(col, dtype) -> np.ndarray:
@@ -272,28 +258,14 @@ class SegmentBatch:
     actions: np.ndarray  # (B, S, A) int64
     valid: np.ndarray  # (B, S) bool: real steps (a lane's episode ends mid-segment: the rest is padding)
     reset: np.ndarray  # (B,) bool: the lane starts a new episode (or has run dry): clear its memory first
-    changes: np.ndarray | None = None  # (B, S, A) bool: the command differs from the episode's previous one
     images: np.ndarray | None = None  # (B, S, N, 3, h, w) uint8, when the episodes have camera frames
     # with ahead = n > 0: each step's next n commands in its episode (B, S, n, A) int64, past the segment's end
     # too, and which of them exist (B, S, n) bool (none after the episode's last step)
     ahead: tuple[np.ndarray, np.ndarray] | None = None
-    avoid: np.ndarray | None = None  # (B, S, 6, K) bool, when the episodes have `Episode.avoid` (False padded)
-    imitate: np.ndarray | None = None  # (B, S) bool: the steps of imitated episodes, when some are not
-    steps: np.ndarray | None = None  # (B, S) int64: each step's index in its episode (0 where padded)
 
     @property
     def n_valid(self) -> int:
         return int(self.valid.sum())
-
-
-def change_points(actions: np.ndarray) -> np.ndarray:
-    """(T, A) bool: where an episode's command (T, A) differs from the one before it (the first step counts).
-
-    These are the decisions (start, stop, reverse a joint); everywhere else "repeat the last command" is right, a
-    shortcut a model with history learns first (the copycat problem of behaviour cloning)."""
-    out = np.ones(actions.shape, dtype=bool)
-    out[1:] = actions[1:] != actions[:-1]
-    return out
 
 
 def plan_lanes(lengths: list[int], n_lanes: int, seg_len: int, order: np.ndarray) -> list[list[int]]:
@@ -309,11 +281,10 @@ def plan_lanes(lengths: list[int], n_lanes: int, seg_len: int, order: np.ndarray
 
 
 def iterate_segments(episodes: list[Episode], n_lanes: int, seg_len: int, order: np.ndarray | None = None,
-                     with_changes: bool = False, ahead: int = 0):
+                     ahead: int = 0):
     """Yield `SegmentBatch`es: each lane plays its episodes' segments in time order; an episode always starts at a
-    segment boundary (with its lane's memory reset), so a segment never mixes two episodes. `with_changes`: also
-    fill `SegmentBatch.changes` (`change_points` of each episode); `ahead` > 0: `SegmentBatch.ahead` (the targets
-    of an action-chunk policy's later heads)."""
+    segment boundary (with its lane's memory reset), so a segment never mixes two episodes. `ahead` > 0:
+    `SegmentBatch.ahead` (the targets of an action-chunk policy's later heads)."""
     if not episodes:
         return
     order = np.arange(len(episodes)) if order is None else order
@@ -325,16 +296,11 @@ def iterate_segments(episodes: list[Episode], n_lanes: int, seg_len: int, order:
         states = np.zeros((B, seg_len, D), dtype=np.float32)
         actions = np.zeros((B, seg_len, A), dtype=np.int64)
         valid = np.zeros((B, seg_len), dtype=bool)
-        steps = np.zeros((B, seg_len), dtype=np.int64)
         reset = np.zeros(B, dtype=bool)
-        changes = np.zeros((B, seg_len, A), dtype=bool) if with_changes else None
         im0 = episodes[0].images
         images = None if im0 is None else np.zeros((B, seg_len, *im0.shape[1:]), dtype=np.uint8)
         later = np.zeros((B, seg_len, ahead, A), dtype=np.int64) if ahead else None
         later_ok = np.zeros((B, seg_len, ahead), dtype=bool) if ahead else None
-        av0 = episodes[0].avoid
-        imitate = None if all(e.imitate for e in episodes) else np.zeros((B, seg_len), dtype=bool)
-        avoid = None if av0 is None else np.zeros((B, seg_len, *av0.shape[1:]), dtype=bool)
         live = False
         for b in range(B):
             if current[b] < len(lanes[b]) and cursor[b] >= len(episodes[lanes[b][current[b]]]):
@@ -351,21 +317,13 @@ def iterate_segments(episodes: list[Episode], n_lanes: int, seg_len: int, order:
             actions[b, :n] = e.actions[t:t + n]
             if images is not None:
                 images[b, :n] = e.images[t:t + n]
-            if avoid is not None:
-                avoid[b, :n] = e.avoid[t:t + n]
-            if imitate is not None:
-                imitate[b, :n] = e.imitate
-            if changes is not None:
-                changes[b, :n] = change_points(e.actions[max(t - 1, 0):t + n])[-n:]  # (one step of context)
             if later is not None:
                 idx = np.arange(t, t + n)[:, None] + np.arange(1, ahead + 1)  # (n, ahead) steps of the episode
                 later[b, :n] = e.actions[np.minimum(idx, len(e) - 1)]
                 later_ok[b, :n] = idx < len(e)
             valid[b, :n] = True
-            steps[b, :n] = np.arange(t, t + n)
             cursor[b] = t + n
             live = True
         if not live:
             return
-        yield SegmentBatch(states, actions, valid, reset, changes, images,
-                           None if later is None else (later, later_ok), avoid, imitate, steps)
+        yield SegmentBatch(states, actions, valid, reset, images, None if later is None else (later, later_ok))

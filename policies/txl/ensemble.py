@@ -30,7 +30,7 @@ def join_folders(dirs: list[str | Path], output: str | Path, force: bool = False
     a failure leaves nothing half-written). PolicyFolderError names a folder that does not fit."""
     from lerobot.configs.policies import PreTrainedConfig
 
-    from policies.txl.closed_loop import training_seeds
+    from armdata.eval.seeds import training_seeds
     from policies.txl.configuration_txl import ACTING_FIELDS, TXLConfig
     from policies.txl.folder import load_policy_folder, save_policy_folder
     from policies.txl.modeling_txl import TXLPolicy

@@ -20,8 +20,7 @@ Output (`output`): the policy folder of the best validation epoch (config.json, 
 files with the cleaning statistics and command bins), plus
   training/history.json, loss_curve.png (paper Figure 3), lr_table.md (Table 1), pretrain_config.json
   checkpoints/epoch_NNN/{pretrained_model/ (a policy folder), training_state/ (optimizer, scheduler, RNG)}
-Resuming from a checkpoint reproduces the uninterrupted run's curve exactly (same seed, same machine). With
-`ema_decay` > 0 the policy folders hold the weight average and training_state/ the trained weights as well.
+Resuming from a checkpoint reproduces the uninterrupted run's curve exactly (same seed, same machine).
 """
 
 from __future__ import annotations
@@ -46,7 +45,6 @@ PRETRAINED_MODEL_DIR = "pretrained_model"
 TRAINING_STATE_DIR = "training_state"
 TRAINING_REPORT_DIR = "training"
 TRAINING_STATE_FILE = "training_state.json"
-RAW_WEIGHTS_FILE = "raw_model.safetensors"  # with ema_decay: the trained (not averaged) weights, for resuming
 
 
 @dataclass
@@ -68,43 +66,8 @@ class PretrainConfig:
     lr_factor: float = 0.5
     lr_threshold: float = 1e-4  # relative improvement that counts as "better"
     grad_clip: float = 1.0  # max gradient norm (0 = off)
-    # > 0 (e.g. 0.999): validation, the output folder and the checkpoints' policy folders use an exponential moving
-    # average of the weights, updated after every step (Polyak averaging; torch.optim.swa_utils). 0 = off
-    ema_decay: float = 0.0
-    # training loss weight of the steps where a joint's command changes (`data.change_points`) against 1 for the
-    # rest: > 1 counters the copycat shortcut ("repeat the last command"); validation loss stays unweighted
-    change_weight: float = 1.0
-    # training loss weight of the steps where the arm (the segments between the joint targets' D-H points) comes
-    # within clearance_near m of an obstacle's surface, against 1 for the rest: the rare steps where a command
-    # decides a collision. Needs policy.kinematics and an obstacle set (policy.set_inputs); multiplies change_weight
-    clearance_weight: float = 1.0
-    # training loss weight of each episode's first start_steps steps against 1 for the rest: the decisions that set
-    # off the right way (the arm at rest, often close to an obstacle); multiplies the other weights
-    start_weight: float = 1.0
-    start_steps: int = 8
     # with policy.chunk > 1: the weight of the later commands' mean cross-entropy against 1 for the current one's
     chunk_weight: float = 1.0
-    clearance_near: float = 0.06
-    # > 0: the collision loss, an unlikelihood term (`TXLPolicy.avoid_loss`) with this weight on the joint bins that,
-    # changed alone from the demonstrated command, bring the arm's capsules within avoid_margin m of an obstacle
-    # (`TXLPolicy.colliding_bins`, computed once per training episode). Needs what the shield needs. 0 = off
-    avoid_weight: float = 0.0
-    avoid_margin: float = 0.02
-    # > 0: the veto loss (`TXLPolicy.veto_loss`) with this weight: where the policy's own greedy joint command would
-    # bring the arm's capsules within veto_margin m of an obstacle (the shield's check), the command the shield would
-    # send instead is imitated on the joints it changes. Computed on the fly from the current weights, on every
-    # training step. Needs what the shield needs
-    veto_weight: float = 0.0
-    veto_margin: float = 0.005
-    # datasets whose states train the veto loss only (their commands are not imitated and none are validated on):
-    # the states a policy reaches by itself, e.g. built with --dagger.policy. Needs veto_weight > 0
-    veto_datasets: list[str] = field(default_factory=list)
-    # each epoch, a seeded half of the training episodes plays as its mirror image: the scene reflected in the base's
-    # x-z plane, with the commands that mirror the expert's (`TXLPolicy.mirror_states` / `mirror_bins`). The arm, the
-    # table and the scene distribution are their own mirror images, so these are demonstrations as good as the
-    # originals, for free. Needs what policy.mirror needs (an arm with a mirror symmetry, state channels with
-    # known mirror images, no cameras); validation stays unmirrored
-    mirror_augment: bool = False
     # start from this policy folder's weights (fine-tuning, e.g. on DAgger data); `policy` must describe the same
     # model. List the folder's own training datasets first, so the normalisation it learned stays the same
     init_policy: str | None = None
@@ -134,39 +97,15 @@ class PretrainConfig:
         check(0 < self.lr_factor < 1, "lr_factor", self.lr_factor, "a number in (0, 1)")
         check(self.lr_threshold >= 0, "lr_threshold", self.lr_threshold, ">= 0")
         check(self.grad_clip >= 0, "grad_clip", self.grad_clip, ">= 0 (0 = off)")
-        check(isinstance(self.ema_decay, (int, float)) and 0 <= self.ema_decay < 1, "ema_decay", self.ema_decay,
-              "a number in [0, 1) (0 = off, e.g. 0.999)")
-        check(isinstance(self.change_weight, (int, float)) and self.change_weight > 0, "change_weight",
-              self.change_weight, "> 0 (1 = plain cross-entropy)")
-        check(isinstance(self.clearance_weight, (int, float)) and self.clearance_weight > 0, "clearance_weight",
-              self.clearance_weight, "> 0 (1 = plain cross-entropy)")
-        check(isinstance(self.start_weight, (int, float)) and not isinstance(self.start_weight, bool)
-              and self.start_weight > 0, "start_weight", self.start_weight, "> 0 (1 = plain cross-entropy)")
-        check(isinstance(self.start_steps, int) and not isinstance(self.start_steps, bool) and self.start_steps >= 1,
-              "start_steps", self.start_steps, "an integer >= 1")
         check(isinstance(self.chunk_weight, (int, float)) and not isinstance(self.chunk_weight, bool)
               and self.chunk_weight >= 0, "chunk_weight", self.chunk_weight,
               ">= 0 (the later commands' loss weight with policy.chunk > 1)")
-        check(isinstance(self.clearance_near, (int, float)) and self.clearance_near > 0, "clearance_near",
-              self.clearance_near, "> 0 (metres)")
-        check(isinstance(self.avoid_weight, (int, float)) and not isinstance(self.avoid_weight, bool)
-              and self.avoid_weight >= 0, "avoid_weight", self.avoid_weight, ">= 0 (0 = off, e.g. 1)")
-        check(isinstance(self.avoid_margin, (int, float)) and not isinstance(self.avoid_margin, bool)
-              and 0 < self.avoid_margin <= 0.2, "avoid_margin", self.avoid_margin, "0 < avoid_margin <= 0.2 m")
-        check(isinstance(self.veto_weight, (int, float)) and not isinstance(self.veto_weight, bool)
-              and self.veto_weight >= 0, "veto_weight", self.veto_weight, ">= 0 (0 = off, e.g. 1)")
-        check(isinstance(self.veto_margin, (int, float)) and not isinstance(self.veto_margin, bool)
-              and 0 < self.veto_margin <= 0.2, "veto_margin", self.veto_margin, "0 < veto_margin <= 0.2 m")
-        if isinstance(self.veto_datasets, str):
-            self.veto_datasets = [self.veto_datasets]
-        check(isinstance(self.veto_datasets, list) and all(isinstance(d, str) and d for d in self.veto_datasets),
-              "veto_datasets", self.veto_datasets, "dataset paths (--veto_datasets=[A,B])")
-        check(not self.veto_datasets or self.veto_weight > 0, "veto_datasets", self.veto_datasets,
-              f"[] unless veto_weight > 0 (it is {self.veto_weight}): they train nothing else")
-        check(isinstance(self.mirror_augment, bool), "mirror_augment", self.mirror_augment, "true or false")
         check(isinstance(self.threads, int) and self.threads >= 0, "threads", self.threads, "an integer >= 0")
         check(isinstance(self.keep_checkpoints, int) and self.keep_checkpoints >= 1, "keep_checkpoints",
               self.keep_checkpoints, "an integer >= 1")
+        if self.policy.ensemble != 1:
+            raise ConfigError(f"policy.ensemble={self.policy.ensemble!r} is invalid for training: allowed 1 (train the "
+                              "networks one by one, then join their folders with `armdata ensemble`)")
 
 
 class TrainingDivergedError(RuntimeError):
@@ -224,24 +163,16 @@ class LRSchedule:
 
 def run_epoch(policy, episodes, *, lanes: int, seg_len: int, optimizer=None, grad_clip: float = 0.0,
               order: np.ndarray | None = None, epoch: int = 0, progress: bool = False, desc: str = "",
-              change_weight: float = 1.0, clearance_weight: float = 1.0, clearance_near: float = 0.06,
-              ema=None, chunk_weight: float = 1.0, avoid_weight: float = 0.0, veto_weight: float = 0.0,
-              veto_margin: float = 0.005, start_weight: float = 1.0, start_steps: int = 8) -> dict:
-    """One pass over `episodes` in lanes of consecutive segments; trains when `optimizer` is given, with the
-    change points' loss weighted by `change_weight` and the steps within `clearance_near` m of an obstacle by
-    `clearance_weight` (`TXLPolicy.min_clearance`), each episode's first `start_steps` steps by `start_weight`
-    (the reported losses are unweighted), and updates the weight average `ema` (a
-    torch.optim.swa_utils.AveragedModel of `policy`) after every step when given. An
-    action-chunk policy (policy.chunk > 1) also trains on each step's later commands, weighted by `chunk_weight`,
-    and episodes with `Episode.avoid` add the collision loss times `avoid_weight` when training; `veto_weight` > 0
-    adds the veto loss. Episodes with `imitate` False train those two alone (and count in no reported loss).
+              chunk_weight: float = 1.0) -> dict:
+    """One pass over `episodes` in lanes of consecutive segments; trains when `optimizer` is given. An action-chunk
+    policy (policy.chunk > 1) also trains on each step's later commands, weighted by `chunk_weight`.
 
     Returns {"loss": mean CE over valid steps, "per_head": [...], "samples": valid steps, "seconds": wall time}.
     """
     import torch
 
     from policies.txl.data import iterate_segments, plan_lanes
-    from policies.txl.modeling_txl import TXLMemory
+    from policies.txl.network import TXLMemory
 
     if not episodes:
         return {"loss": float("nan"), "per_head": [], "samples": 0, "seconds": 0.0}
@@ -260,36 +191,19 @@ def run_epoch(policy, episodes, *, lanes: int, seg_len: int, optimizer=None, gra
 
         bar = tqdm(total=n_segments, desc=desc, unit="seg", leave=False, dynamic_ncols=True, file=sys.stderr)
     with torch.set_grad_enabled(train):
-        by_change = train and change_weight != 1.0
-        by_clearance = train and clearance_weight != 1.0
-        by_start = train and start_weight != 1.0
         # action chunks: the later commands' targets, for training only (the reported loss is the current command's)
         ahead = policy.config.chunk - 1 if train else 0
-        for i, batch in enumerate(iterate_segments(episodes, lanes, seg_len, order, with_changes=by_change,
-                                                   ahead=ahead)):
+        for i, batch in enumerate(iterate_segments(episodes, lanes, seg_len, order, ahead=ahead)):
             memory.reset_lanes(torch.from_numpy(batch.reset))
             n = batch.n_valid
             if n:
                 states = torch.from_numpy(batch.states)
                 actions = torch.from_numpy(batch.actions)
                 valid = torch.from_numpy(batch.valid)
-                weight = None
-                if by_change:
-                    weight = torch.from_numpy(np.where(batch.changes, np.float32(change_weight), np.float32(1.0)))
-                if by_clearance:
-                    weight = _steps_times(weight, policy.min_clearance(states) < clearance_near, clearance_weight,
-                                          actions)
-                if by_start:
-                    weight = _steps_times(weight, torch.from_numpy(batch.steps < start_steps), start_weight, actions)
                 images = None if batch.images is None else torch.from_numpy(batch.images)
                 later = None if batch.ahead is None else tuple(torch.from_numpy(a) for a in batch.ahead)
-                avoid = torch.from_numpy(batch.avoid) if train and batch.avoid is not None else None
-                imitate = None if batch.imitate is None else torch.from_numpy(batch.imitate)
-                loss, per_head, memory = policy.forward_segment(states, actions, valid, memory, weight, images,
-                                                                later, chunk_weight, avoid, avoid_weight,
-                                                                veto_weight if train else 0.0, veto_margin, imitate)
-                if imitate is not None:
-                    n = int((valid & imitate).sum())  # the reported loss: the imitated steps'
+                loss, per_head, memory = policy.forward_segment(states, actions, valid, memory, images, later,
+                                                                chunk_weight)
                 if not torch.isfinite(loss):
                     lr = optimizer.param_groups[0]["lr"] if train else None
                     raise TrainingDivergedError(
@@ -302,9 +216,7 @@ def run_epoch(policy, episodes, *, lanes: int, seg_len: int, optimizer=None, gra
                     if grad_clip > 0:
                         torch.nn.utils.clip_grad_norm_(policy.parameters(), grad_clip)
                     optimizer.step()
-                    if ema is not None:
-                        ema.update_parameters(policy)
-                total += float(per_head.sum()) * n  # unweighted: comparable across change_weight values
+                total += float(per_head.sum()) * n
                 total_heads = per_head * n if total_heads is None else total_heads + per_head * n
                 n_total += n
             if bar is not None:
@@ -315,29 +227,6 @@ def run_epoch(policy, episodes, *, lanes: int, seg_len: int, optimizer=None, gra
         bar.close()
     return {"loss": total / max(n_total, 1), "per_head": (total_heads / max(n_total, 1)).tolist()
             if total_heads is not None else [], "samples": n_total, "seconds": time.perf_counter() - t0}
-
-
-def _steps_times(weight, mask, factor: float, actions):
-    """The loss weights (B, S, A) or None, times `factor` on the steps of mask (B, S), on every head."""
-    import torch
-
-    w = torch.where(mask, factor, 1.0).unsqueeze(-1).expand_as(actions)  # (B, S, A)
-    return w if weight is None else weight * w
-
-
-def mark_colliding_bins(policy, episodes, margin: float, progress: bool = False) -> None:
-    """Fill each episode's `avoid` (the collision loss's negatives, `TXLPolicy.colliding_bins`) in place."""
-    import torch
-    from tqdm import tqdm
-
-    n_bad = n_steps = 0
-    for e in tqdm(episodes, desc="colliding bins", unit="ep", leave=False, disable=not progress, file=sys.stderr):
-        bad = policy.colliding_bins(torch.from_numpy(e.states), torch.from_numpy(e.actions), margin)
-        e.avoid = bad.numpy()
-        n_bad += int(bad.any(-1).any(-1).sum())
-        n_steps += len(e)
-    print(f"[pretrain] collision loss: {n_bad} of {n_steps} training steps have a joint bin that would bring the arm "
-          f"within {margin} m of an obstacle", file=sys.stderr)
 
 
 # ================================================================================================================
@@ -359,10 +248,8 @@ def _write_policy(path: Path, policy, pre, post) -> None:
     tmp.rmdir()
 
 
-def save_checkpoint(out: Path, epoch: int, policy, pre, post, optimizer, state: dict, keep: int,
-                    raw=None) -> Path:
-    """checkpoints/epoch_NNN: `policy` as a policy folder, and the optimizer, RNG and `state` to resume from (with
-    the weight average, `policy` is the average and `raw` the trained weights)."""
+def save_checkpoint(out: Path, epoch: int, policy, pre, post, optimizer, state: dict, keep: int) -> Path:
+    """checkpoints/epoch_NNN: `policy` as a policy folder, and the optimizer, RNG and `state` to resume from."""
     from lerobot.optim.optimizers import save_optimizer_state
     from lerobot.utils.random_utils import save_rng_state
 
@@ -378,10 +265,6 @@ def save_checkpoint(out: Path, epoch: int, policy, pre, post, optimizer, state: 
         (tmp / PRETRAINED_MODEL_DIR / TRAINING_REPORT_DIR).mkdir()
         shutil.copy2(meta, tmp / PRETRAINED_MODEL_DIR / TRAINING_REPORT_DIR / meta.name)
     save_optimizer_state(optimizer, tmp / TRAINING_STATE_DIR)
-    if raw is not None:
-        from safetensors.torch import save_file
-
-        save_file(raw.state_dict(), tmp / TRAINING_STATE_DIR / RAW_WEIGHTS_FILE)
     save_rng_state(tmp / TRAINING_STATE_DIR)
     (tmp / TRAINING_STATE_DIR / TRAINING_STATE_FILE).write_text(json.dumps(state, indent=1))
     shutil.rmtree(ckpt, ignore_errors=True)
@@ -398,7 +281,7 @@ def latest_checkpoint(out: Path) -> Path | None:
 
 def episode_plays(train_eps: list, repeat: list[int]) -> np.ndarray:
     """(N,) int64: how many times each training episode plays per epoch, `repeat[i]` for dataset i
-    (`PretrainConfig.dataset_repeat`; [] or datasets past its end, the veto ones: once)."""
+    (`PretrainConfig.dataset_repeat`; []: once)."""
     return np.array([repeat[e.dataset] if e.dataset < len(repeat) else 1 for e in train_eps], dtype=np.int64)
 
 
@@ -409,6 +292,25 @@ def epoch_order(train_eps: list, repeat: list[int], seed: int, epoch: int) -> np
     return rng.permutation(np.repeat(np.arange(len(train_eps)), episode_plays(train_eps, repeat)))
 
 
+# PretrainConfig fields of options measured as no gain and deleted (docs/experiments/txl_options.md), at the values
+# that meant "off": a checkpoint saved with them at those values resumes
+REMOVED_FIELDS = {"ema_decay": 0.0, "change_weight": 1.0, "clearance_weight": 1.0, "clearance_near": 0.06,
+                  "start_weight": 1.0, "start_steps": 8, "avoid_weight": 0.0, "avoid_margin": 0.02,
+                  "veto_weight": 0.0, "veto_margin": 0.005, "veto_datasets": [], "mirror_augment": False}
+
+
+def _saved_comparable(saved: dict) -> dict:
+    """A checkpoint's recorded `_comparable` config without the deleted fields at their old defaults (a deleted
+    option that was on stays, so the comparison refuses to resume it)."""
+    from policies.txl.configuration_txl import REMOVED_FIELDS as REMOVED_POLICY_FIELDS
+
+    out = {k: v for k, v in saved.items() if not (k in REMOVED_FIELDS and v == REMOVED_FIELDS[k])}
+    if isinstance(out.get("policy"), dict):
+        out["policy"] = {k: v for k, v in out["policy"].items()
+                         if not (k in REMOVED_POLICY_FIELDS and v == REMOVED_POLICY_FIELDS[k])}
+    return out
+
+
 def _comparable(cfg: PretrainConfig) -> dict:
     import draccus
 
@@ -417,8 +319,6 @@ def _comparable(cfg: PretrainConfig) -> dict:
         d.pop(k, None)
     if not d.get("dataset_repeat"):  # checkpoints from before the field resume as they did
         d.pop("dataset_repeat", None)
-    if not d.get("mirror_augment"):  # likewise
-        d.pop("mirror_augment", None)
     pol = d.get("policy") or {}
     for k in ("mirror_signs", "mirror_joint_signs"):  # filled from the dataset, which is compared already
         pol.pop(k, None)
@@ -493,9 +393,8 @@ def init_weights(policy, folder: Path) -> None:
     except Exception as e:  # noqa: BLE001 - a missing or malformed folder, named in the message
         raise ConfigError(f"init_policy={str(folder)!r} is invalid: allowed a policy folder ({e})") from None
     arch = ("d_model", "n_layers", "n_heads", "d_head", "d_inner", "gating", "action_nvec", "cameras", "image_dim",
-            "set_inputs", "set_dim", "set_index", "kinematics", "kin_arm", "kin_goal",
-            "kin_goal_step", "kin_goal_damping", "kin_clearance_gradient", "kin_capsules", "kin_frame",
-            "action_head", "ar_dim", "chunk", "ensemble", "mixture")
+            "set_inputs", "set_dim", "set_index", "kinematics", "kin_arm", "kin_goal", "chunk", "ensemble",
+            "mixture")
     # a folder of one head may seed a mixture (`grown_mixture`); anything else must match
     grow = init_cfg.mixture == 1 < policy.config.mixture
     diff = [f"{k}: folder {getattr(init_cfg, k)!r}, recipe {getattr(policy.config, k)!r}" for k in arch
@@ -542,7 +441,7 @@ def cleaned_state_range(ref) -> list[list[float]] | None:
 
 def fill_kinematics(pcfg, ref) -> None:
     """policy.kinematics: the dataset's arm, joint-target channels and state ranges into the policy config."""
-    from policies.txl.configuration_txl import KIN_JOINTS, frame_channels_from_names
+    from policies.txl.configuration_txl import KIN_JOINTS
 
     joints = list(KIN_JOINTS)
     missing = [n for n in joints if n not in ref.state_names]
@@ -567,20 +466,12 @@ def fill_kinematics(pcfg, ref) -> None:
             raise ConfigError(f"policy.kin_goal={pcfg.kin_goal!r} is invalid for this dataset: allowed a state-channel "
                               f"prefix with .x .y .z, one of {prefixes} (or \"\")")
         pcfg.kin_goal_index = [ref.state_names.index(n) for n in goal]
-    if pcfg.kin_frame == "base":
-        pairs, angles = frame_channels_from_names(ref.state_names)
-        for name, given, filled in (("kin_frame_pairs", pcfg.kin_frame_pairs, pairs),
-                                    ("kin_frame_angles", pcfg.kin_frame_angles, angles)):
-            if given and given != filled:
-                raise ConfigError(f"policy.{name}={given!r} is invalid: allowed the dataset's {filled} for kin_frame "
-                                  "base (or leave it empty)")
-        pcfg.kin_frame_pairs, pcfg.kin_frame_angles = pairs, angles
 
 
 def fill_mirror(pcfg, ref, required: bool) -> None:
     """policy.mirror_signs and mirror_joint_signs (and state_range) from the dataset's arm and state names. Left empty
     where the arm has no mirror symmetry or a state channel no known mirror image: a ConfigError saying which if
-    `required` (policy.mirror or mirror_augment asked for)."""
+    `required` (policy.mirror asked for)."""
     from armdata.sim.dh import TABLES, mirror_signs
     from policies.txl.configuration_txl import mirror_signs_from_names
 
@@ -600,37 +491,12 @@ def fill_mirror(pcfg, ref, required: bool) -> None:
                    "--cleaning.drop)")
     if why:
         if required:
-            raise ConfigError(f"policy.mirror / mirror_augment is invalid for this dataset: {why}")
+            raise ConfigError(f"policy.mirror=True is invalid for this dataset: {why}")
         pcfg.mirror_signs, pcfg.mirror_joint_signs = [], []
         return
     pcfg.mirror_signs, pcfg.mirror_joint_signs = signs, list(joints)
     if not pcfg.state_range:
         pcfg.state_range = cleaned_state_range(ref)
-
-
-def mirrored_episodes(policy, episodes: list, seed: int, epoch: int) -> list:
-    """`episodes` with a seeded half (per seed and epoch) replaced by their mirror images (`mirror_augment`)."""
-    import dataclasses
-
-    import torch
-
-    rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(3, epoch)))
-    flip = rng.random(len(episodes)) < 0.5
-    cols = None
-    out = []
-    for e, f in zip(episodes, flip):
-        if not f or not e.imitate:
-            out.append(e)
-            continue
-        states = policy.mirror_states(torch.from_numpy(e.states)).numpy()
-        actions = policy.mirror_bins(torch.from_numpy(e.actions)).numpy()
-        avoid = e.avoid
-        if avoid is not None:  # (T, 6, K): a mirrored joint's bins reversed
-            if cols is None:
-                cols = np.array(policy.config.mirror_joint_signs) < 0
-            avoid = np.where(cols[None, :, None], avoid[:, :, ::-1], avoid)
-        out.append(dataclasses.replace(e, states=states, actions=actions, avoid=avoid))
-    return out
 
 
 def pretrain(cfg: PretrainConfig) -> list[dict]:
@@ -642,8 +508,9 @@ def pretrain(cfg: PretrainConfig) -> list[dict]:
     from lerobot.utils.random_utils import load_rng_state
 
     from armdata.constants import ACTION, OBS_STATE
+    from armdata.eval.seeds import dataset_seeds
     from policies.txl.configuration_txl import set_fields_from_names, set_index_from_names
-    from policies.txl.data import episode_seeds, load_datasets, split_episodes
+    from policies.txl.data import load_datasets, split_episodes
     from policies.txl.modeling_txl import TXLPolicy
     from policies.txl.processor_txl import make_txl_pre_post_processors
 
@@ -651,15 +518,8 @@ def pretrain(cfg: PretrainConfig) -> list[dict]:
         torch.set_num_threads(cfg.threads)
     out = Path(cfg.output)
     pcfg = cfg.policy
-    if pcfg.ensemble != 1:
-        raise ConfigError(f"policy.ensemble={pcfg.ensemble!r} is invalid for training: allowed 1 (train the networks "
-                          "one by one, then join their folders with `armdata ensemble`)")
-    ref, per_ds = load_datasets(cfg.dataset + cfg.veto_datasets, pcfg.cameras)
-    per_ds, per_veto = per_ds[:len(cfg.dataset)], per_ds[len(cfg.dataset):]
+    ref, per_ds = load_datasets(cfg.dataset, pcfg.cameras)
     train_eps, val_eps = split_episodes(per_ds, cfg.val_fraction, cfg.seed)
-    for e in (e for eps in per_veto for e in eps):  # states for the veto loss, trained on whole
-        e.imitate = False
-        train_eps.append(e)
     if not train_eps:
         raise ConfigError(f"dataset={cfg.dataset!r} is invalid: allowed datasets with at least one training "
                           "episode after the validation split")
@@ -681,23 +541,8 @@ def pretrain(cfg: PretrainConfig) -> list[dict]:
     pcfg.set_fields = set_fields_from_names(index, ref.state_names)
     if pcfg.kinematics:
         fill_kinematics(pcfg, ref)
-    if pcfg.cameras and cfg.mirror_augment:
-        raise ConfigError(f"mirror_augment=True is invalid with policy.cameras={pcfg.cameras}: allowed for a "
-                          "state-only policy (the images are not mirrored)")
-    fill_mirror(pcfg, ref, required=cfg.mirror_augment or pcfg.mirror)
+    fill_mirror(pcfg, ref, required=pcfg.mirror)
     pcfg.validate_features()
-    if pcfg.mixture > 1:  # found here, before any data is read, rather than at the first training batch
-        weighted = {k: v for k, v in (("change_weight", cfg.change_weight), ("clearance_weight", cfg.clearance_weight),
-                                      ("start_weight", cfg.start_weight)) if v != 1.0}
-        weighted.update({k: v for k, v in (("avoid_weight", cfg.avoid_weight), ("veto_weight", cfg.veto_weight))
-                         if v > 0})
-        if weighted:
-            raise ConfigError(f"policy.mixture={pcfg.mixture} is invalid with {weighted}: its loss is each step's "
-                              "joint likelihood of its chunk (allowed: the loss weights at 1, avoid and veto at 0)")
-    if cfg.clearance_weight != 1.0 and not (pcfg.kinematics and pcfg.set_index):
-        raise ConfigError(f"clearance_weight={cfg.clearance_weight!r} is invalid here: allowed only with "
-                          "policy.kinematics=true and an obstacle set (policy.set_inputs=[obstacle]), which measure "
-                          f"the clearance (this recipe: kinematics={pcfg.kinematics}, set_inputs={pcfg.set_inputs})")
 
     torch.manual_seed(cfg.seed)
     policy = TXLPolicy(pcfg)
@@ -705,20 +550,6 @@ def pretrain(cfg: PretrainConfig) -> list[dict]:
     if cfg.init_policy is not None:
         init_weights(policy, Path(cfg.init_policy))
     optimizer = torch.optim.Adam(policy.parameters(), lr=cfg.lr)
-    ema = None
-    if cfg.ema_decay:
-        from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
-
-        # parameters only: the buffers are constants (index maps, D-H geometry), some of them integers
-        ema = AveragedModel(policy, multi_avg_fn=get_ema_multi_avg_fn(cfg.ema_decay))
-    deploy = policy if ema is None else ema.module  # what is validated and saved
-    if cfg.avoid_weight > 0:
-        mark_colliding_bins(policy, [e for e in train_eps if e.imitate], cfg.avoid_margin, cfg.progress)
-        for e in train_eps:  # the veto's states: no command to take a neighbour of
-            if e.avoid is None:
-                e.avoid = np.zeros((len(e), 6, pcfg.action_nvec[0]), dtype=bool)
-    if cfg.veto_weight > 0:
-        policy.check_collision_loss(f"veto_weight={cfg.veto_weight!r}")
     sched = LRSchedule(cfg.lr_schedule, cfg.lr, cfg.lr_factor, cfg.lr_patience, cfg.lr_threshold)
     history: list[dict] = []
     start = 0
@@ -729,18 +560,13 @@ def pretrain(cfg: PretrainConfig) -> list[dict]:
         if ckpt is None:
             raise ConfigError(f"resume=True is invalid: allowed only with a checkpoint under {out / CHECKPOINTS_DIR}")
         state = json.loads((ckpt / TRAINING_STATE_DIR / TRAINING_STATE_FILE).read_text())
-        if state["config"] != _comparable(cfg):
-            diff = sorted(k for k in set(state["config"]) | set(_comparable(cfg))
-                          if state["config"].get(k) != _comparable(cfg).get(k))
+        saved = _saved_comparable(state["config"])
+        if saved != _comparable(cfg):
+            diff = sorted(k for k in set(saved) | set(_comparable(cfg)) if saved.get(k) != _comparable(cfg).get(k))
             raise ConfigError(f"resume=True is invalid: allowed only with the recipe of {ckpt} "
                               f"(these fields differ: {diff}; only epochs may change)")
         loaded = TXLPolicy.from_pretrained(ckpt / PRETRAINED_MODEL_DIR)
-        deploy.load_state_dict(loaded.state_dict())
-        if ema is not None:
-            from safetensors.torch import load_file
-
-            policy.load_state_dict(load_file(ckpt / TRAINING_STATE_DIR / RAW_WEIGHTS_FILE))
-            ema.n_averaged.fill_(state["ema_updates"])
+        policy.load_state_dict(loaded.state_dict())
         optimizer = load_optimizer_state(optimizer, ckpt / TRAINING_STATE_DIR)
         load_rng_state(ckpt / TRAINING_STATE_DIR)
         sched = LRSchedule.from_state_dict(state["schedule"])
@@ -758,12 +584,9 @@ def pretrain(cfg: PretrainConfig) -> list[dict]:
     (out / TRAINING_REPORT_DIR / "pretrain_config.json").write_text(json.dumps(draccus.encode(cfg), indent=1))
     (out / TRAINING_REPORT_DIR / "dataset_meta.json").write_text(json.dumps(
         {"root": str(ref.root), "fps": ref.fps, "task": ref.task, "state_names": ref.state_names,
-         "datasets": [str(d) for d in cfg.dataset + cfg.veto_datasets], "armdata": ref.armdata,
-         "seeds": episode_seeds(cfg.dataset + cfg.veto_datasets)}, indent=1))
+         "datasets": [str(d) for d in cfg.dataset], "armdata": ref.armdata,
+         "seeds": dataset_seeds(cfg.dataset)}, indent=1))
     n_params = sum(p.numel() for p in policy.parameters())
-    if per_veto:
-        print(f"[pretrain] veto loss also on {sum(map(len, per_veto))} episodes of {len(per_veto)} veto dataset(s) "
-              f"({sum(len(e) for eps in per_veto for e in eps)} steps, in the train count below)", file=sys.stderr)
     print(f"[pretrain] {len(train_eps)} train / {len(val_eps)} val episodes "
           f"({sum(map(len, train_eps))} / {sum(map(len, val_eps))} steps) from {len(cfg.dataset)} dataset(s); "
           + (f"training episodes played {cfg.dataset_repeat} times per epoch "
@@ -778,15 +601,10 @@ def pretrain(cfg: PretrainConfig) -> list[dict]:
         for g in optimizer.param_groups:
             g["lr"] = sched.lr
         order = epoch_order(train_eps, cfg.dataset_repeat, cfg.seed, epoch)
-        eps = mirrored_episodes(policy, train_eps, cfg.seed, epoch) if cfg.mirror_augment else train_eps
-        tr = run_epoch(policy, eps, lanes=cfg.lanes, seg_len=cfg.segment_len, optimizer=optimizer,
+        tr = run_epoch(policy, train_eps, lanes=cfg.lanes, seg_len=cfg.segment_len, optimizer=optimizer,
                        grad_clip=cfg.grad_clip, order=order, epoch=epoch, progress=cfg.progress,
-                       change_weight=cfg.change_weight, clearance_weight=cfg.clearance_weight,
-                       start_weight=cfg.start_weight, start_steps=cfg.start_steps,
-                       clearance_near=cfg.clearance_near, ema=ema, chunk_weight=cfg.chunk_weight,
-                       avoid_weight=cfg.avoid_weight, veto_weight=cfg.veto_weight, veto_margin=cfg.veto_margin,
-                       desc=f"epoch {epoch + 1}/{cfg.epochs}")
-        va = run_epoch(deploy, val_eps, lanes=cfg.lanes, seg_len=cfg.segment_len, epoch=epoch)
+                       chunk_weight=cfg.chunk_weight, desc=f"epoch {epoch + 1}/{cfg.epochs}")
+        va = run_epoch(policy, val_eps, lanes=cfg.lanes, seg_len=cfg.segment_len, epoch=epoch)
         val_loss = va["loss"] if val_eps else tr["loss"]  # no validation split: the schedule follows training
         rec = {"epoch": epoch + 1, "lr": sched.lr, "train_loss": tr["loss"], "val_loss": va["loss"],
                "train_per_head": tr["per_head"], "val_per_head": va["per_head"], "train_samples": tr["samples"],
@@ -797,16 +615,13 @@ def pretrain(cfg: PretrainConfig) -> list[dict]:
               f"  {rec['samples_per_s']:.0f} samples/s  {rec['seconds']:.1f} s", file=sys.stderr)
         if val_loss < best_val:
             best_val = val_loss
-            _write_policy(out, deploy, pre, post)  # the output folder holds the best epoch
+            _write_policy(out, policy, pre, post)  # the output folder holds the best epoch
         state = {"epoch": epoch + 1, "history": history, "schedule": sched.state_dict(),
                  "best_val": None if not math.isfinite(best_val) else best_val, "config": _comparable(cfg)}
-        if ema is not None:
-            state["ema_updates"] = int(ema.n_averaged)
-        save_checkpoint(out, epoch + 1, deploy, pre, post, optimizer, state, cfg.keep_checkpoints,
-                        raw=None if ema is None else policy)
+        save_checkpoint(out, epoch + 1, policy, pre, post, optimizer, state, cfg.keep_checkpoints)
         write_report(out, history, title=f"TXL pretraining on {ref.task or ref.root.name} (cf. paper Figure 3)")
     if not (out / "model.safetensors").is_file():  # e.g. every validation loss was NaN-free but not better
-        _write_policy(out, deploy, pre, post)
+        _write_policy(out, policy, pre, post)
     return history
 
 

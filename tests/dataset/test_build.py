@@ -246,3 +246,64 @@ def test_a_suite_builds_every_member(tmp_path):
     for name, delay in (("dr_2", 2.0), ("dr_3", 3.0)):
         meta = json.loads((tmp_path / "out" / name / ARMDATA_META).read_text())
         assert meta["recipe"]["env"]["task"]["delay_s"] == delay and meta["recipe"]["name"] == name
+
+
+class _HoldController:
+    """A scripted DAgger driver (the controller protocol): every joint holds, the gripper stays open."""
+
+    cameras: tuple[str, ...] = ()
+    image_size = None
+
+    def __init__(self, acting: dict):
+        from armdata.actions import ActionConfig, CommandCodec
+
+        self.command = CommandCodec(ActionConfig()).hold()  # (A,) int64
+        self.acting = acting
+
+    def check_channels(self, names: list[str]) -> None:
+        pass
+
+    def reset(self) -> None:
+        pass
+
+    def __call__(self, raw, frames=None):
+        return self.command.copy()
+
+
+def _hold_loader(path: str, acting: dict) -> _HoldController:
+    """A `ControllerLoader` (module-level: it pickles into the spawned workers by reference)."""
+    from armdata.errors import ConfigError
+
+    if "missing" in path:
+        raise FileNotFoundError(f"{path}: no config.json")
+    if acting:
+        raise ConfigError(f"policy fields {sorted(acting)} are invalid here: allowed []")
+    return _HoldController(acting)
+
+
+def test_a_dagger_build_drives_with_the_controllers_its_loader_gives(tmp_path, capsys):
+    """armdata never imports policies: a DAgger build takes a controller loader (the command line passes the
+    policy package's), and its workers load the driver with it."""
+    from armdata.dataset.recipe import parse_recipe
+    from armdata.rollout import run_expert_episode
+
+    recipe = write_recipe(tmp_path, "dg", {"type": "grasp", "max_seconds": 1.0}, episodes=2, workers=2)
+    args = [str(recipe), "--dagger.policy=scripted/hold", "--dagger.expert_prob=0"]
+    assert main([*args, f"--root={tmp_path / 'none'}"]) == 2  # no loader: refused before anything is simulated
+    assert "needs a controller loader" in capsys.readouterr().err and not (tmp_path / "none").exists()
+    assert main([*args, f"--root={tmp_path / 'm'}", "--dagger.policy=scripted/missing"],
+                controller_loader=_hold_loader) == 2
+    assert "dagger.policy='scripted/missing' is invalid: allowed a policy folder" in capsys.readouterr().err
+    assert main([*args, f"--root={tmp_path / 'a'}", "--dagger.acting={shield: true}"],
+                controller_loader=_hold_loader) == 2
+    assert "dagger.acting={'shield': True} is invalid for 'scripted/hold'" in capsys.readouterr().err
+    root = tmp_path / "dg"
+    assert main([*args, f"--root={root}"], controller_loader=_hold_loader) == 0
+    assert validate_dataset(root) == []
+    meta = json.loads((root / ARMDATA_META).read_text())
+    env_cfg = parse_recipe(recipe, args[1:]).env
+    table = pq.read_table(sorted((root / "data").glob("**/*.parquet")), columns=["episode_index", "action"])
+    for e in meta["episodes"]:
+        ref = run_expert_episode(env_cfg, e["seed"], driver=_HoldController({}), expert_prob=0.0)
+        rows = np.array(table.column("episode_index").to_pylist()) == e["episode_index"]
+        assert np.array_equal(np.array(table.column("action").to_pylist())[rows], ref.action)

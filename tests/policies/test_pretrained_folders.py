@@ -12,7 +12,8 @@ import json
 import pytest
 from policy_helpers import REPO
 
-from policies.txl.closed_loop import evaluate_closed_loop, held_out_seeds, policy_env_config, training_seeds
+from armdata.eval import held_out_seeds, policy_env_config, training_seeds
+from policies.txl.closed_loop import evaluate_closed_loop
 
 FOLDERS = sorted(p.parent for p in (REPO / "pretrained").glob("*/config.json"))
 N_SEEDS = 8  # episodes per folder here; the folder's figure itself comes from closed_loop.json's 800

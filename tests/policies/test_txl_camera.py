@@ -58,7 +58,7 @@ def test_one_step_cache_equals_the_full_forward_with_images():
     images = torch.randint(0, 256, (2, T, 2, 3, H, W), dtype=torch.uint8)
     full, _ = policy.model(states, images=images)
     policy.reset()
-    steps = torch.stack([policy.step_logits(states[:, t], images[:, t].float() / 255) for t in range(T)], 1)
+    steps = torch.stack([policy.actors[0].logits(states[:, t], images[:, t].float() / 255, policy.config) for t in range(T)], 1)
     torch.testing.assert_close(steps, full, atol=1e-5, rtol=0)
     # the images matter: other frames, other logits
     other, _ = policy.model(states, images=255 - images)

@@ -16,7 +16,8 @@ from armdata.errors import ConfigError
 from policies.txl import TXLPolicy
 from policies.txl.configuration_txl import ACTING_FIELDS
 from policies.txl.data import Episode, iterate_segments
-from policies.txl.modeling_txl import argmax_commands, head_log_probs, txl_cross_entropy
+from policies.txl.heads import argmax_commands, head_log_probs
+from policies.txl.losses import txl_cross_entropy
 
 NVEC = [11] * 6 + [2]
 C = sum(NVEC)
@@ -25,6 +26,11 @@ C = sum(NVEC)
 def _policy(chunk=4, seed=0, **kw):
     torch.manual_seed(seed)
     return TXLPolicy(tiny_policy_config(chunk=chunk, mem_len=0, **kw)).eval()
+
+
+def _step_logits(p: TXLPolicy, states: torch.Tensor) -> torch.Tensor:
+    """One acting step of the policy's network (its cached memory) -> logits (B, chunk * C)."""
+    return p.actors[0].logits(states, None, p.config)
 
 
 def test_segments_carry_each_steps_next_commands_across_segment_ends_and_none_past_the_episode():
@@ -87,7 +93,7 @@ def test_acting_averages_what_the_last_chunk_steps_predicted_for_this_one():
     p = _policy(chunk=3, chunk_decay=decay)
     xs = torch.rand(6, 2, 7)  # 6 steps, 2 lanes
     ref = _policy(chunk=3)  # the same weights
-    probs = [head_log_probs(ref.step_logits(x).view(2, 3, C), NVEC).exp() for x in xs]  # (2, 3, C) per step
+    probs = [head_log_probs(_step_logits(ref, x).view(2, 3, C), NVEC).exp() for x in xs]  # (2, 3, C) per step
     p.reset()
     for t, x in enumerate(xs):
         got = p.select_action({"observation.state": x})
@@ -99,7 +105,7 @@ def test_acting_averages_what_the_last_chunk_steps_predicted_for_this_one():
     p.config.chunk_ensemble = False  # an acting field: each step on its current head alone
     p.reset()
     for x in xs:
-        assert torch.equal(p.select_action({"observation.state": x}), argmax_commands(ref.step_logits(x)[:, :C], NVEC))
+        assert torch.equal(p.select_action({"observation.state": x}), argmax_commands(_step_logits(ref, x)[:, :C], NVEC))
     assert {"chunk_ensemble", "chunk_decay"} <= set(ACTING_FIELDS)
 
 
@@ -109,7 +115,7 @@ def test_one_step_cache_equals_the_full_forward_and_folders_round_trip(tmp_path)
     x = torch.rand(2, 12, 7)
     full, _ = p.model(x)
     assert full.shape == (2, 12, 4 * C)
-    steps = torch.stack([p.step_logits(x[:, t]) for t in range(12)], 1)
+    steps = torch.stack([_step_logits(p, x[:, t]) for t in range(12)], 1)
     torch.testing.assert_close(steps, full, atol=1e-5, rtol=0)
     p.save_pretrained(tmp_path / "chunk")
     q = TXLPolicy.from_pretrained(tmp_path / "chunk").eval()
@@ -124,7 +130,6 @@ def test_one_step_cache_equals_the_full_forward_and_folders_round_trip(tmp_path)
 @pytest.mark.parametrize("kw, match", [
     ({"chunk": 0}, "policy.chunk=0"),
     ({"chunk": 2.5}, "policy.chunk=2.5"),
-    ({"chunk": 3, "action_head": "autoregressive"}, "allowed only with 'factorised'"),
     ({"chunk_ensemble": "yes"}, "policy.chunk_ensemble"),
     ({"chunk_decay": float("inf")}, "policy.chunk_decay"),
 ])

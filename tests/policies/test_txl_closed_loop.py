@@ -1,4 +1,5 @@
-"""The closed-loop helper: a policy folder alone drives the simulator from raw sensor readings."""
+"""The closed-loop helper: a policy folder alone drives the simulator from raw sensor readings (the TXL
+controllers of `policies.txl.controller` through `armdata.eval`'s loop), and drives DAgger builds."""
 
 from __future__ import annotations
 
@@ -7,7 +8,8 @@ import json
 import numpy as np
 import pytest
 
-from policies.txl.closed_loop import evaluate_closed_loop, held_out_seeds, policy_env_config, training_seeds
+from armdata.eval import held_out_seeds, policy_env_config, training_seeds
+from policies.txl.closed_loop import evaluate_closed_loop
 
 
 def test_policy_folder_drives_the_env_on_held_out_seeds(armdata_dataset, trained_policy):
@@ -69,7 +71,7 @@ def test_dagger_build_is_driven_by_the_policy_and_labelled_by_the_expert(trained
     from armdata.cli import main as armdata_main
     from armdata.dataset.recipe import parse_recipe
     from armdata.rollout import run_expert_episode
-    from policies.txl.closed_loop import TXLController
+    from policies.txl.controller import TXLController
 
     recipe, root = str(Path(__file__).resolve().parents[2] / "recipes/grasp.yaml"), tmp_path / "dagger"
     args = ["--episodes=2", "--workers=1", "--env.task.max_seconds=1.5", "--dagger.expert_prob=0.25"]
@@ -101,7 +103,7 @@ def test_self_imitation_build_keeps_the_shielded_policys_own_commands(path_plann
     from armdata.cli import main as armdata_main
     from armdata.dataset.recipe import parse_recipe
     from armdata.rollout import run_expert_episode
-    from policies.txl.closed_loop import TXLController
+    from policies.txl.controller import TXLController
 
     recipe = str(Path(__file__).resolve().parents[2] / "recipes/path_planning.yaml")
     args = ["--episodes=2", "--workers=1", "--env.task.max_seconds=1.5", "--dagger.expert_prob=0",
@@ -138,7 +140,7 @@ def test_a_shielded_teacher_labels_the_states_its_unshielded_self_drives_into(pa
     from armdata.cli import main as armdata_main
     from armdata.dataset.recipe import parse_recipe
     from armdata.rollout import run_expert_episode
-    from policies.txl.closed_loop import TXLController
+    from policies.txl.controller import TXLController
 
     recipe = str(Path(__file__).resolve().parents[2] / "recipes/path_planning.yaml")
     # a 0.5 m margin: the shield searches on every step, so its labels differ from what the driver ran

@@ -16,7 +16,7 @@ from armdata.actions import ActionConfig, CommandCodec
 from armdata.errors import ConfigError
 from policies.txl import TXLPolicy
 from policies.txl.closed_loop import EnsembleController, TXLController, acting_config, policy_env_config
-from policies.txl.modeling_txl import argmax_commands
+from policies.txl.heads import argmax_commands
 
 DELTAS = np.array(CommandCodec(ActionConfig()).deltas)  # (11,) rad, ascending, the env's bins
 K = len(DELTAS)
@@ -80,8 +80,6 @@ def test_a_sure_step_decodes_as_its_argmax_and_reset_forgets_the_residual():
 def test_decode_is_checked_saved_and_set_for_acting(tmp_path):
     with pytest.raises(ConfigError, match=r"policy.decode.*'sample'.*argmax.*expected"):
         tiny_policy_config(decode="sample")
-    with pytest.raises(ConfigError, match="policy.decode.*factorised"):
-        tiny_policy_config(decode="expected", action_head="autoregressive")
     assert tiny_policy_config().decode == "argmax"
     policy = _policy()
     with pytest.raises(ConfigError, match="command_deltas of the 11 bins"):

@@ -22,7 +22,7 @@ from policies.txl.closed_loop import (
     policy_env_config,
     training_seeds,
 )
-from policies.txl.modeling_txl import argmax_commands, head_log_probs
+from policies.txl.heads import argmax_commands, head_log_probs
 
 
 def perturbed_copy(src, dst, seed: int = 1, scale: float = 0.3):
@@ -73,7 +73,8 @@ def test_ensemble_command_is_the_argmax_of_the_members_mean_probabilities(path_p
             pa = head_log_probs(ma.policy.step_scores(ba), nvec).exp()
             pb = head_log_probs(mb.policy.step_scores(bb), nvec).exp()
             mean = ((pa + pb) / 2).log()
-            want = ma.policy.shielded_commands(ba[OBS_STATE], mean) if shield else argmax_commands(mean, nvec)
+            want = (ma.policy.collision_shield(ba[OBS_STATE], mean, ma.policy.config) if shield
+                    else argmax_commands(mean, nvec))
             assert np.array_equal(cmd, ma.post(want)[0].numpy())
             differs += not torch.equal(argmax_commands(pa, nvec), argmax_commands(pb, nvec))
             steps += 1

@@ -120,8 +120,6 @@ def test_joining_misfits_is_refused_by_name(path_planning_policy, policy_dir, tm
 def test_an_ensemble_does_not_train(path_planning_policy, tmp_path):
     with pytest.raises(ConfigError, match="policy.ensemble=0 is invalid"):
         tiny_policy_config(ensemble=0)
-    with pytest.raises(ConfigError, match="needs 'factorised'"):
-        tiny_policy_config(ensemble=2, action_head="autoregressive")
     policy = TXLPolicy(tiny_policy_config(ensemble=2))
     states, actions = torch.rand(2, 5, 7), torch.zeros(2, 5, 7, dtype=torch.long)
     with pytest.raises(ConfigError, match="join them with `armdata ensemble`"):

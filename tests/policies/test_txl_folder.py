@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import json
+import logging
 
 import numpy as np
 import pytest
 import torch
-from policy_helpers import copy_folder, synthetic_episodes, tiny_policy_config
+from policy_helpers import REPO, copy_folder, synthetic_episodes, tiny_policy_config
 
 from armdata.cleaning import CleaningStats, OnlineCleaner
 from armdata.constants import OBS_SENSORS, OBS_STATE
@@ -158,6 +159,76 @@ def test_invalid_config_value_is_named(policy_dir, tmp_path):
     (d / "config.json").write_text(json.dumps(cfg))
     with pytest.raises(PolicyFolderError, match="policy.gating='highway'"):
         TXLPolicy.from_pretrained(d)
+
+
+def _with_config_keys(policy_dir, dst, **keys):
+    """A copy of the folder whose config.json also holds `keys` (as a folder saved before an option was removed)."""
+    d = copy_folder(policy_dir, dst)
+    cfg = json.loads((d / "config.json").read_text())
+    cfg.update(keys)
+    (d / "config.json").write_text(json.dumps(cfg))
+    return d
+
+
+def test_removed_options_at_their_old_defaults_are_dropped_with_a_log_line(policy_dir, tmp_path, caplog):
+    """A folder saved before options were removed holds their keys at the values that meant "off": it loads (both
+    loaders), says so once per key, and acts exactly as the folder without them."""
+    from policies.txl.configuration_txl import REMOVED_FIELDS
+
+    old = _with_config_keys(policy_dir, tmp_path / "old", action_head="factorised", kin_frame="world")
+    assert REMOVED_FIELDS["action_head"] == "factorised" and REMOVED_FIELDS["kin_frame"] == "world"
+    with caplog.at_level(logging.INFO, logger="policies.txl"):
+        policy, pre, post = load_policy_folder(old)
+    dropped = [r.getMessage() for r in caplog.records if "dropping" in r.getMessage()]
+    assert any("policy.action_head='factorised'" in m for m in dropped), dropped
+    assert any("policy.kin_frame='world'" in m for m in dropped), dropped
+    caplog.clear()
+    with caplog.at_level(logging.INFO, logger="policies.txl"):
+        hub = TXLPolicy.from_pretrained(old)
+    assert any("action_head" in r.getMessage() for r in caplog.records)
+    ref, ref_pre, ref_post = load_policy_folder(policy_dir)
+    for name, v in vars(ref.config).items():
+        if name != "pretrained_path":
+            assert getattr(policy.config, name) == v, name
+    raw = _raw_episode()
+    for p in (policy, hub, ref):
+        p.reset()
+    pre.reset()
+    ref_pre.reset()
+    for t in range(len(raw)):
+        want = ref_post(ref.select_action(ref_pre({OBS_SENSORS: torch.from_numpy(raw[t])})))
+        got = post(policy.select_action(pre({OBS_SENSORS: torch.from_numpy(raw[t])})))
+        assert torch.equal(got, want)
+    x = torch.rand(2, 10, 7)
+    with torch.no_grad():
+        torch.testing.assert_close(hub.model(x)[0], ref.model(x)[0], rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("key, value", [("action_head", "autoregressive"), ("kin_capsules", True)])
+def test_a_removed_option_that_was_on_is_refused_by_name(policy_dir, tmp_path, key, value):
+    old = _with_config_keys(policy_dir, tmp_path / "old", **{key: value})
+    says = rf"policy\.{key}={value!r} is an option that no longer exists"
+    with pytest.raises(PolicyFolderError, match=says):
+        load_policy_folder(old)
+    with pytest.raises(PolicyFolderError, match=says):
+        TXLPolicy.from_pretrained(old)
+    with pytest.raises(PolicyFolderError, match=says):
+        load_config(old)
+
+
+def test_pretrain_refuses_a_bad_combination_before_reading_any_data(tmp_path, capsys):
+    """policy.shield without policy.kinematics: refused when the recipe is parsed, before the (here missing)
+    dataset is opened, and nothing is written."""
+    from armdata.cli import main as armdata_main
+
+    out = tmp_path / "o"
+    rc = armdata_main(["pretrain", str(REPO / "recipes/pretrain_grasp.yaml"), f"--dataset={tmp_path / 'nothing'}",
+                       f"--output={out}", "--policy.shield=true"])
+    err = capsys.readouterr().err
+    assert rc != 0
+    assert "policy.shield" in err and "policy.kinematics" in err, err
+    assert "is not an armdata dataset" not in err and "nothing" not in err, err
+    assert not out.exists()
 
 
 def test_lerobot_discovers_the_policy_through_discover_packages_path(policy_dir):

@@ -1,8 +1,7 @@
-"""policy.mirror and `armdata pretrain --mirror_augment`: the scene reflected in the base's x-z plane. The simulated
-arm is its own mirror image under the joint signs `mirror_signs` finds; a policy's mirrored states are what the
-cleaning makes of the reflected readings; acting with the mirror view is the mean of the two views' probabilities
-and makes the policy act on a mirrored scene as the mirror image of how it acts on the scene; training on mirror
-images flips a seeded half of the episodes; and what cannot be mirrored is refused by name."""
+"""policy.mirror: the scene reflected in the base's x-z plane. The simulated arm is its own mirror image under the
+joint signs `mirror_signs` finds; a policy's mirrored states are what the cleaning makes of the reflected readings;
+acting with the mirror view is the mean of the two views' probabilities and makes the policy act on a mirrored
+scene as the mirror image of how it acts on the scene; and what cannot be mirrored is refused by name."""
 
 from __future__ import annotations
 
@@ -13,19 +12,18 @@ import mujoco
 import numpy as np
 import pytest
 import torch
-from policy_helpers import REPO, TINY_TRAINING
 
-from armdata.cli import main as armdata_main
 from armdata.constants import OBS_STATE
 from armdata.errors import ConfigError
+from armdata.eval import policy_env_config
 from armdata.sim.dh import TABLES, mirror_signs
 from armdata.sim.physics import ArmPhysics
 from armdata.sim.scene import SceneSpec
-from policies.txl.closed_loop import TXLController, policy_env_config
 from policies.txl.configuration_txl import mirror_signs_from_names
-from policies.txl.modeling_txl import TXLPolicy, head_log_probs
+from policies.txl.controller import TXLController
+from policies.txl.heads import head_log_probs
+from policies.txl.modeling_txl import TXLPolicy
 from policies.txl.processor_txl import CleanSensorsProcessorStep
-from policies.txl.train import mirrored_episodes
 
 REFLECT = np.array([1.0, -1.0, 1.0])
 
@@ -80,7 +78,7 @@ def test_mirror_states_are_the_cleaning_of_the_reflected_readings(path_planning_
         x = ctrl.pre(ctrl.observation(obs))[OBS_STATE]
         ctrl.pre.reset()
         want = ctrl.pre(ctrl.observation(obs * raw_signs))[OBS_STATE]
-        got = ctrl.policy.mirror_states(x)
+        got = ctrl.policy.mirror_view.states(x, cfg)
         # the cleaning clips a reading beyond its dataset's range (3 episodes here; mean +- k sigma, then [0, 1]):
         # compare where neither reading was
         r, r_ref = obs[stats.keep], (obs * raw_signs)[stats.keep]
@@ -90,10 +88,10 @@ def test_mirror_states_are_the_cleaning_of_the_reflected_readings(path_planning_
         assert int((inside & (torch.tensor(cfg.mirror_signs) < 0)).sum()) >= 3  # mirrored channels among them
         assert not torch.allclose(got, x, atol=1e-3)
         kept = (got > 0) & (got < 1)  # (and where the reflection stayed within the range, twice is none)
-        assert torch.allclose(ctrl.policy.mirror_states(got)[kept], x[kept], atol=1e-5)
+        assert torch.allclose(ctrl.policy.mirror_view.states(got, cfg)[kept], x[kept], atol=1e-5)
     env.close()
     bins = torch.tensor([[0, 1, 2, 3, 4, 10, 1]])
-    assert ctrl.policy.mirror_bins(bins).tolist() == [[10, 1, 2, 7, 4, 0, 1]]
+    assert ctrl.policy.mirror_view.bins(bins, cfg).tolist() == [[10, 1, 2, 7, 4, 0, 1]]
 
 
 def _acting(folder, **fields):
@@ -116,12 +114,12 @@ def test_mirror_acts_on_the_mean_of_both_views_and_acts_mirrored_on_a_mirrored_s
     mirror_b = copy.deepcopy(mirror)
     plain, plain_m = _acting(path_planning_policy, mirror=False), _acting(path_planning_policy, mirror=False)
     plain_b = copy.deepcopy(plain)
-    nvec, cols = mirror.config.action_nvec, mirror.mirror_columns()
+    nvec, cols = mirror.config.action_nvec, mirror.mirror_view.columns(mirror.config, "cpu")
     states = torch.rand(12, mirror.config.state_dim, generator=torch.Generator().manual_seed(0))
     not_equivariant = 0.0
     for t in range(len(states)):  # step after step: each view keeps its own memory and chunk votes
         x = states[t:t + 1]
-        xm = mirror.mirror_states(x)
+        xm = mirror.mirror_view.states(x, mirror.config)
         got = mirror.step_scores({OBS_STATE: x})
         # the rule written out, on two one-view copies: one fed the scene, one its mirror image
         p = head_log_probs(plain.step_scores({OBS_STATE: x}), nvec).exp()
@@ -156,41 +154,3 @@ def test_mirror_refuses_what_it_cannot_reflect(path_planning_policy):
     (bad / "config.json").write_text(json.dumps(cfg))
     with pytest.raises(ConfigError, match="mirror_signs"):
         TXLController(bad, overrides={"mirror": True})
-
-
-def test_mirror_augment_trains_on_a_seeded_half_of_mirror_images(path_planning_dataset, path_planning_policy,
-                                                                   tmp_path):
-    from policies.txl.data import load_datasets
-
-    policy = TXLPolicy.from_pretrained(path_planning_policy)
-    _, per_ds = load_datasets([path_planning_dataset])
-    eps = per_ds[0] * 4  # 12 episodes: some flipped in every epoch
-    a, again, other = (mirrored_episodes(policy, eps, 0, 0), mirrored_episodes(policy, eps, 0, 0),
-                       mirrored_episodes(policy, eps, 0, 1))
-    flipped = [x is not e for x, e in zip(a, eps)]
-    assert 0 < sum(flipped) < len(eps)
-    assert flipped == [x is not e for x, e in zip(again, eps)]  # seeded per (seed, epoch)
-    assert flipped != [x is not e for x, e in zip(other, eps)]
-    for x, e, f in zip(a, eps, flipped):
-        if f:
-            assert np.allclose(x.states, policy.mirror_states(torch.from_numpy(e.states)).numpy())
-            assert np.array_equal(x.actions, policy.mirror_bins(torch.from_numpy(e.actions)).numpy())
-            assert not np.allclose(x.states, e.states)
-    # a run with it trains other weights than one without, from the same seed
-    outs = {}
-    for flag in ("true", "false"):
-        out = tmp_path / f"aug_{flag}"
-        assert armdata_main(["pretrain", str(REPO / "recipes/pretrain_path_planning.yaml"), f"--dataset={path_planning_dataset}",
-                             "--epochs=1", f"--output={out}", *TINY_TRAINING, "--policy.set_dim=8",
-                             f"--mirror_augment={flag}"]) == 0
-        outs[flag] = TXLPolicy.from_pretrained(out).state_dict()
-    assert any(not torch.equal(v, outs["false"][k]) for k, v in outs["true"].items())
-
-
-def test_mirror_augment_needs_a_dataset_it_can_reflect(synthetic_dataset, tmp_path, capsys):
-    # the synthetic dataset names no arm: nothing says how its channels reflect
-    assert armdata_main(["pretrain", str(REPO / "recipes/pretrain_grasp.yaml"), f"--dataset={synthetic_dataset}",
-                         "--epochs=1", f"--output={tmp_path / 'p'}", *TINY_TRAINING, "--mirror_augment=true"]) == 1
-    assert "mirror_augment is invalid for this dataset: its meta/armdata.json names no known arm" in \
-        capsys.readouterr().err
-    assert not (tmp_path / "p").exists()

@@ -11,9 +11,8 @@ import math
 
 import pytest
 import torch
-from policy_helpers import REPO, TINY_TRAINING, tiny_policy_config
+from policy_helpers import tiny_policy_config
 
-from armdata.cli import main as armdata_main
 from armdata.errors import ConfigError
 from policies.txl import TXLPolicy
 from policies.txl.train import grown_mixture
@@ -24,6 +23,11 @@ NVEC = [11] * 6 + [2]
 def _policy(mixture=1, chunk=3, seed=0, **kw):
     torch.manual_seed(seed)
     return TXLPolicy(tiny_policy_config(chunk=chunk, mem_len=0, mixture=mixture, **kw)).eval()
+
+
+def _step(p, states):
+    """One acting step of the policy's network (its cached memory) -> the likeliest component's logits."""
+    return p.actors[0].logits(states, None, p.config)
 
 
 def _batch(seed=0, B=3, T=6, chunk=3):
@@ -44,14 +48,6 @@ def test_config_checks_and_refusals_name_the_field():
     for bad in (0, -2, 1.5, True):
         with pytest.raises(ConfigError, match="policy.mixture"):
             tiny_policy_config(mixture=bad)
-    with pytest.raises(ConfigError, match="mixture=2 is invalid with policy.action_head='autoregressive'"):
-        tiny_policy_config(mixture=2, action_head="autoregressive")
-    p = _policy(mixture=2).train()
-    states, actions, later, ok, valid = _batch()
-    with pytest.raises(ConfigError, match="avoid_weight"):
-        p.forward_segment(states, actions, valid, None, ahead=(later, ok), veto_weight=1.0)
-    with pytest.raises(ConfigError, match="per-head loss weights"):
-        p.forward_segment(states, actions, valid, None, weight=torch.ones(3, 6, 7), ahead=(later, ok))
 
 
 def test_identical_components_give_the_one_heads_likelihood_and_commands():
@@ -63,13 +59,13 @@ def test_identical_components_give_the_one_heads_likelihood_and_commands():
     lm, _ = mix.model(states)
     assert lm.shape[-1] == 3 * lo.shape[-1] + 3
     # validation (eval, no later commands): the current command's NLL, the factorised sum of per-head CE
-    l1, h1 = one.chunk_loss(lo, actions, valid, None, None)
-    l3, h3 = mix.chunk_loss(lm, actions, valid, None, None)
+    l1, h1 = one.loss(lo, actions, valid, None)
+    l3, h3 = mix.loss(lm, actions, valid, None)
     assert torch.allclose(l1, l3, atol=1e-5) and torch.allclose(h1, h3, atol=1e-5)
     assert torch.allclose(h3.sum(), l3, atol=1e-5)
     # training: per step, the current command plus the mean over the later ones that exist
     mix.train()
-    lt, _ = mix.chunk_loss(lm, actions, valid, None, (later, ok))
+    lt, _ = mix.loss(lm, actions, valid, (later, ok))
     logp = torch.log_softmax(lo.unflatten(-1, (3, 6 * 11 + 2))[..., :66].unflatten(-1, (6, 11)), -1)
     lg = torch.log_softmax(lo.unflatten(-1, (3, 68))[..., 66:], -1)
     def ll(b, t, k, cmd):  # log-likelihood of command cmd at chunk offset k of step (b, t), one head's model
@@ -87,7 +83,7 @@ def test_identical_components_give_the_one_heads_likelihood_and_commands():
     one.reset(), mix.reset()
     for _ in range(4):
         s = torch.rand(2, 7)
-        assert torch.allclose(one.step_logits(s), mix.step_logits(s), atol=1e-6)
+        assert torch.allclose(_step(one, s), _step(mix, s), atol=1e-6)
 
 
 def test_the_mixture_learns_two_whole_modes_that_one_factorised_head_spreads():
@@ -114,7 +110,7 @@ def test_the_mixture_learns_two_whole_modes_that_one_factorised_head_spreads():
         actions = torch.where(up, 8, 2).expand(B, T, 7).clone()
         actions[..., 6] = 0
         logits, _ = p.model(states)
-        nll[M] = p.chunk_loss(logits, actions, None, None, None)[0].item()
+        nll[M] = p.loss(logits, actions, None, None)[0].item()
     assert nll[1] > 6 * math.log(2) - 0.05  # the factorised bound
     assert nll[2] < math.log(2) + 0.3  # near the coin's entropy
     # and it acts on one whole mode: all six joints up or all down, never a mix
@@ -132,7 +128,7 @@ def test_a_mixture_folder_round_trips_and_a_one_head_folder_seeds_it(tmp_path):
     back = TXLPolicy.from_pretrained(tmp_path / "mix").eval()
     s = torch.rand(2, 7)
     mix.reset(), back.reset()
-    assert torch.equal(mix.step_logits(s), back.step_logits(s))
+    assert torch.equal(_step(mix, s), _step(back, s))
 
     one = _policy(mixture=1, seed=3)
     one.save_pretrained(tmp_path / "one")
@@ -151,11 +147,3 @@ def test_a_mixture_folder_round_trips_and_a_one_head_folder_seeds_it(tmp_path):
     cfg.mixture = 3
     with pytest.raises(ConfigError, match="mixture: folder 4, recipe 3"):
         init_weights(TXLPolicy(cfg), tmp_path / "four")
-
-
-def test_pretrain_refuses_loss_weights_with_a_mixture_before_reading_any_data(synthetic_dataset, tmp_path, capsys):
-    assert armdata_main(["pretrain", str(REPO / "recipes/pretrain_grasp.yaml"), f"--dataset={synthetic_dataset}",
-                         "--epochs=1", f"--output={tmp_path / 'p'}", *TINY_TRAINING, "--policy.mixture=2",
-                         "--change_weight=3"]) == 1
-    assert "policy.mixture=2 is invalid with {'change_weight': 3.0}" in capsys.readouterr().err
-    assert not (tmp_path / "p").exists()

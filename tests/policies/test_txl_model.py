@@ -8,7 +8,10 @@ from policy_helpers import tiny_policy_config
 
 from armdata.constants import OBS_STATE
 from policies.txl import TXLPolicy
-from policies.txl.modeling_txl import TXLMemory, TXLStepper, argmax_commands, rel_shift, txl_cross_entropy
+from policies.txl.heads import argmax_commands
+from policies.txl.losses import txl_cross_entropy
+from policies.txl.network import TXLMemory, rel_shift
+from policies.txl.stepper import TXLStepper
 
 GATINGS = ["residual", "gru"]
 
@@ -16,6 +19,11 @@ GATINGS = ["residual", "gru"]
 def _policy(seed: int = 0, **kw) -> TXLPolicy:
     torch.manual_seed(seed)
     return TXLPolicy(tiny_policy_config(**kw)).eval()
+
+
+def _step_logits(p: TXLPolicy, states: torch.Tensor) -> torch.Tensor:
+    """One acting step of the policy's network (its cached memory) -> logits."""
+    return p.actors[0].logits(states, None, p.config)
 
 
 def test_rel_shift_aligns_each_query_with_its_relative_distance():
@@ -37,10 +45,10 @@ def test_select_action_step_by_step_matches_full_sequence_forward(gating):
     with torch.no_grad():
         full, _ = p.model(x)
     p.reset()
-    steps = torch.stack([p.step_logits(x[:, t]) for t in range(x.size(1))], 1)
+    steps = torch.stack([_step_logits(p, x[:, t]) for t in range(x.size(1))], 1)
     assert (steps - full).abs().max().item() < 1e-5
     p.reset()  # reset clears the memory: the first steps again
-    torch.testing.assert_close(p.step_logits(x[:, 0]), full[:, 0], atol=1e-5, rtol=0)
+    torch.testing.assert_close(_step_logits(p, x[:, 0]), full[:, 0], atol=1e-5, rtol=0)
 
 
 @pytest.mark.parametrize("gating,mem_len", [(g, 6) for g in GATINGS] + [("residual", 0)])
@@ -65,13 +73,12 @@ def test_stepper_with_short_memory_matches_transformer_xl_recurrence(gating, mem
         torch.testing.assert_close(seg, alone, atol=1e-5, rtol=0)
 
 
-@pytest.mark.parametrize("sdpa", [True, False])
-def test_stepper_attention_kernels_agree(sdpa):
+def test_stepper_with_a_full_window_matches_the_full_forward():
     p = _policy(mem_len=32)
     x = torch.rand(1, 40, 7)
     with torch.no_grad():
         full, _ = p.model(x[:, :33])
-        st = TXLStepper(p.model, 1, sdpa=sdpa)
+        st = TXLStepper(p.model, 1)
         out = torch.stack([st.step(x[:, t]) for t in range(33)], 1)
     assert (out - full).abs().max().item() < 1e-5
 
@@ -143,28 +150,6 @@ def test_cross_entropy_is_the_sum_over_heads_of_the_mean_nll_over_valid_steps():
         txl_cross_entropy(logits, target, [3, 3, 3], valid)
 
 
-def test_weighted_cross_entropy_is_each_heads_weighted_mean_and_reports_the_plain_one():
-    nvec = [3, 3, 2]
-    logits = torch.randn(2, 5, sum(nvec))
-    target = torch.stack([torch.randint(0, k, (2, 5)) for k in nvec], -1)
-    valid = torch.tensor([[1, 1, 1, 1, 0], [1, 1, 1, 0, 0]], dtype=torch.bool)
-    plain, plain_heads = txl_cross_entropy(logits, target, nvec, valid)
-    ones, ones_heads = txl_cross_entropy(logits, target, nvec, valid, torch.ones(2, 5, 3))
-    torch.testing.assert_close(ones, plain)
-    # 0/1 weights: each head's loss is its mean over the selected steps only; the reported per-head CE is plain
-    w = (torch.rand(2, 5, 3) > 0.5).float()
-    w[0, 0] = 1.0  # every head selects at least one valid step
-    loss, heads = txl_cross_entropy(logits, target, nvec, valid, w)
-    torch.testing.assert_close(heads, plain_heads)
-    ref, off = [], 0
-    for h, k in enumerate(nvec):
-        nll = -torch.log_softmax(logits[..., off:off + k], -1).gather(-1, target[..., h:h + 1])[..., 0]
-        sel = valid & (w[..., h] > 0)
-        ref.append(nll[sel].mean())
-        off += k
-    torch.testing.assert_close(loss, torch.stack(ref).sum())
-
-
 def test_select_action_returns_int64_bins_in_range_and_argmax_matches_logits():
     p = _policy()
     x = torch.rand(4, 7)
@@ -172,7 +157,7 @@ def test_select_action_returns_int64_bins_in_range_and_argmax_matches_logits():
     assert a.dtype == torch.int64 and a.shape == (4, 7)
     assert (a[:, :6] < 11).all() and (a[:, 6] < 2).all() and (a >= 0).all()
     p.reset()
-    logits = p.step_logits(x)
+    logits = _step_logits(p, x)
     torch.testing.assert_close(argmax_commands(logits, p.config.action_nvec), a)
     with pytest.raises(ValueError, match="one observation per lane"):
         p.select_action({OBS_STATE: torch.rand(2, 3, 7)})
@@ -181,11 +166,11 @@ def test_select_action_returns_int64_bins_in_range_and_argmax_matches_logits():
 def test_reset_rebuilds_cached_weights_after_training():
     p = _policy()
     x = torch.rand(1, 7)
-    before = p.step_logits(x)
+    before = _step_logits(p, x)
     with torch.no_grad():
         p.model.head.bias.add_(1.0)  # an in-place weight change, as an optimizer step makes
     p.reset()
-    after = p.step_logits(x)
+    after = _step_logits(p, x)
     torch.testing.assert_close(after, before + 1.0, atol=1e-5, rtol=0)
 
 

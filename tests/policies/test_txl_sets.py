@@ -11,7 +11,7 @@ from policy_helpers import REPO, TINY_TRAINING, tiny_policy_config
 from armdata.errors import ConfigError
 from policies.txl import TXLPolicy
 from policies.txl.configuration_txl import set_index_from_names
-from policies.txl.modeling_txl import SetEncoder
+from policies.txl.encoders import SetEncoder
 
 # a PathPlanning-like state: goal, three obstacle slots, start (the channel names armdata's env writes)
 NAMES = ([f"goal_pos.{a}" for a in "xyz"] + [f"obstacle{k}.{a}" for k in range(3) for a in "xyzr"]
@@ -54,7 +54,7 @@ def test_one_step_cache_equals_the_full_forward_with_sets(mem_len):
     with torch.no_grad():
         full = p.model(x)[0] if mem_len else torch.cat([p.model(x[:, t:t + 1])[0] for t in range(40)], 1)
     p.reset()
-    steps = torch.stack([p.step_logits(x[:, t]) for t in range(40)], 1)
+    steps = torch.stack([p.actors[0].logits(x[:, t], None, p.config) for t in range(40)], 1)
     assert (steps - full).abs().max().item() < 1e-5
 
 

@@ -19,11 +19,17 @@ from armdata.sim.physics import ArmPhysics
 from armdata.sim.scene import JOINT_RANGE_DEG, SceneSpec
 from policies.txl import TXLPolicy
 from policies.txl.closed_loop import acting_config, evaluate_closed_loop, held_out_seeds, policy_env_config
-from policies.txl.modeling_txl import ArmCapsules, ArmKinematics, argmax_commands
+from policies.txl.heads import argmax_commands
+from policies.txl.kinematics import ArmCapsules, ArmKinematics
 
 DELTAS = [float(x) for x in CommandCodec(ActionConfig()).deltas]
 SHIELD = dict(shield=True, command_deltas=DELTAS, shield_margin=0.01, shield_topk=3)
 LOW, HIGH = np.deg2rad(np.array(JOINT_RANGE_DEG, dtype=np.float32)).T  # the env clips joint targets to these
+
+
+def _shielded(policy: TXLPolicy, states: torch.Tensor, logits: torch.Tensor) -> torch.Tensor:
+    """The policy's collision shield on the greedy command of `logits` (with its history)."""
+    return policy.collision_shield(states, logits, policy.config)
 
 
 def _next(q, bins):
@@ -88,7 +94,7 @@ def test_shield_keeps_the_greedy_command_with_room_and_is_off_by_default():
     state = _scene(np.array([0.0, 1.8, -0.9, 0.0, 0.9, 0.0]), [(0.2, 0.6, 0.3, 0.05)])  # far to the side
     logits = torch.randn(1, 6 * 11 + 2)
     assert float(_room(policy, state, argmax_commands(logits, policy.config.action_nvec)[:, :6])) > 0.1
-    assert torch.equal(policy.shielded_commands(state, logits), argmax_commands(logits, policy.config.action_nvec))
+    assert torch.equal(_shielded(policy, state, logits), argmax_commands(logits, policy.config.action_nvec))
     assert TXLPolicy(_config()).config.shield is False
 
 
@@ -145,7 +151,7 @@ def test_shield_takes_the_most_likely_command_with_room_or_else_the_most_room(ra
     state = _scene(q, obstacles)
     greedy = argmax_commands(logits, policy.config.action_nvec)
     assert float(_room(policy, state, greedy[:, :6])) < 0.01  # the greedy command would come too close
-    chosen = policy.shielded_commands(state, logits)
+    chosen = _shielded(policy, state, logits)
     want, got_tier = _reference(policy, state, logits, [])
     assert got_tier == tier
     assert torch.equal(chosen[0, :6], want)
@@ -163,7 +169,7 @@ def test_shield_never_stands_still_in_front_of_an_obstacle_and_reset_forgets():
     for _ in range(40):
         state = _scene(q, obstacles)
         want, tier = _reference(policy, state, logits, history)
-        chosen = policy.shielded_commands(state, logits)[0, :6]
+        chosen = _shielded(policy, state, logits)[0, :6]
         assert torch.equal(chosen, want)
         tiers.append(tier)
         history.append(q.copy())
@@ -177,7 +183,7 @@ def test_shield_never_stands_still_in_front_of_an_obstacle_and_reset_forgets():
     fresh = TXLPolicy(_config(**SHIELD)).eval()
     fresh.load_state_dict(policy.state_dict())
     state = _scene(q, obstacles)
-    assert torch.equal(policy.shielded_commands(state, logits), fresh.shielded_commands(state, logits))
+    assert torch.equal(_shielded(policy, state, logits), _shielded(fresh, state, logits))
 
 
 def test_when_only_holding_still_keeps_the_margin_the_shield_moves_one_joint_out():
@@ -192,7 +198,7 @@ def test_when_only_holding_still_keeps_the_margin_the_shield_moves_one_joint_out
     logits[0, :66].view(6, 11)[:, 4:7] += 3.0  # every joint: hold or one bin either way
     logits[0, 11: 14] += 6.0  # joint 2: down, down, down
     logits[0, 11 + 7] += 4.0  # of the ways up, bin 7 is the most likely (4 against 3)
-    policy.shielded_commands(state, logits)  # builds the shield's constants
+    _shielded(policy, state, logits)  # builds the shield's constants
 
     class Room(torch.nn.Module):
         def forward(self, nxt, centres, radii, transforms=None):  # (B, M, 6) next targets -> (B, M): raise joint 2,
@@ -200,9 +206,9 @@ def test_when_only_holding_still_keeps_the_margin_the_shield_moves_one_joint_out
             d = nxt - torch.as_tensor(q, dtype=nxt.dtype)
             return torch.where((d[..., 1] > 1e-6) | (d.abs().amax(-1) < 1e-6), 1.0, -1.0)
 
-    policy._capsules = Room()
+    policy.collision_shield.capsules = Room()
     policy.reset()
-    chosen = policy.shielded_commands(state, logits)[0]
+    chosen = _shielded(policy, state, logits)[0]
     assert chosen[:6].tolist() == [5, 7, 5, 5, 5, 5]
 
 
@@ -218,7 +224,7 @@ def test_unstick_moves_a_policy_that_holds_still_and_is_off_by_default():
         policy = TXLPolicy(_config(**SHIELD, shield_unstick=unstick)).eval()
         q, history = q0.copy(), []
         for _ in range(5):
-            chosen = policy.shielded_commands(_scene(q, obstacles), logits)[0, :6]
+            chosen = _shielded(policy, _scene(q, obstacles), logits)[0, :6]
             if not unstick:
                 assert chosen.tolist() == [5] * 6
                 continue
@@ -246,7 +252,7 @@ def test_a_command_past_a_joint_limit_counts_as_holding_still():
     state = _scene(q, [(0.2, 0.6, 0.3, 0.05)])  # far to the side: the margin is kept whatever is chosen
     greedy = argmax_commands(logits, policy.config.action_nvec)
     assert greedy[0, 0] == 10 and np.abs(_next(q, greedy[0, :6].numpy()) - q).max() < 1e-6  # a no-op
-    chosen = policy.shielded_commands(state, logits)[0, :6].numpy()
+    chosen = _shielded(policy, state, logits)[0, :6].numpy()
     assert np.abs(_next(q, chosen) - q).max() > 1e-3
     lp = torch.log_softmax(logits[0, :66].view(6, 11), -1)
     fresh = [c for c in itertools.product(*[lp[j].topk(3).indices.tolist() for j in range(6)])
@@ -268,9 +274,9 @@ def test_shield_fresh_counts_a_turn_about_the_tcp_as_standing_still():
     tcp = lambda bins: kin.tcp(torch.tensor(_next(q, bins), dtype=torch.float32))  # noqa: E731
     assert float((tcp(greedy.numpy()) - tcp(np.full(6, 5))).norm()) < 1e-6  # the turn leaves the TCP in place
     loose = TXLPolicy(_config(**SHIELD, shield_unstick=True)).eval()
-    assert torch.equal(loose.shielded_commands(state, logits)[0, :6], greedy)
+    assert torch.equal(_shielded(loose, state, logits)[0, :6], greedy)
     strict = TXLPolicy(_config(**SHIELD, shield_unstick=True, shield_fresh=0.001)).eval()
-    chosen = strict.shielded_commands(state, logits)[0, :6].numpy()
+    chosen = _shielded(strict, state, logits)[0, :6].numpy()
     assert float((tcp(chosen) - tcp(np.full(6, 5))).norm()) >= 0.001
     lp = torch.log_softmax(logits[0, :66].view(6, 11), -1)
     fresh = [c for c in itertools.product(*[lp[j].topk(3).indices.tolist() for j in range(6)])
@@ -284,11 +290,11 @@ def test_shield_lanes_decide_as_one_lane_each():
     blocked, free = _scene(q, obstacles), _scene(q, [(0.2, 0.6, 0.3, 0.05)])
     hold = logits.clone()
     hold[0, :66].view(6, 11)[:, 5] += 20.0  # the free lane asks to hold still (not a stall without unstick)
-    both = policy.shielded_commands(torch.cat([blocked, free]), torch.cat([logits, hold]))
+    both = _shielded(policy, torch.cat([blocked, free]), torch.cat([logits, hold]))
     policy.reset()
-    one = policy.shielded_commands(blocked, logits)
+    one = _shielded(policy, blocked, logits)
     policy.reset()
-    other = policy.shielded_commands(free, hold)
+    other = _shielded(policy, free, hold)
     assert torch.equal(both, torch.cat([one, other]))
     assert other[0, :6].tolist() == [5] * 6 and not torch.equal(one, argmax_commands(logits, [11] * 6 + [2]))
 
@@ -302,16 +308,14 @@ def test_select_action_goes_through_the_shield_only_when_it_is_on():
     a_off = off.select_action({"observation.state": state})
     a_on = on.select_action({"observation.state": state})
     on.reset()
-    assert torch.equal(a_on, on.shielded_commands(state, on.step_logits(state)))
-    assert torch.equal(a_off, argmax_commands(off.step_logits(state), off.config.action_nvec))
+    assert torch.equal(a_on, _shielded(on, state, on.actors[0].logits(state, None, on.config)))
+    assert torch.equal(a_off, argmax_commands(off.actors[0].logits(state, None, off.config), off.config.action_nvec))
 
 
 def test_bad_shield_configs_are_named():
     with pytest.raises(ConfigError, match="kinematics"):
         TXLPolicy(_config(kinematics=False, kin_arm="", state_range=[], kin_joint_index=[], set_inputs=[],
                           set_index=[], set_fields=[], **SHIELD))
-    with pytest.raises(ConfigError, match="action_head"):
-        TXLPolicy(_config(action_head="autoregressive", **SHIELD))
     with pytest.raises(ConfigError, match="command_deltas"):
         TXLPolicy(_config(**{**SHIELD, "command_deltas": []}))
     with pytest.raises(ConfigError, match="shield_topk"):

@@ -132,48 +132,6 @@ def test_resume_gives_the_same_curve_as_an_uninterrupted_run(synthetic_dataset, 
     assert sorted(p.name for p in (tmp_path / "b/checkpoints").iterdir()) == ["epoch_001"]
 
 
-def test_weight_average_is_saved_validated_and_resumed(synthetic_dataset, tmp_path, monkeypatch):
-    """ema_decay: the output folder holds e_k = d e_(k-1) + (1 - d) w_k over the trained weights w_k of every step
-    (e_1 = w_1), validation scores it, and resuming continues both the weights and their average."""
-    from safetensors.torch import load_file
-    from torch.optim.swa_utils import AveragedModel
-
-    recipe = str(ROOT / "recipes/pretrain_grasp.yaml")
-    args = [f"--dataset={synthetic_dataset}", *TINY, "--val_fraction=0.2", "--ema_decay=0.8"]
-    seen = []
-    real = AveragedModel.update_parameters
-
-    def record(self, model):
-        seen.append(model.model.head.bias.detach().clone())
-        return real(self, model)
-
-    monkeypatch.setattr(AveragedModel, "update_parameters", record)
-    assert armdata_main(["pretrain", recipe, *args, "--epochs=1", f"--output={tmp_path / 'one'}"]) == 0
-    monkeypatch.setattr(AveragedModel, "update_parameters", real)
-    assert len(seen) > 3
-    expected = seen[0]
-    for w in seen[1:]:
-        expected = 0.8 * expected + 0.2 * w
-    saved = load_file(tmp_path / "one/model.safetensors")["model.head.bias"]
-    torch.testing.assert_close(saved, expected, atol=1e-6, rtol=0)
-    assert not torch.allclose(saved, seen[-1], atol=1e-4)  # the average, not the last weights
-    raw = load_file(tmp_path / "one/checkpoints/epoch_001/training_state/raw_model.safetensors")
-    torch.testing.assert_close(raw["model.head.bias"], seen[-1], atol=0, rtol=0)
-    from policies.txl import TXLPolicy
-
-    _, per = load_datasets([synthetic_dataset])
-    _, val = split_episodes(per, 0.2, seed=0)
-    va = run_epoch(TXLPolicy.from_pretrained(tmp_path / "one"), val, lanes=3, seg_len=8)
-    logged = json.loads((tmp_path / "one/training/history.json").read_text())[0]["val_loss"]
-    assert va["loss"] == pytest.approx(logged, rel=1e-5)
-
-    a, b = _uninterrupted_and_resumed(recipe, args, tmp_path)
-    assert [[h["train_loss"], h["val_loss"]] for h in a] == [[h["train_loss"], h["val_loss"]] for h in b]
-    for f in ("model.safetensors", "checkpoints/epoch_003/training_state/raw_model.safetensors"):
-        wa, wb = load_file(tmp_path / "a" / f), load_file(tmp_path / "b" / f)
-        assert all(torch.equal(wa[k], wb[k]) for k in wa), f
-
-
 def test_nan_loss_stops_training_with_a_clear_message(synthetic_dataset, tmp_path, monkeypatch, capsys):
     from policies.txl import TXLPolicy
 
@@ -199,77 +157,6 @@ def test_run_epoch_raises_on_infinite_weights(synthetic_dataset):
         p.model.head.bias.fill_(float("inf"))
     with pytest.raises(TrainingDivergedError, match="validation loss is nan"):
         run_epoch(p, per[0], lanes=2, seg_len=8)
-
-
-def test_change_points_and_change_weighted_training(synthetic_dataset, tmp_path, capsys):
-    from policies.txl.data import change_points
-    from policies.txl.train import pretrain
-
-    a = np.array([[5, 5], [5, 6], [5, 6], [4, 6]])
-    np.testing.assert_array_equal(change_points(a), [[1, 1], [0, 1], [0, 0], [1, 0]])
-    _, per = load_datasets([synthetic_dataset])
-    batches = list(iterate_segments(per[0], 2, 8, with_changes=True))
-    assert all(b.changes is not None and b.changes.shape == b.actions.shape for b in batches)
-    assert all(b.changes[b.reset & b.valid[:, 0], 0].all() for b in batches)  # an episode's first step is a decision
-    assert all(b.changes is None for b in iterate_segments(per[0], 2, 8))
-    # the weights change the gradient, not what is reported: with lr 0 (no update) both report the same loss
-    from policies.txl import TXLPolicy
-
-    p = TXLPolicy(tiny_policy_config(state_dim=7))
-    reported = []
-    for w in (1.0, 10.0):
-        torch.manual_seed(0)
-        opt = torch.optim.Adam(p.parameters(), lr=0.0)
-        reported.append(run_epoch(p, per[0], lanes=2, seg_len=8, optimizer=opt, change_weight=w)["loss"])
-    assert reported[0] == pytest.approx(reported[1], rel=1e-6)
-    args = [f"--dataset=[{synthetic_dataset}]", "--epochs=2", "--lr=0.003", f"--output={tmp_path / 'p'}", *TINY]
-    hist = pretrain(draccus.parse(PretrainConfig, config_path=str(ROOT / "recipes/pretrain_grasp.yaml"),
-                                  args=[*args, "--change_weight=10"]))
-    assert hist[-1]["train_loss"] < hist[0]["train_loss"] and all(np.isfinite(h["val_loss"]) for h in hist)
-    assert armdata_main(["pretrain", str(ROOT / "recipes/pretrain_grasp.yaml"), "--change_weight=0"]) == 2
-    assert "change_weight=0" in capsys.readouterr().err
-    assert armdata_main(["pretrain", str(ROOT / "recipes/pretrain_grasp.yaml"), "--clearance_near=0"]) == 2
-    assert "clearance_near=0" in capsys.readouterr().err
-    # the clearance needs the arm and the obstacles: a Grasp recipe's policy has neither
-    assert armdata_main(["pretrain", str(ROOT / "recipes/pretrain_grasp.yaml"), *args, "--clearance_weight=5"]) == 1
-    assert "clearance_weight=5" in (err := capsys.readouterr().err) and "policy.kinematics=true" in err
-
-
-def test_start_weighted_training(synthetic_dataset, capsys):
-    """`SegmentBatch.steps` is each step's index in its episode; `start_weight` weights the first `start_steps`
-    steps of every episode: it changes an update, not the reported loss, and with `start_steps` past every episode's
-    end it weights every step alike (the loss is each head's weighted mean: the same update as without it)."""
-    from policies.txl import TXLPolicy
-
-    _, per = load_datasets([synthetic_dataset])
-    lengths = {len(e) for e in per[0]}
-    for b in iterate_segments(per[0], 2, 8):
-        for lane in range(len(b.reset)):
-            n = int(b.valid[lane].sum())
-            if n:
-                assert (np.diff(b.steps[lane, :n]) == 1).all() and b.steps[lane, n - 1] < max(lengths)
-                assert (b.steps[lane, 0] == 0) == bool(b.reset[lane])
-
-    def update(**kw):
-        p = TXLPolicy(tiny_policy_config(state_dim=7, dropout=0.0))
-        before = [t.detach().clone() for t in p.parameters()]
-        opt = torch.optim.SGD(p.parameters(), lr=1e-3)
-        loss = run_epoch(p, per[0][:1], lanes=1, seg_len=max(lengths), optimizer=opt, **kw)["loss"]
-        return loss, torch.cat([(t.detach() - b).ravel() for t, b in zip(p.parameters(), before)])
-
-    torch.manual_seed(0)
-    loss1, plain = update()
-    torch.manual_seed(0)
-    loss2, first = update(start_weight=10.0, start_steps=1)
-    torch.manual_seed(0)
-    _, every = update(start_weight=3.0, start_steps=10_000)
-    assert loss1 == pytest.approx(loss2, rel=1e-6)
-    assert not torch.allclose(plain, first)
-    torch.testing.assert_close(every, plain, rtol=1e-4, atol=1e-9)
-    assert armdata_main(["pretrain", str(ROOT / "recipes/pretrain_grasp.yaml"), "--start_weight=0"]) == 2
-    assert "start_weight=0" in capsys.readouterr().err
-    assert armdata_main(["pretrain", str(ROOT / "recipes/pretrain_grasp.yaml"), "--start_steps=0"]) == 2
-    assert "start_steps=0" in capsys.readouterr().err
 
 
 def test_training_lowers_the_loss(synthetic_dataset, tmp_path):
@@ -306,7 +193,7 @@ def test_several_datasets_share_the_reference_cleaning(synthetic_dataset, synthe
 def test_dataset_repeat_plays_a_datasets_training_episodes_more_and_validates_them_once(
         synthetic_dataset, synthetic_dataset_b, tmp_path, capsys):
     eps = [Episode(np.zeros((n, 2), np.float32), np.zeros((n, 7), np.int64), d, i)
-           for i, (n, d) in enumerate([(5, 0), (6, 1), (7, 0), (8, 1), (9, 2)])]  # dataset 2: a veto dataset
+           for i, (n, d) in enumerate([(5, 0), (6, 1), (7, 0), (8, 1), (9, 2)])]  # dataset 2: a third one
     old = np.random.default_rng(np.random.SeedSequence(4, spawn_key=(2, 3))).permutation(len(eps))
     np.testing.assert_array_equal(epoch_order(eps, [], 4, 3), old)  # runs before the field keep their order
     np.testing.assert_array_equal(epoch_order(eps, [1, 1], 4, 3), old)

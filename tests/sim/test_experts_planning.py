@@ -9,7 +9,6 @@ from armdata.config import EnvConfig, task_config
 from armdata.envs import make_env
 from armdata.experts import make_expert
 from armdata.experts import path_planning as pp
-from armdata.experts.field import ObstacleField, modulate
 from armdata.experts.ik import IKSolver
 from armdata.experts.planning import (
     ArmGeometry,
@@ -230,7 +229,6 @@ def _replays_exactly(env, expert, seeds, methods):
 
 
 def test_cartesian_plans_step_in_bins_pass_their_vias_and_are_replayed_exactly():
-    assert pp.CART_PURSUIT and not pp.FIELD_FIRST
     env = make_env(EnvConfig(task=task_config("path_planning")))
     expert = make_expert(env)
     assert len(_replays_exactly(env, expert, range(6), ("cartesian",))) >= 4  # the preferred kind of plan
@@ -242,111 +240,15 @@ def test_cartesian_plans_step_in_bins_pass_their_vias_and_are_replayed_exactly()
             continue
         tcp = np.array([ik.fk(q)[0] for q in expert.plan])
         k = 0
-        for via in expert.targets[:-1]:  # each via is passed, in order, within VIA_REACHED (plus one step)
-            near = np.flatnonzero(np.linalg.norm(tcp[k:] - via, axis=1) < pp.VIA_REACHED + pp.CART_STEP)
+        for via in expert.targets[:-1]:  # each via is passed, in order, within 2 cm (plus one step)
+            near = np.flatnonzero(np.linalg.norm(tcp[k:] - via, axis=1) < 0.02 + pp.CART_STEP)
             assert len(near), (seed, via)
             k += int(near[0])
         assert np.linalg.norm(tcp[-1] - env.task.goal) <= pp.STOP_SHORT * env.task.cfg.goal_tolerance + 1e-9
-        # pure pursuit: each planned step is a function of the command and the path, whatever the progress index
-        last = len(expert.targets) - 1
+        # pure pursuit: each planned step is a function of the command and the path alone (no progress index)
         for k in range(len(expert.plan) - 1):
-            for ti in (0, last):
-                step = expert._cart_step(expert.plan[k], ti, expert.targets, expert.pursuit)[1]
-                np.testing.assert_allclose(expert.plan[k] + step, expert.plan[k + 1], atol=1e-12)
-
-
-def test_modulated_flow_goes_round_spheres_at_the_speed_asked_and_reaches_the_goal():
-    centres = np.array([[0.0, 0.0, 0.0], [0.18, 0.05, -0.02]])
-    radii = np.array([0.1, 0.08])
-    goal = np.array([0.45, 0.0, 0.0])
-    rng = np.random.default_rng(0)
-    went_over = 0
-    for start in [np.array([-0.4, 0.0, 0.0]), *(np.array([-0.4, 0, 0]) + rng.normal(0, 0.05, (7, 3)))]:
-        x, top = start.copy(), -np.inf
-        for _ in range(400):
-            v = goal - x
-            v *= min(1.0, 0.005 / max(np.linalg.norm(v), 1e-12))
-            u = modulate(x, v, centres, radii)
-            assert np.linalg.norm(u) == pytest.approx(np.linalg.norm(v))  # the length is kept
-            x = x + u
-            top = max(top, x[2])
-            gaps = np.linalg.norm(x - centres, axis=1) - radii
-            assert gaps.min() > -0.005, (start, x)  # never into a sphere (up to one step of integration)
-        assert np.linalg.norm(x - goal) < 0.01, start
-        went_over += top > radii[0]
-    assert went_over >= 6  # head on, the way over the top is preferred
-    # no obstacles, or none nearby: the attractor itself
-    v = np.array([0.01, 0.0, 0.0])
-    np.testing.assert_allclose(modulate(np.zeros(3), v, np.zeros((0, 3)), np.zeros(0)), v)
-    np.testing.assert_allclose(modulate(np.zeros(3), v, np.array([[0.0, 5.0, 0.0]]), np.array([0.1])), v, atol=1e-3)
-
-
-def test_field_plans_are_a_function_of_the_command_and_the_obstacles(monkeypatch):
-    monkeypatch.setattr(pp, "FIELD_FIRST", True)
-    env = make_env(EnvConfig(task=task_config("path_planning")))
-    expert = make_expert(env)
-    # the preferred kind of plan, and the field's commands are replayed exactly by feedback
-    assert len(_replays_exactly(env, expert, range(6), ("field",))) >= 5
-    for seed in range(3):
-        env.reset(seed=seed)
-        expert.reset()
-        plan = expert.plan.copy()
-        # no state: the path from any of its commands is the rest of it, whatever ran before
-        k = len(plan) // 2
-        rest = expert._field_path(plan[k], env.max_steps)
-        np.testing.assert_array_equal(rest, plan[k: k + len(rest)])
-        assert len(rest) == len(plan) - k
-        # nothing else counts: not the start (the `start_pos` channel) nor the task's hidden goal configuration
-        env.task.start_pos = env.task.start_pos + 0.1
-        env.task.goal_q = env.task.goal_q + 0.3
-        assert np.array_equal(expert._field_path(plan[0], env.max_steps), plan), seed
-
-
-def test_field_pushes_the_arm_off_obstacles_and_off_itself():
-    env = make_env(EnvConfig(task=task_config("path_planning")))
-    field = ObstacleField(env.physics)
-    m = env.physics.model
-    names = {(m.geom(a).name, m.geom(b).name) for a, b in field.self_pairs}
-    assert ("link4_d", "motor6") not in names and ("pad_left", "pad_right") not in names  # the model excludes them
-    assert ("link3_a", "palm") in names and ("base", "link2_a") in names
-    env.reset(seed=0)
-    home = env.command.copy()
-    field.set_obstacles(np.zeros((0, 3)))
-    tcp = env.physics.data.site_xpos[env.physics.tcp].copy()
-    dq0, dist = field.step(home, tcp)  # the goal where the TCP is, nothing near: no motion
-    assert dist < 1e-9 and np.abs(dq0).max() < 1e-9
-    gaps = [mujoco.mj_geomDistance(m, field.data, a, b, 1.0, None) for a, b in field.self_pairs]
-    assert min(gaps) > field.params.self_influence  # at the start no part of the arm is pushed off another
-    # an obstacle 2 cm beside the forearm: the step moves the forearm away from it, the TCP nearly still
-    p = env.physics
-    forearm, ball = m.geom("link3_a").id, int(p.obstacle_geoms[0])
-    side = field.data.geom_xmat[forearm].reshape(3, 3)[:, 0]  # perpendicular to the capsule's axis
-    centre = field.data.geom_xpos[forearm] + (m.geom_size[forearm, 0] + m.geom_size[ball, 0] + 0.02) * side
-    field.set_obstacles(centre[None])
-    field.step(home, tcp)
-    gap0 = mujoco.mj_geomDistance(m, field.data, forearm, ball, 1.0, None)
-    assert gap0 == pytest.approx(0.02, abs=1e-6)
-    dq, _ = field.step(home, tcp)
-    q = home.copy()
-    q[:5] += dq
-    field.step(q, tcp)
-    assert mujoco.mj_geomDistance(m, field.data, forearm, ball, 1.0, None) > gap0 + 1e-3
-    assert np.linalg.norm(field.data.site_xpos[p.tcp] - tcp) < 0.005
-
-
-def test_scenes_the_field_cannot_solve_are_planned(monkeypatch):
-    monkeypatch.setattr(pp, "FIELD_FIRST", True)
-    env = make_env(EnvConfig(task=task_config("path_planning")))
-    expert = make_expert(env)
-    methods = []
-    for seed in range(40):
-        env.reset(seed=seed)
-        expert.reset()
-        methods.append(expert.method)
-        assert expert.planned, seed
-        if expert.method != "field":  # the field stalls, runs out of time or passes too close
-            assert expert._field_plan(env.command.copy()) is None, seed
-    assert 30 <= methods.count("field") < 40, methods
+            step = expert._cart_step(expert.plan[k], expert.targets, expert.pursuit)[1]
+            np.testing.assert_allclose(expert.plan[k] + step, expert.plan[k + 1], atol=1e-12)
 
 
 def test_point_to_point_plans_step_one_bin_per_joint_and_are_replayed_exactly(monkeypatch):
@@ -370,7 +272,7 @@ def test_path_planning_plan_depends_only_on_what_the_policy_observes():
     for seed in range(10):
         env.reset(seed=seed)
         expert.reset()
-        if expert.method not in ("field", "cartesian", "direct", "detour"):  # RRT's fallback may use the hidden goal
+        if expert.method not in ("cartesian", "direct", "detour"):  # RRT's fallback may use the hidden goal
             continue
         plan = expert.plan.copy()
         env.task.goal_q = env.task.goal_q + np.array([0.0, 0.0, 0.0, 0.3, -0.3, 0.5])
@@ -458,25 +360,6 @@ def test_path_planning_observes_where_the_tcp_started():
     np.testing.assert_allclose(obs[idx], start, atol=1e-6)  # exact task information, constant in the episode
 
 
-def test_wide_cartesian_vias_replace_joint_space_plans_only(monkeypatch):
-    # scenes 1000002 and 1000016 have no Cartesian plan through the regular vias (a joint-space detour and RRT
-    # without the wide ones); scene 0 has one, and the wide vias must leave it as it was
-    env = make_env(EnvConfig(task=task_config("path_planning")))
-    expert = make_expert(env)
-    plans = {}
-    narrow, wide = (), (*pp.DETOUR_OFFSETS, 0.5)
-    for offsets in (narrow, wide):
-        monkeypatch.setattr(pp, "CART_WIDE_OFFSETS", offsets)
-        for seed in (0, 1000002, 1000016):
-            env.reset(seed=seed)
-            expert.reset()
-            plans[offsets, seed] = expert.method, expert.plan.copy()
-    assert plans[narrow, 0][0] == "cartesian" and np.array_equal(plans[narrow, 0][1], plans[wide, 0][1])
-    for seed in (1000002, 1000016):
-        assert plans[narrow, seed][0] in ("detour", "rrt") and plans[wide, seed][0] == "cartesian", seed
-    assert len(_replays_exactly(env, expert, (1000002, 1000016), ("cartesian",))) == 2
-
-
 def test_cartesian_plans_end_at_the_goal_even_past_sharp_vias():
     # the Cartesian controller's plan ends where its TCP is near the goal, never where the pure-pursuit point is
     # near the TCP: past a sharp via (scene 29's 0.5 m detours) that point can sit beside the TCP far from the goal,
@@ -543,7 +426,7 @@ def test_stopping_doomed_cartesian_candidates_changes_no_plan(monkeypatch):
     monkeypatch.setattr(expert, "_cart_step", counted)
     plans = {}
     for stop in (False, True):
-        monkeypatch.setattr(pp, "CART_STOP_DOOMED", stop)
+        monkeypatch.setattr(expert, "stop_doomed", stop)
         for seed in (0, 5, 1, 1000002, 1000016):
             key = stop, seed
             env.reset(seed=seed)

@@ -1,0 +1,311 @@
+"""The acting steps of `TXLPolicy.select_action`, each a small class that owns its state (cleared by `reset()` at
+an episode start, where it has any) and reads the acting fields of the config it is handed, so a folder can act
+with other acting fields than it was trained with (configuration_txl.ACTING_FIELDS).
+
+    scores = mean over networks of NetworkActor(states [+ MirrorView.states]) -> (B, C)     (step_scores)
+    command = CollisionShield(ExpectedDecoder(scores)) -> (B, A)                          (commands_from)
+
+  NetworkActor     one network's step: its own one-step engine (the Transformer-XL memory, stepper.TXLStepper),
+                   the likeliest mixture component's heads, and its own ChunkEnsembler
+  ChunkEnsembler   temporal ensembling of action chunks (ACT's ACTTemporalEnsembler): policy.chunk > 1
+  MirrorView       the scene reflected in the base's x-z plane as a second opinion: policy.mirror
+  ExpectedDecoder  bins nearest to the expected joint-target change, with error diffusion: policy.decode=expected
+  CollisionShield  replaces a command that would bring the arm too close to an obstacle: policy.shield
+
+Shapes: B lanes, D state width, C = sum(action_nvec) scores, A = len(action_nvec), K bins per joint.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from armdata.constants import OBS_STATE
+from armdata.errors import ConfigError
+from policies.txl.configuration_txl import TXLConfig
+from policies.txl.heads import argmax_commands, head_log_probs, head_offsets, mixture_parts
+from policies.txl.kinematics import ArmCapsules
+from policies.txl.network import TransformerXL
+from policies.txl.stepper import TXLStepper
+
+
+def weights_version(module: torch.nn.Module) -> tuple:
+    """Tensor._version counts in-place writes (optimizer steps, load_state_dict): a cheap "weights changed" test."""
+    return tuple(p._version for p in module.parameters())
+
+
+class NetworkActor:
+    """One network acting: states (B, D) (and images (B, N, 3, h, w)) -> scores (B, C) whose per-head argmax is
+    its greedy command: the current command's logits, or with action chunks the ensembled log-probabilities.
+
+    The stepper copies the weights when it is built; `reset()` rebuilds it at the next step if they changed."""
+
+    def __init__(self, model: TransformerXL):
+        self.model = model
+        self.stepper: TXLStepper | None = None
+        self.version: tuple | None = None
+        self.chunks = ChunkEnsembler()
+
+    def reset(self) -> None:
+        self.chunks.reset()
+        if self.stepper is not None and self.version == weights_version(self.model):
+            self.stepper.reset()
+        else:
+            self.stepper = None
+
+    @torch.no_grad()
+    def logits(self, states: Tensor, images: Tensor | None, cfg: TXLConfig) -> Tensor:
+        """One step with the cached memory -> logits (B, chunk * C), the current command's first. Lanes = rows."""
+        if states.dim() != 2:
+            raise ValueError(f"select_action takes one observation per lane, {OBS_STATE} of shape (B, D); "
+                             f"got {tuple(states.shape)}")
+        if self.stepper is None or self.stepper.batch_size != states.size(0):
+            self.stepper = TXLStepper(self.model, batch_size=states.size(0))
+            self.version = weights_version(self.model)
+        with torch.inference_mode():
+            logits = self.stepper.step(states, images)
+        if cfg.mixture > 1:  # the likeliest component's heads
+            comp, log_pi = mixture_parts(logits, cfg.mixture, cfg.chunk * sum(cfg.action_nvec))  # (B, M, .), (B, M)
+            logits = comp[torch.arange(comp.size(0)), log_pi.argmax(-1)]
+        return logits
+
+    @torch.no_grad()
+    def __call__(self, states: Tensor, images: Tensor | None, cfg: TXLConfig) -> Tensor:
+        logits = self.logits(states, images, cfg)
+        return self.chunks(logits, cfg) if cfg.chunk > 1 else logits
+
+
+class ChunkEnsembler:
+    """Temporal ensembling of action chunks (Zhao et al. 2023): this step's logits (B, chunk * C) -> (B, C)
+    log-probabilities.
+
+    Step t's command is chosen from sum_a w_a p_{t-a}(offset a) / sum_a w_a over the steps t - a of this episode
+    that predicted it (a < chunk), w_a = exp(-chunk_decay * age), per head. Without chunk_ensemble, this step's
+    current-command logits."""
+
+    def __init__(self):
+        self.votes: tuple[Tensor, Tensor] | None = None  # (B, chunk, C) weighted probabilities, (B, chunk) weights
+
+    def reset(self) -> None:
+        self.votes = None
+
+    @torch.no_grad()
+    def __call__(self, logits: Tensor, cfg: TXLConfig) -> Tensor:
+        nvec, k = cfg.action_nvec, cfg.chunk
+        C, B = sum(nvec), logits.size(0)
+        if not cfg.chunk_ensemble:
+            return logits[:, :C]
+        p = head_log_probs(logits.view(B, k, C), nvec).exp()  # (B, k, C): what this step says of steps t .. t+k-1
+        w = torch.exp(-cfg.chunk_decay * torch.arange(k, device=logits.device, dtype=logits.dtype))  # (k,) by age
+        votes = self.votes
+        if votes is None or votes[0].size(0) != B:
+            votes = (torch.zeros_like(p), torch.zeros(B, k, device=p.device, dtype=p.dtype))
+        acc, wsum = votes[0] + w[:, None] * p, votes[1] + w  # offset a of this step is a steps old when used
+        now = acc[:, 0] / wsum[:, :1]  # (B, C)
+        self.votes = (torch.cat([acc[:, 1:], torch.zeros_like(acc[:, :1])], 1),
+                      torch.cat([wsum[:, 1:], torch.zeros_like(wsum[:, :1])], 1))
+        return now.clamp_min(1e-30).log()
+
+
+class MirrorView:
+    """policy.mirror: the scene reflected in the base's x-z plane (y -> -y, the arm's mirrored joints turned the
+    other way), scored as more lanes of the same network(s); its per-head scores are brought back into this scene's
+    frame by `columns`. It holds constants only (built once per setting), no episode state."""
+
+    def __init__(self):
+        self.key: tuple | None = None
+        self.cache: tuple[Tensor, Tensor, Tensor] | None = None  # (D,) scale, (D,) shift, (C,) columns
+
+    def tools(self, cfg: TXLConfig, device) -> tuple[Tensor, Tensor, Tensor]:
+        key = (tuple(cfg.mirror_signs), tuple(cfg.mirror_joint_signs), tuple(map(tuple, cfg.state_range)),
+               tuple(cfg.action_nvec), str(device))
+        if self.key != key:
+            cfg.check_mirror()
+            s = torch.tensor(cfg.mirror_signs, dtype=torch.float32)
+            low, high = torch.tensor(cfg.state_range, dtype=torch.float32).unbind(-1)
+            span = high - low
+            # the cleaning's x = (raw - low) / span (0 where span is 0): raw -> -raw is x -> -x - 2 low / span
+            flip = (s < 0) & (span > 0)
+            scale = torch.where(flip, -1.0, 1.0)
+            shift = torch.where(flip, -2 * low / torch.where(span > 0, span, 1.0), 0.0)
+            cols = torch.arange(sum(cfg.action_nvec))
+            for j, (start, k) in enumerate(zip(head_offsets(cfg.action_nvec), cfg.action_nvec)):
+                if j < len(cfg.mirror_joint_signs) and cfg.mirror_joint_signs[j] < 0:
+                    cols[start:start + k] = cols[start:start + k].flip(0)  # bin i <-> bin K - 1 - i
+            self.cache = (scale.to(device), shift.to(device), cols.to(device))
+            self.key = key
+        return self.cache
+
+    def states(self, states: Tensor, cfg: TXLConfig) -> Tensor:
+        """(..., D) normalised states -> those of the reflected scene: what the cleaning makes of the reflected raw
+        readings, clamped to [0, 1] as it clamps a reading beyond its dataset's range."""
+        scale, shift, _ = self.tools(cfg, states.device)
+        return torch.addcmul(shift, states, scale).clamp_(0.0, 1.0)
+
+    def columns(self, cfg: TXLConfig, device) -> Tensor:
+        """(C,) column order that turns per-head scores of the mirror image into this scene's (and back)."""
+        return self.tools(cfg, device)[2]
+
+    def bins(self, actions: Tensor, cfg: TXLConfig) -> Tensor:
+        """(..., A) command bins -> the mirror image's (a mirrored joint's bin i becomes K - 1 - i)."""
+        self.tools(cfg, actions.device)
+        out = actions.clone()
+        for j, sgn in enumerate(cfg.mirror_joint_signs):
+            if sgn < 0:
+                out[..., j] = cfg.action_nvec[j] - 1 - actions[..., j]
+        return out
+
+
+class ExpectedDecoder:
+    """decode="expected": scores (B, C) -> the bins nearest to each joint's expected change, sum_k p_k deltas_k, plus
+    the residual the last step's rounding left (error diffusion): over an episode the executed changes sum to the
+    expected ones within half a bin, where argmax would round every step the same way. The gripper keeps its
+    argmax. `carry` keeps what rounding left for the next step."""
+
+    def __init__(self):
+        self.residual: Tensor | None = None  # (B, 6) rad, this episode
+        self.key: tuple | None = None
+        self.deltas: Tensor | None = None  # (K,) rad per bin
+        self.edges: Tensor | None = None  # (K - 1,) ascending midpoints
+
+    def reset(self) -> None:
+        self.residual = None
+
+    @torch.no_grad()
+    def propose(self, scores: Tensor, cfg: TXLConfig) -> tuple[Tensor, Tensor]:
+        """-> (command bins (B, A), wanted joint-target changes (B, 6) rad)."""
+        K, B = cfg.action_nvec[0], scores.size(0)
+        key = (tuple(cfg.command_deltas), scores.device, scores.dtype)
+        if self.key != key:
+            if len(cfg.command_deltas) != K:
+                raise ConfigError(f"policy.decode='expected' needs command_deltas of the {K} bins per joint, got "
+                                  f"{len(cfg.command_deltas)} values (armdata pretrain fills them)")
+            self.deltas = torch.tensor(cfg.command_deltas, dtype=scores.dtype, device=scores.device)
+            self.edges = 0.5 * (self.deltas[1:] + self.deltas[:-1])
+            self.key = key
+        p = torch.softmax(scores[:, :6 * K].reshape(B, 6, K), -1)  # (B, 6, K)
+        want = p @ self.deltas  # (B, 6) rad
+        if self.residual is not None and self.residual.shape == want.shape:
+            want = want + self.residual
+        out = argmax_commands(scores, cfg.action_nvec)  # (B, A): the gripper's bin
+        out[:, :6] = torch.bucketize(want, self.edges)
+        return out, want
+
+    def carry(self, sent: Tensor, proposal: Tensor, want: Tensor) -> None:
+        """What rounding left carries to the next step; a joint the shield overruled (sent != proposal) starts
+        afresh."""
+        kept = sent[:, :6] == proposal[:, :6]
+        self.residual = torch.where(kept, want - self.deltas[sent[:, :6]], 0.0)
+
+
+class CollisionShield:
+    """policy.shield: states (B, D), factorised scores (B, C) -> command bins (B, A).
+
+    The greedy command (the argmax, or the decoder's `proposal`), unless its joint targets bring the arm's capsules
+    within shield_margin of an obstacle (or, with shield_unstick, lead back to one of the last shield_history joint
+    targets). Then the most likely (sum of the joints' log-probabilities) of the candidates that keep the margin,
+    taken in this order:
+      1. of the k^6 commands made of each joint's k most likely bins (k = shield_topk; holding the joint replaces
+         the k-th when it is not among them), one that leads to joint targets not among the last shield_history
+         ones (so not holding still: a memoryless policy in an unchanged state would ask for the blocked command
+         again, for ever);
+      2. of the 6 K commands that move one joint by any bin and hold the others, likewise;
+      3. of the k^6, any (holding still included);
+      4. none keeps the margin: the k^6 command with the most room.
+    Joint targets are clipped to the joints' ranges, as the env clips them, so a command past a limit is checked
+    (and counted as a revisit) where it really leaves the arm. The gripper keeps its greedy bin. The check is the
+    policy's own: `kinematics.ArmCapsules` at the next joint targets against the obstacle spheres of its state."""
+
+    def __init__(self, model: TransformerXL):
+        self.model = model  # its ArmKinematics and SetEncoder read the state
+        self.history: Tensor | None = None  # (B, h, 6) the last joint targets, this episode
+        self.key: tuple | None = None
+
+    def reset(self) -> None:
+        self.history = None
+
+    @torch.no_grad()
+    def __call__(self, states: Tensor, logits: Tensor, cfg: TXLConfig, proposal: Tensor | None = None) -> Tensor:
+        self.tools(states, cfg)
+        q = self.model.kin.joint_angles(states)  # (B, 6) rad
+        B = states.size(0)
+        hist = self.history
+        hist = q[:, None] if hist is None or hist.size(0) != B else torch.cat([hist, q[:, None]], 1)
+        self.history = hist = hist[:, -cfg.shield_history:]  # (B, h, 6), now included
+        return self.choose(states, logits, q, hist, cfg, proposal)
+
+    def tools(self, states: Tensor, cfg: TXLConfig) -> None:
+        """The shield's constants for states' device and dtype, checked and built once per setting."""
+        k, K, dev = cfg.shield_topk, cfg.action_nvec[0] if cfg.action_nvec else 0, states.device
+        key = (k, tuple(cfg.command_deltas), dev, states.dtype)
+        if self.key == key:
+            return
+        cfg.check_shield()
+        self.capsules = ArmCapsules(self.model.kin, cfg.kin_arm).to(dev)
+        self.deltas = torch.tensor(cfg.command_deltas, dtype=states.dtype, device=dev)
+        # the env clips joint targets to the joints' ranges: a command past a limit moves nothing there
+        from armdata.sim.scene import JOINT_RANGE_DEG
+
+        self.joint_range = torch.tensor(JOINT_RANGE_DEG, dtype=states.dtype, device=dev).deg2rad().T  # (2, 6)
+        self.combos = torch.cartesian_prod(*[torch.arange(k, device=dev)] * 6)  # (M, 6) ranks
+        single = torch.full((6 * K, 6), K // 2, device=dev)  # (S, 6): one joint moves by any bin
+        single[torch.arange(6 * K), torch.arange(6 * K) // K] = torch.arange(6 * K, device=dev) % K
+        self.singles = single
+        self.key = key
+
+    def targets_after(self, q: Tensor, bins: Tensor) -> Tensor:
+        """Joint targets q (..., 6) rad and joint bins (..., 6) -> the next joint targets, clipped to the joints'
+        ranges as the env clips them."""
+        lo, hi = self.joint_range
+        return torch.clamp(q + self.deltas[bins], lo, hi)
+
+    def choose(self, states: Tensor, logits: Tensor, q: Tensor, hist: Tensor, cfg: TXLConfig,
+               proposal: Tensor | None = None) -> Tensor:
+        """The rule for states (B, D), logits (B, C), their joint targets q (B, 6) and the last joint targets hist
+        (B, h, 6) (q included) -> command bins (B, A)."""
+        model, dev = self.model, states.device
+        margin, unstick = cfg.shield_margin, cfg.shield_unstick
+        k, K, B = cfg.shield_topk, cfg.action_nvec[0], states.size(0)
+        greedy = argmax_commands(logits, cfg.action_nvec) if proposal is None else proposal  # (B, A)
+
+        def revisits(targets: Tensor, T: list[Tensor]) -> Tensor:  # (B, n, 6) -> (B, n): one of the last again
+            # (the bins are discrete: a revisited target is equal up to rounding); T: the targets' transforms
+            back = ((targets.unsqueeze(2) - hist.unsqueeze(1)).abs().amax(-1) < 1e-5).any(-1)
+            if cfg.shield_fresh > 0:  # or the TCP back near where one of them had it
+                tcp = model.kin.flange_tcp(T[-1])  # (B, n, 3)
+                near = (tcp.unsqueeze(2) - model.kin.tcp(hist).unsqueeze(1)).norm(dim=-1)
+                back |= (near < cfg.shield_fresh).any(-1)
+            return back
+
+        centres, radii = model.sets.spheres(states)  # (B, N, 3), (B, N)
+        then = self.targets_after(q, greedy[:, :6])  # (B, 6)
+        T_then = model.kin.transforms(then)  # posed once, for the capsules and the TCP
+        passes = self.capsules(then, centres, radii, T_then) >= margin  # (B,)
+        if unstick:  # going back to a recent target (holding still included) is a stall
+            passes &= ~revisits(then.unsqueeze(1), [t.unsqueeze(1) for t in T_then])[:, 0]
+        if bool(passes.all()):
+            return greedy  # the usual case: one check, not k^6 + 6 K
+        lp = torch.log_softmax(logits[:, :6 * K].view(B, 6, K), -1)  # (B, 6, K)
+        top_bin = lp.topk(k, -1).indices  # (B, 6, k), most likely first
+        held = (top_bin == K // 2).any(-1)  # (B, 6)
+        top_bin[..., -1] = torch.where(held, top_bin[..., -1], K // 2)
+        joint = torch.arange(6, device=dev)
+        M = len(self.combos)
+        bins = torch.cat([top_bin[:, joint, self.combos], self.singles.expand(B, -1, -1)], 1)  # (B, M + S, 6)
+        score = lp.gather(-1, bins.transpose(1, 2)).sum(1)  # (B, M + S)
+        nxt = self.targets_after(q.unsqueeze(1), bins)  # (B, M + S, 6)
+        n = bins.size(1)
+        T_nxt = model.kin.transforms(nxt)
+        room = self.capsules(nxt, centres.unsqueeze(1).expand(-1, n, -1, -1),
+                             radii.unsqueeze(1).expand(-1, n, -1), T_nxt)  # (B, M + S) m
+        ok = room >= margin
+        fresh = ~revisits(nxt, T_nxt)  # (B, M + S)
+        top = torch.arange(n, device=dev) < M
+        tiers = torch.stack([ok & fresh & top, ok & fresh & ~top, ok & top], 1)  # (B, 3, M + S)
+        first = tiers.any(-1).float().argmax(-1)  # (B,) the first tier with a candidate
+        pick = tiers[torch.arange(B), first]  # (B, M + S)
+        best = torch.where(pick.any(-1), torch.where(pick, score, -torch.inf).argmax(-1),
+                           torch.where(top, room, -torch.inf).argmax(-1))
+        # a lane whose greedy command passed keeps it
+        chosen = torch.where(passes[:, None], greedy[:, :6], bins[torch.arange(B), best])  # (B, 6)
+        return torch.cat([chosen, greedy[:, 6:]], dim=-1)
