@@ -292,10 +292,17 @@ class OnlineCleaner:
 
     A missing reading (NaN) takes the channel's last valid reading in this episode, or the fitted median before
     the first one. Call `reset()` at each episode start.
+
+    It is `CleaningStats._mark_outliers` and `_normalise` on one observation, the same ufuncs on the same values
+    (so the same bits), written into buffers made once: it runs on every decision of a live policy.
     """
 
     def __init__(self, stats: CleaningStats):
         self.stats = stats
+        n = len(stats.names_out)
+        self._x = np.empty(n, dtype=np.float64)  # the kept channels of this observation
+        self._y = np.empty(n, dtype=np.float64)  # their normalised values
+        self._valid = np.empty(n, dtype=bool)
         self.reset()
 
     def reset(self) -> None:
@@ -305,8 +312,19 @@ class OnlineCleaner:
         raw = np.asarray(raw)
         if raw.ndim != 1:
             raise ValueError(f"OnlineCleaner takes one observation (D_raw,), got shape {raw.shape}")
-        self.stats._check_width(raw)
-        x = self.stats._mark_outliers(raw[self.stats.keep].astype(np.float64))
-        valid = ~np.isnan(x)
-        self._last = np.where(valid, x, self._last)
-        return self.stats._normalise(self._last.copy())
+        s, x, y = self.stats, self._x, self._y
+        s._check_width(raw)
+        x[...] = raw[s.keep]  # (the float64 cast of raw[keep].astype(np.float64))
+        if s.outliers == "clip":  # step 2 (`_mark_outliers`); NaN stays NaN
+            np.clip(x, s.iqr_low, s.iqr_high, out=x)
+        elif s.outliers == "drop":
+            with np.errstate(invalid="ignore"):
+                x[(x < s.iqr_low) | (x > s.iqr_high)] = np.nan
+        np.isnan(x, out=self._valid)
+        np.logical_not(self._valid, out=self._valid)
+        np.copyto(self._last, x, where=self._valid)  # step 3, causal: the last valid reading
+        np.clip(self._last, s.clip_low, s.clip_high, out=y)  # steps 4-5 (`_normalise`)
+        np.subtract(y, s.min, out=y)
+        np.multiply(y, s._scale, out=y)
+        np.clip(y, 0.0, 1.0, out=y)
+        return y.astype(np.float32)

@@ -15,6 +15,7 @@ import sys
 # name -> (module, one-line help). Each module defines `main(argv: list[str]) -> int`.
 COMMANDS: dict[str, tuple[str, str]] = {
     "build": ("armdata.dataset.build", "build a LeRobot v3 dataset from a recipe (scripted demonstrations)"),
+    "merge": ("armdata.dataset.merge", "join the shards of `armdata build --shard=I/N` into the whole dataset"),
     "validate": ("armdata.dataset.validate", "check every invariant of a dataset on disk"),
     "inspect": ("armdata.dataset.inspect", "box plots and a summary of raw vs cleaned sensor data"),
     "view": ("armdata.viz.view", "show episodes in rerun (or --save a .rrd)"),
@@ -22,6 +23,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "ensemble": ("policies.txl.ensemble", "join trained policy folders of one model into one ensemble folder"),
     "experts": ("armdata.experts.evaluate", "measure scripted-expert success over many seeds"),
     "eval": ("armdata.eval.command", "a policy folder or a baseline on held-out seeds -> eval_info.json"),
+    "train-baseline": ("armdata.baselines.qlearning", "train a learning baseline (qlearning) on seeds < 1,000,000"),
+    "report": ("armdata.eval.report", "Tables 3-4 and Figure 6 from eval_info.json files (or run a --suite first)"),
 }
 
 
@@ -37,6 +40,7 @@ def load_txl_controller(path: str, acting: dict):
 WIRING: dict[str, dict] = {
     "build": {"controller_loader": load_txl_controller},
     "eval": {"controller_loader": load_txl_controller},
+    "report": {"controller_loader": load_txl_controller},
 }
 
 

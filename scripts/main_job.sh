@@ -21,11 +21,13 @@ for task in grasp path_planning; do
         --epochs="${EPOCHS:-15}"
 done
 for task in grasp path_planning; do
-    echo "== closed loop: the pretrained $task policy alone on 10 held-out seeds (small default: expect little)"
-    python -m policies.txl.closed_loop --policy="$OUT/policies/$task" --episodes=10 --json="$OUT/policies/$task/closed_loop.json"
+    echo "== evaluate: the pretrained $task policy alone on 10 held-out seeds (small default: expect little)"
+    armdata eval "$OUT/policies/$task" --task "$task" --episodes 10 --workers 1 \
+        --output "$OUT/eval/runs/txl_small/$task"
 done
-for task in grasp path_planning path_planning_ensemble; do  # what the full recipes reach (pretrained/README.md), next to the small default
-    echo "== closed loop: the shipped pretrained/$task folder alone on 10 held-out seeds"
-    python -m policies.txl.closed_loop --policy="pretrained/$task" --episodes=10 --policy.shield=false
-done
-echo "== done: datasets in $OUT/datasets, policies in $OUT/policies, recording $OUT/grasp_episodes.rrd"
+echo "== the paper's suite (recipes/eval_paper.yaml): PID, fuzzy, tabular Q, the expert and the shipped pretrained/"
+echo "   folders on every cell of Tables 3 and 4, ${EVAL_EPISODES:-10} held-out episodes per cell (the full suite: 100)"
+echo "   then the report (Tables 3 and 4, Figure 6) of every run under $OUT/eval/runs, the small policies' included"
+armdata report --suite recipes/eval_paper.yaml --episodes "${EVAL_EPISODES:-10}" --output "$OUT/eval"
+echo "== done: datasets in $OUT/datasets, policies in $OUT/policies, recording $OUT/grasp_episodes.rrd,"
+echo "   report $OUT/eval/report.md"

@@ -12,6 +12,9 @@ Steps (each recipe):
 3. Fit the cleaning stage (armdata.cleaning) on the raw sensors of the kept episodes, write the whole dataset
    into a temporary sibling of `root`, validate it, and rename it to `root`. `root` never holds a partial dataset.
 
+Sharded builds (`--shard=I/N`, 0-based: shards 0/N .. N-1/N) build one part of the dataset, independently of
+the others (see `Shard`); `armdata merge` (armdata.dataset.merge) joins the N shards into the whole dataset.
+
 DAgger builds (`--dagger.policy=...`) drive with controllers (`armdata.eval.controller.Controller`) that a
 `controller_loader` (`ControllerLoader`: (folder, acting) -> Controller) loads; armdata never imports a policy
 package, so the command line (`armdata.cli`) passes one to `main`, and programmatic callers pass their own.
@@ -31,6 +34,7 @@ import json
 import multiprocessing
 import os
 import platform
+import re
 import shutil
 import signal
 import subprocess
@@ -38,6 +42,7 @@ import sys
 import threading
 import time
 from collections import Counter
+from dataclasses import dataclass
 from pathlib import Path
 
 import draccus
@@ -58,7 +63,76 @@ Build the LeRobot v3 dataset(s) a recipe describes (recipes/*.yaml). Any recipe 
   --expert_noise=0.1 (DART)   --dagger.policy=out/policy --dagger.expert_prob=0.3 (DAgger: the policy drives)
   --dagger.label=driver --dagger.acting='{shield: true}' (self-imitation: its own successful episodes, shielded)
   --plans=[detour,rrt] --max_attempts=2000 (only the scenes the expert plans so; the others stop once planned)
-The default output is datasets/<name>/. An interrupted build resumes when rerun with the same command."""
+The default output is datasets/<name>/. An interrupted build resumes when rerun with the same command.
+
+  --shard=I/N   build only shard I of N (0-based: 0/N .. N-1/N), e.g. one task of a SLURM array
+                (--shard=$SLURM_ARRAY_TASK_ID/N) or one of N machines; shards are independent, each is a complete
+                dataset (default root datasets/<name>-shard-I-of-N), and `armdata merge SHARD_DIR... --output=DIR`
+                joins them into the dataset a single build writes. Shard I holds episodes
+                floor(I*episodes/N) .. floor((I+1)*episodes/N)-1 (their seeds), and replaces an episode whose
+                expert fails from seeds after the last episode's (attempts episodes+I, episodes+I+N, ...)."""
+
+
+@dataclass(frozen=True)
+class Shard:
+    """Shard `index` of `count` (0-based) of a recipe's episodes.
+
+    The attempts (seeds `episode_seed(seed, attempt)`) are split so that shards never share one and need nothing
+    from each other: shard I first tries its block of the single build's attempts, [lo, hi) with
+    lo = floor(I * episodes / N), hi = floor((I + 1) * episodes / N) (quota hi - lo episodes), then, for the
+    episodes of its block that are not kept (a failed expert without keep_failed, a scene of a kind of plan
+    `plans` leaves out), the overflow attempts episodes + I, episodes + I + N, ... (below the recipe's attempt
+    limit). When every attempt of the blocks is kept, the merged shards hold attempts 0..episodes-1 in order: the
+    single build's episodes exactly.
+    """
+
+    index: int
+    count: int
+
+    @classmethod
+    def parse(cls, text: str) -> Shard:
+        m = re.fullmatch(r"\s*(\d+)\s*/\s*(\d+)\s*", str(text))
+        if not m:
+            raise ConfigError(f"--shard={text!r} is invalid: allowed I/N, shard I of N counted from 0 "
+                              "(0 <= I < N), e.g. --shard=0/4 .. --shard=3/4")
+        i, n = int(m.group(1)), int(m.group(2))
+        if n < 1:
+            raise ConfigError(f"--shard={text!r} is invalid: the number of shards N is {n}; allowed N >= 1 "
+                              "(e.g. --shard=0/4)")
+        if i >= n:
+            raise ConfigError(f"--shard={text!r} is invalid: shard {i} does not exist among {n} shards; allowed "
+                              f"I in 0..{n - 1} (shards are counted from 0)")
+        return cls(i, n)
+
+    def __str__(self) -> str:
+        return f"{self.index}/{self.count}"
+
+    def block(self, episodes: int) -> range:
+        """The single build's episode slots (= attempts) this shard holds when none of them fails."""
+        return range(self.index * episodes // self.count, (self.index + 1) * episodes // self.count)
+
+    def quota(self, episodes: int) -> int:
+        return len(self.block(episodes))
+
+    def attempts(self, episodes: int, limit: int) -> list[int]:
+        """This shard's attempts, in the order it tries them (increasing)."""
+        return [a for a in self.block(episodes) if a < limit] + list(range(episodes + self.index, limit, self.count))
+
+    def check(self, recipe: RecipeConfig) -> None:
+        if self.count > recipe.episodes:
+            raise ConfigError(f"--shard={str(self)!r} is invalid for recipe {recipe.name!r}: {self.count} shards of "
+                              f"{recipe.episodes} episodes would leave shards empty; allowed N <= episodes "
+                              f"({recipe.episodes})")
+
+    def to_dict(self, episodes: int) -> dict:
+        b = self.block(episodes)
+        return {"index": self.index, "count": self.count, "block": [b.start, b.stop]}
+
+
+def shard_root(recipe: RecipeConfig, shard: Shard) -> str:
+    """The default root of a shard: datasets/<name>-shard-I-of-N (next to where the whole dataset would go)."""
+    root = recipe.root_path
+    return str(root.with_name(f"{root.name}-shard-{shard.index}-of-{shard.count}"))
 
 
 class BuildError(RuntimeError):
@@ -74,8 +148,9 @@ def _tmp_prefix(root: Path) -> str:
     return f".{root.name}.building-"
 
 
-def output_state(recipe: RecipeConfig) -> str:
-    """'new', 'up_to_date' or 'replace' for the recipe's root; ConfigError if it holds something else."""
+def output_state(recipe: RecipeConfig, shard: Shard | None = None) -> str:
+    """'new', 'up_to_date' or 'replace' for the recipe's root (for `shard`, that shard of it); ConfigError if it
+    holds something else."""
     root = recipe.root_path
     if not root.exists():
         return "new"
@@ -85,15 +160,23 @@ def output_state(recipe: RecipeConfig) -> str:
     if not any(root.iterdir()):
         return "new"
     meta = root / ARMDATA_META
-    existing = None
-    with contextlib.suppress(OSError, ValueError, KeyError):
-        existing = json.loads(meta.read_text())["recipe_hash"]
-    if existing == recipe_hash(recipe):
+    existing, existing_shard = None, None
+    with contextlib.suppress(OSError, ValueError, KeyError, TypeError):
+        m = json.loads(meta.read_text())
+        existing = m["recipe_hash"]
+        existing_shard = m.get("shard")
+    this_shard = None if shard is None else {"index": shard.index, "count": shard.count}
+    if existing_shard is not None:
+        existing_shard = {k: existing_shard.get(k) for k in ("index", "count")}
+    if existing == recipe_hash(recipe) and existing_shard == this_shard:
         return "up_to_date"
     is_dataset = (root / "meta" / "info.json").is_file()
     if recipe.overwrite and is_dataset:
         return "replace"
-    what = (f"a different dataset (recipe hash {existing}, this recipe's is {recipe_hash(recipe)})" if existing
+    what = (f"shard {existing_shard['index']}/{existing_shard['count']} of this recipe"
+            + (f", not shard {shard}" if shard else ", not the whole dataset")
+            if existing == recipe_hash(recipe) and existing_shard != this_shard
+            else f"a different dataset (recipe hash {existing}, this recipe's is {recipe_hash(recipe)})" if existing
             else "a dataset not built from this recipe" if is_dataset else "files that are not a dataset")
     hint = ("choose another --root, or pass --overwrite=true to replace it once the new one is complete"
             if is_dataset else "choose another --root (armdata only replaces datasets)")
@@ -196,11 +279,17 @@ def _progress(total: int, initial: int, enabled: bool):
 
 
 def simulate(recipe: RecipeConfig, store: EpisodeStore, *, progress: bool = True,
-             controller_loader: ControllerLoader | None = None) -> list[StagedEpisode]:
-    """Stage attempts until the first `recipe.episodes` kept ones are known; returns them in attempt order.
-    `controller_loader`: loads a DAgger recipe's driver and teacher (see `simulate_attempt`)."""
-    done = store.finished()
-    target, limit = recipe.episodes, recipe.attempts_limit
+             controller_loader: ControllerLoader | None = None, shard: Shard | None = None) -> list[StagedEpisode]:
+    """Stage attempts until the first `recipe.episodes` kept ones are known (of a `shard`: its quota of its own
+    attempts); returns them in attempt order. `controller_loader`: loads a DAgger recipe's driver and teacher (see
+    `simulate_attempt`)."""
+    limit = recipe.attempts_limit
+    if shard is None:
+        own, target = range(limit), recipe.episodes
+    else:
+        own, target = shard.attempts(recipe.episodes, limit), shard.quota(recipe.episodes)
+    mine = set(own)
+    done = {a: e for a, e in store.finished().items() if a in mine}
 
     def kept(a: int) -> bool:
         if done[a].skipped:
@@ -212,7 +301,7 @@ def simulate(recipe: RecipeConfig, store: EpisodeStore, *, progress: bool = True
 
     def selection() -> list[int] | None:
         sel = []
-        for a in range(limit):
+        for a in own:
             if a not in done:
                 return None
             if kept(a):
@@ -244,7 +333,7 @@ def simulate(recipe: RecipeConfig, store: EpisodeStore, *, progress: bool = True
     executor = make_executor(workers)
     try:
         while (sel := selection()) is None or len(sel) < target:
-            candidates = (a for a in range(limit) if a not in done and a not in pending.values())
+            candidates = (a for a in own if a not in done and a not in pending.values())
             for a in candidates:
                 if len(pending) >= 2 * workers or not needed(a):
                     break
@@ -259,8 +348,9 @@ def simulate(recipe: RecipeConfig, store: EpisodeStore, *, progress: bool = True
                 left_out = (f"; {sum(skipped.values())} attempts skipped as planned "
                             f"{', '.join(f'{p} x{n}' for p, n in skipped.most_common())}, not one of "
                             f"plans={recipe.plans}" if skipped else "")
+                of = f" of shard {shard}" if shard else ""
                 raise BuildError(
-                    f"only {len(sel or [])} of the {target} episodes asked for: {who} succeeded in {n_ok} of "
+                    f"only {len(sel or [])} of the {target} episodes{of} asked for: {who} succeeded in {n_ok} of "
                     f"{len(ran)} attempts (max_attempts={limit}; failures: "
                     f"{', '.join(f'{r} x{n}' for r, n in why)}{left_out}). Raise --max_attempts, or pass "
                     "--keep_failed=true to keep failed episodes (marked as failed)")
@@ -317,7 +407,7 @@ def provenance() -> dict:
 
 
 def dataset_card(recipe: RecipeConfig, episodes: list[StagedEpisode], attempts: int, successes: int,
-                 report, names_out: list[str]) -> str:
+                 report, names_out: list[str], shard: Shard | None = None) -> str:
     frames = sum(e.length for e in episodes)
     failed = sum(not e.success for e in episodes)
     cams = ", ".join(recipe.camera.active) or "none"
@@ -344,7 +434,7 @@ arm simulated in MuJoCo, built by `armdata build` from a recipe.
 | | |
 |---|---|
 | episodes | {len(episodes)} ({frames} frames at {recipe.fps} fps) |
-| expert success | {successes} of {attempts} attempts; {failed} failed episodes kept (`keep_failed={recipe.keep_failed}`) |
+{f"| shard | {shard.index} of {shard.count} (0-based) of the recipe's {recipe.episodes} episodes: join the shards with `armdata merge` |" + chr(10) if shard else ""}| expert success | {successes} of {attempts} attempts; {failed} failed episodes kept (`keep_failed={recipe.keep_failed}`) |
 | driver | {driver} |
 {f"| the expert's plans | {plans} |" + chr(10) if plans else ""}| cameras | {cams} |
 | `observation.state` | {len(names_out)} cleaned, min-max normalised sensor channels in [0, 1] (paper 3.1) |
@@ -447,13 +537,17 @@ def _lock(partial: Path):
 
 
 def build(recipe: RecipeConfig, *, progress: bool = True,
-          controller_loader: ControllerLoader | None = None) -> Path:
-    """Build one recipe's dataset; returns its root. Idempotent: an up-to-date dataset is left as it is.
-    `controller_loader`: loads a DAgger recipe's policy folders as controllers (needed only for those)."""
-    state = output_state(recipe)
+          controller_loader: ControllerLoader | None = None, shard: Shard | None = None) -> Path:
+    """Build one recipe's dataset (or its `shard`: see `Shard`); returns its root. Idempotent: an up-to-date
+    dataset is left as it is. `controller_loader`: loads a DAgger recipe's policy folders as controllers (needed
+    only for those)."""
+    if shard is not None:
+        shard.check(recipe)
+    state = output_state(recipe, shard)
     root = recipe.root_path
     if state == "up_to_date":
-        print(f"{root}: up to date (recipe hash {recipe_hash(recipe)})", file=sys.stderr)
+        print(f"{root}: up to date (recipe hash {recipe_hash(recipe)}"
+              + (f", shard {shard}" if shard else "") + ")", file=sys.stderr)
         return root
     # the writer imports lerobot (and torch, ~4 s): do it while the workers simulate
     preload = threading.Thread(target=importlib.import_module, args=("armdata.dataset.writer",), daemon=True)
@@ -472,17 +566,21 @@ def build(recipe: RecipeConfig, *, progress: bool = True,
         for stale in store.directory.glob(".tmp-ep-*"):
             shutil.rmtree(stale, ignore_errors=True)
         if progress:
-            print(f"building {root} ({recipe.episodes} {recipe.task} episodes, {n_workers(recipe)} workers)",
+            what = (f"shard {shard}: {shard.quota(recipe.episodes)} of the {recipe.episodes}" if shard
+                    else f"{recipe.episodes}")
+            print(f"building {root} ({what} {recipe.task} episodes, {n_workers(recipe)} workers)",
                   file=sys.stderr)
-        episodes = simulate(recipe, store, progress=progress, controller_loader=controller_loader)
+        episodes = simulate(recipe, store, progress=progress, controller_loader=controller_loader, shard=shard)
         preload.join()
         from armdata.dataset.validate import validate_dataset
         from armdata.dataset.writer import write_dataset
 
         done = store.finished()
         last = episodes[-1].attempt
-        attempts = [done[a] for a in range(last + 1) if not done[a].skipped]
-        skipped = Counter(done[a].plan for a in range(last + 1) if done[a].skipped)
+        tried = [a for a in (range(last + 1) if shard is None else
+                             shard.attempts(recipe.episodes, recipe.attempts_limit)) if a <= last]
+        attempts = [done[a] for a in tried if not done[a].skipped]
+        skipped = Counter(done[a].plan for a in tried if done[a].skipped)
 
         stats, report = fit_cleaning(recipe.cleaning, [e.arrays()["sensors"] for e in episodes],
                                      episodes[0].sensor_names)
@@ -506,7 +604,10 @@ def build(recipe: RecipeConfig, *, progress: bool = True,
                          "report": report.to_dict()},
             "actions": CommandCodec(recipe.env.actions).to_dict(),
         }
-        card = dataset_card(recipe, episodes, len(attempts), meta["attempts"]["succeeded"], report, stats.names_out)
+        if shard is not None:  # which part of the recipe's dataset this is (armdata merge checks it)
+            meta["shard"] = shard.to_dict(recipe.episodes)
+        card = dataset_card(recipe, episodes, len(attempts), meta["attempts"]["succeeded"], report, stats.names_out,
+                            shard)
         tmp = root.parent / f"{_tmp_prefix(root)}{os.getpid()}"
         root.parent.mkdir(parents=True, exist_ok=True)
         t0 = time.monotonic()
@@ -540,6 +641,28 @@ def build(recipe: RecipeConfig, *, progress: bool = True,
     return root
 
 
+def _shard_arg(args: list[str]) -> tuple[Shard | None, list[str]]:
+    """`--shard=I/N` (or `--shard I/N`) out of the command line; the rest are recipe fields."""
+    shard, rest, i = None, [], 0
+    while i < len(args):
+        a = args[i]
+        if a == "--shard" or a.startswith("--shard="):
+            if a == "--shard":
+                if i + 1 >= len(args):
+                    raise ConfigError("--shard needs a value: allowed I/N, shard I of N counted from 0, e.g. "
+                                      "--shard=0/4")
+                value, i = args[i + 1], i + 1
+            else:
+                value = a.split("=", 1)[1]
+            if shard is not None:
+                raise ConfigError(f"--shard={value!r} is invalid: --shard is given twice (first {shard})")
+            shard = Shard.parse(value)
+        else:
+            rest.append(a)
+        i += 1
+    return shard, rest
+
+
 def main(argv: list[str], controller_loader: ControllerLoader | None = None) -> int:
     """`armdata build`; `controller_loader` (given by `armdata.cli`) loads DAgger policy folders as controllers."""
     if not argv or argv[0] in ("-h", "--help"):
@@ -547,15 +670,21 @@ def main(argv: list[str], controller_loader: ControllerLoader | None = None) -> 
         return 0 if argv else 2
     path, rest = argv[0], argv[1:]
     try:
+        shard, rest = _shard_arg(rest)
         recipes = load_build_plan(path, rest)
+        if shard is not None:
+            root_given = any(a.lstrip("-").startswith("root=") for a in rest) and len(recipes) == 1
+            recipes = [r if root_given else dataclasses.replace(r, root=shard_root(r, shard)) for r in recipes]
         for r in recipes:  # every output path is checked before the first simulation starts
-            output_state(r)
+            if shard is not None:
+                shard.check(r)
+            output_state(r, shard)
     except ConfigError as e:
         print(f"armdata build: error: {e}", file=sys.stderr)
         return 2
     try:
         for r in recipes:
-            build(r, controller_loader=controller_loader)
+            build(r, controller_loader=controller_loader, shard=shard)
     except ConfigError as e:
         print(f"armdata build: error: {e}", file=sys.stderr)
         return 2

@@ -6,7 +6,7 @@ its pandas index). Checks, each reported with its tag:
 
   [files]       required files present and readable (parquet footers included)
   [info]        meta/info.json: version, fps, features (default ones included), totals, paths, splits
-  [schema]      data columns match the features (names, dtypes, shapes)
+  [schema]      data columns match the features (names, dtypes, shapes), no null values (NaN stays NaN)
   [index]       the global `index` is 0..N-1, contiguous and in order
   [episodes]    episode_index blocks, frame_index per episode, lengths / from / to / file pointers against
                 meta/episodes, done on the last frame only
@@ -176,6 +176,10 @@ def _load_data(root: Path, info: dict, features: dict, p: Problems) -> dict[str,
                       and str(typ.value_type) == _arrow_dtype(ft)) or pa.types.is_list(typ)
             if not ok:
                 p.add("schema", f"{f.relative_to(root)}: column {k!r} is {typ}, feature says {ft['dtype']} {shape}")
+            nulls = _null_count(t.column(k))
+            if nulls:  # e.g. NaN readings turned into nulls by a pandas round trip (LeRobot returns None)
+                p.add("schema", f"{f.relative_to(root)}: column {k!r} holds {nulls} null values (missing readings "
+                      "must be NaN)")
         chunk, file = _chunk_file(f)
         file_of_row.append(np.full(t.num_rows, chunk * 10_000 + file))
         for k in names & expected:
@@ -188,6 +192,13 @@ def _load_data(root: Path, info: dict, features: dict, p: Problems) -> dict[str,
         data[k] = _to_numpy(arr)
     data["__file__"] = np.concatenate(file_of_row)
     return data
+
+
+def _null_count(col: pa.ChunkedArray) -> int:
+    n = col.null_count
+    if pa.types.is_fixed_size_list(col.type) or pa.types.is_list(col.type):
+        n += sum(c.flatten().null_count for c in col.chunks)
+    return int(n)
 
 
 def _chunk_file(path: Path) -> tuple[int, int]:

@@ -13,7 +13,7 @@ dataset seeds are 32-bit hashes (`armdata.rollout.episode_seed`), so a few do fa
 is tuned or trained (the coming PID gains, fuzzy rule base, tabular Q-table) must do so on seeds below
 `HELD_OUT_SEED`, and say so in its `seeds`.
 
-Registered today: `expert`. The issue's `pid`, `fuzzy` and `qlearning` baselines plug in here when they exist.
+Registered: `expert`, and from armdata/baselines/ `qlearning`, `pid`, `fuzzy`.
 """
 
 from __future__ import annotations
@@ -63,4 +63,56 @@ register_baseline(Baseline(
     seeds="nothing is tuned on seeds: the expert is scripted; evaluated from HELD_OUT_SEED on, skipping every seed "
           "recorded in pretrained/ and datasets/",
     summary="the task's scripted expert (privileged: reads the simulator's scene)",
+))
+
+from armdata.baselines import qlearning as _qlearning  # noqa: E402
+
+register_baseline(Baseline(
+    name="qlearning", factory=_qlearning.QLearningController, sees=_qlearning.SEES, seeds=_qlearning.SEEDS,
+    summary="classic tabular Q-learning (armdata/baselines/qlearning.py; pretrained/baselines/qlearning_<task>.npz)",
+))
+
+
+def _pid(env) -> Controller:  # (imported here: `armdata eval --help` need not load the baselines' libraries)
+    from armdata.baselines.pid import PIDController
+
+    return PIDController(env)
+
+
+def _fuzzy(env) -> Controller:
+    from armdata.baselines.fuzzy import FuzzyController
+
+    return FuzzyController(env)
+
+
+_CLASSIC_SEES = (
+    "the observation's raw sensor vector only, noise, spikes and dropped readings included (a NaN or a spike holds "
+    "the channel's last valid value): the joint encoders (joint_pos) and the exact command targets (joint_cmd) "
+    "for the arm's state, and the task's channels for its goal (grasp: object_pos, object_yaw; path_planning: "
+    "goal_pos and the obstacle spheres; dynamic_obstacles: goal_pos and the obstacles' positions and velocities; "
+    "delayed_reach: the targets, the cue, which it latches while it is shown during the first second - its own "
+    "state, like a PID setpoint - and go); plus the robot's own kinematic model (the bare arm of env.sim.arm, "
+    "for IK and clearance) and the task's public config (lift height, goal tolerance, obstacle radius). No "
+    "simulator state (env.unwrapped.physics/task/data), no camera")
+register_baseline(Baseline(
+    name="pid",
+    factory=_pid,
+    sees=_CLASSIC_SEES + ". " + "Route: grasp above-cube -> descend -> close -> lift; path_planning straight or via "
+         "points over/beside the observed spheres, picked with the own model; straight for the others",
+    seeds="gains (kp, ki, kd, the joint low-pass, the reference lead, the via margins, the wait rule) tuned by a "
+          "small grid on seeds 0..29, below HELD_OUT_SEED (docs/experiments/baselines.md); evaluated from "
+          "HELD_OUT_SEED on, skipping every seed recorded in pretrained/ and datasets/",
+    summary="joint-space PID (simple-pid) tracking IK targets along straight Cartesian segments through the "
+            "task's waypoints",
+))
+register_baseline(Baseline(
+    name="fuzzy",
+    factory=_fuzzy,
+    sees=_CLASSIC_SEES + ". Inputs: distance to the waypoint (the pid's route) and the arm's clearance from "
+         "the nearest obstacle (path_planning spheres; dynamic_obstacles spheres predicted ahead from their "
+         "velocities; delayed_reach the targets not cued)",
+    seeds="membership-function scales (step, distance, clearance, repulsion, prediction horizon) tuned by a small "
+          "grid on seeds 0..29, below HELD_OUT_SEED (docs/experiments/baselines.md); evaluated from HELD_OUT_SEED "
+          "on, skipping every seed recorded in pretrained/ and datasets/",
+    summary="Mamdani fuzzy controller (scikit-fuzzy): distance and obstacle clearance -> IK step and repulsion",
 ))

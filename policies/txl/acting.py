@@ -17,6 +17,8 @@ Shapes: B lanes, D state width, C = sum(action_nvec) scores, A = len(action_nvec
 
 from __future__ import annotations
 
+import functools
+
 import torch
 from torch import Tensor
 
@@ -27,6 +29,20 @@ from policies.txl.heads import argmax_commands, head_log_probs, head_offsets, mi
 from policies.txl.kinematics import ArmCapsules
 from policies.txl.network import TransformerXL
 from policies.txl.stepper import TXLStepper
+
+
+def no_grad(fn):
+    """`torch.no_grad()` as a decorator, without its cost (a context object, two grad-mode switches: a few us) when
+    grad mode is already off, as it is inside select_action: these run on every decision."""
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        if not torch.is_grad_enabled():
+            return fn(*args, **kwargs)
+        with torch.no_grad():
+            return fn(*args, **kwargs)
+
+    return wrapper
 
 
 def weights_version(module: torch.nn.Module) -> tuple:
@@ -53,7 +69,7 @@ class NetworkActor:
         else:
             self.stepper = None
 
-    @torch.no_grad()
+    @no_grad
     def logits(self, states: Tensor, images: Tensor | None, cfg: TXLConfig) -> Tensor:
         """One step with the cached memory -> logits (B, chunk * C), the current command's first. Lanes = rows."""
         if states.dim() != 2:
@@ -62,14 +78,18 @@ class NetworkActor:
         if self.stepper is None or self.stepper.batch_size != states.size(0):
             self.stepper = TXLStepper(self.model, batch_size=states.size(0))
             self.version = weights_version(self.model)
-        with torch.inference_mode():
+            self.lanes = torch.arange(states.size(0), device=states.device)
+        if torch.is_inference_mode_enabled():  # (the controller acts in inference mode)
             logits = self.stepper.step(states, images)
+        else:
+            with torch.inference_mode():
+                logits = self.stepper.step(states, images)
         if cfg.mixture > 1:  # the likeliest component's heads
             comp, log_pi = mixture_parts(logits, cfg.mixture, cfg.chunk * sum(cfg.action_nvec))  # (B, M, .), (B, M)
-            logits = comp[torch.arange(comp.size(0)), log_pi.argmax(-1)]
+            logits = comp[self.lanes, log_pi.argmax(-1)]
         return logits
 
-    @torch.no_grad()
+    @no_grad
     def __call__(self, states: Tensor, images: Tensor | None, cfg: TXLConfig) -> Tensor:
         logits = self.logits(states, images, cfg)
         return self.chunks(logits, cfg) if cfg.chunk > 1 else logits
@@ -81,29 +101,54 @@ class ChunkEnsembler:
 
     Step t's command is chosen from sum_a w_a p_{t-a}(offset a) / sum_a w_a over the steps t - a of this episode
     that predicted it (a < chunk), w_a = exp(-chunk_decay * age), per head. Without chunk_ensemble, this step's
-    current-command logits."""
+    current-command logits.
+
+    The votes are a ring of `chunk` slots (slot (t + a) mod chunk sums what the steps so far said of step t + a),
+    so a step adds its predictions in place and frees one slot, instead of shifting the sums (the same additions
+    in the same order: the same bits)."""
 
     def __init__(self):
-        self.votes: tuple[Tensor, Tensor] | None = None  # (B, chunk, C) weighted probabilities, (B, chunk) weights
+        self.votes: tuple[Tensor, Tensor] | None = None  # ring (B, chunk, C) weighted probabilities, (B, chunk) weights
+        self.t = 0  # this step's slot
+        self.key: tuple | None = None
 
     def reset(self) -> None:
         self.votes = None
 
-    @torch.no_grad()
+    def tools(self, k: int, decay: float, logits: Tensor) -> None:
+        """The weights by age and, per slot of this step, the ring order of a step's offsets (built once)."""
+        key = (k, decay, logits.device, logits.dtype)
+        if self.key == key:
+            return
+        w = torch.exp(-decay * torch.arange(k, device=logits.device, dtype=logits.dtype))  # (k,) by age
+        order = [(torch.arange(k, device=logits.device) - t) % k for t in range(k)]  # ring slot j <- offset j - t
+        self.w_col = None if bool((w == 1).all()) else w[:, None]  # (x * 1 is x: no multiply for decay 0)
+        self.ring = [(o, w[o]) for o in order]
+        self.key = key
+
+    @no_grad
     def __call__(self, logits: Tensor, cfg: TXLConfig) -> Tensor:
         nvec, k = cfg.action_nvec, cfg.chunk
         C, B = sum(nvec), logits.size(0)
         if not cfg.chunk_ensemble:
             return logits[:, :C]
+        self.tools(k, cfg.chunk_decay, logits)
         p = head_log_probs(logits.view(B, k, C), nvec).exp()  # (B, k, C): what this step says of steps t .. t+k-1
-        w = torch.exp(-cfg.chunk_decay * torch.arange(k, device=logits.device, dtype=logits.dtype))  # (k,) by age
+        if self.w_col is not None:
+            p = self.w_col * p
         votes = self.votes
         if votes is None or votes[0].size(0) != B:
-            votes = (torch.zeros_like(p), torch.zeros(B, k, device=p.device, dtype=p.dtype))
-        acc, wsum = votes[0] + w[:, None] * p, votes[1] + w  # offset a of this step is a steps old when used
-        now = acc[:, 0] / wsum[:, :1]  # (B, C)
-        self.votes = (torch.cat([acc[:, 1:], torch.zeros_like(acc[:, :1])], 1),
-                      torch.cat([wsum[:, 1:], torch.zeros_like(wsum[:, :1])], 1))
+            votes = self.votes = (torch.zeros_like(p), torch.zeros(B, k, device=p.device, dtype=p.dtype))
+            self.t = 0
+        acc, wsum = votes
+        t = self.t
+        order, w = self.ring[t]
+        acc.add_(p[:, order])  # offset a of this step is a steps old when used
+        wsum.add_(w)
+        now = acc[:, t] / wsum[:, t:t + 1]  # (B, C)
+        acc[:, t] = 0.0  # this slot now collects step t + k
+        wsum[:, t] = 0.0
+        self.t = (t + 1) % k
         return now.clamp_min(1e-30).log()
 
 
@@ -136,10 +181,11 @@ class MirrorView:
             self.key = key
         return self.cache
 
-    def states(self, states: Tensor, cfg: TXLConfig) -> Tensor:
+    def states(self, states: Tensor, cfg: TXLConfig, tools: tuple[Tensor, Tensor] | None = None) -> Tensor:
         """(..., D) normalised states -> those of the reflected scene: what the cleaning makes of the reflected raw
-        readings, clamped to [0, 1] as it clamps a reading beyond its dataset's range."""
-        scale, shift, _ = self.tools(cfg, states.device)
+        readings, clamped to [0, 1] as it clamps a reading beyond its dataset's range. `tools`: (scale, shift) of
+        `tools()`, when the caller has them."""
+        scale, shift = tools if tools is not None else self.tools(cfg, states.device)[:2]
         return torch.addcmul(shift, states, scale).clamp_(0.0, 1.0)
 
     def columns(self, cfg: TXLConfig, device) -> Tensor:
@@ -171,29 +217,36 @@ class ExpectedDecoder:
     def reset(self) -> None:
         self.residual = None
 
-    @torch.no_grad()
+    @no_grad
     def propose(self, scores: Tensor, cfg: TXLConfig) -> tuple[Tensor, Tensor]:
         """-> (command bins (B, A), wanted joint-target changes (B, 6) rad)."""
         K, B = cfg.action_nvec[0], scores.size(0)
-        key = (tuple(cfg.command_deltas), scores.device, scores.dtype)
+        key = (tuple(cfg.command_deltas), tuple(cfg.action_nvec), scores.device, scores.dtype)
         if self.key != key:
             if len(cfg.command_deltas) != K:
                 raise ConfigError(f"policy.decode='expected' needs command_deltas of the {K} bins per joint, got "
                                   f"{len(cfg.command_deltas)} values (armdata pretrain fills them)")
             self.deltas = torch.tensor(cfg.command_deltas, dtype=scores.dtype, device=scores.device)
             self.edges = 0.5 * (self.deltas[1:] + self.deltas[:-1])
+            # the argmax of the heads after the 6 joints (the gripper): their columns, as argmax_commands takes them
+            self.rest = [(o, o + k) for o, k in zip(head_offsets(cfg.action_nvec)[6:], cfg.action_nvec[6:])]
             self.key = key
         p = torch.softmax(scores[:, :6 * K].reshape(B, 6, K), -1)  # (B, 6, K)
         want = p @ self.deltas  # (B, 6) rad
         if self.residual is not None and self.residual.shape == want.shape:
             want = want + self.residual
-        out = argmax_commands(scores, cfg.action_nvec)  # (B, A): the gripper's bin
+        out = torch.empty(B, len(cfg.action_nvec), dtype=torch.int64, device=scores.device)
         out[:, :6] = torch.bucketize(want, self.edges)
+        for j, (a, b) in enumerate(self.rest, 6):  # the gripper's bin: its argmax
+            out[:, j] = scores[:, a:b].argmax(-1)
         return out, want
 
     def carry(self, sent: Tensor, proposal: Tensor, want: Tensor) -> None:
         """What rounding left carries to the next step; a joint the shield overruled (sent != proposal) starts
         afresh."""
+        if sent is proposal:  # nothing overruled (where(True, x, 0) is x)
+            self.residual = want - self.deltas[sent[:, :6]]
+            return
         kept = sent[:, :6] == proposal[:, :6]
         self.residual = torch.where(kept, want - self.deltas[sent[:, :6]], 0.0)
 
@@ -224,7 +277,7 @@ class CollisionShield:
     def reset(self) -> None:
         self.history = None
 
-    @torch.no_grad()
+    @no_grad
     def __call__(self, states: Tensor, logits: Tensor, cfg: TXLConfig, proposal: Tensor | None = None) -> Tensor:
         self.tools(states, cfg)
         q = self.model.kin.joint_angles(states)  # (B, 6) rad
@@ -268,11 +321,11 @@ class CollisionShield:
         k, K, B = cfg.shield_topk, cfg.action_nvec[0], states.size(0)
         greedy = argmax_commands(logits, cfg.action_nvec) if proposal is None else proposal  # (B, A)
 
-        def revisits(targets: Tensor, T: list[Tensor]) -> Tensor:  # (B, n, 6) -> (B, n): one of the last again
-            # (the bins are discrete: a revisited target is equal up to rounding); T: the targets' transforms
+        def revisits(targets: Tensor, T6: Tensor) -> Tensor:  # (B, n, 6) -> (B, n): one of the last again
+            # (the bins are discrete: a revisited target is equal up to rounding); T6: the targets' flange frames
             back = ((targets.unsqueeze(2) - hist.unsqueeze(1)).abs().amax(-1) < 1e-5).any(-1)
             if cfg.shield_fresh > 0:  # or the TCP back near where one of them had it
-                tcp = model.kin.flange_tcp(T[-1])  # (B, n, 3)
+                tcp = model.kin.flange_tcp(T6)  # (B, n, 3)
                 near = (tcp.unsqueeze(2) - model.kin.tcp(hist).unsqueeze(1)).norm(dim=-1)
                 back |= (near < cfg.shield_fresh).any(-1)
             return back
@@ -282,7 +335,7 @@ class CollisionShield:
         T_then = model.kin.transforms(then)  # posed once, for the capsules and the TCP
         passes = self.capsules(then, centres, radii, T_then) >= margin  # (B,)
         if unstick:  # going back to a recent target (holding still included) is a stall
-            passes &= ~revisits(then.unsqueeze(1), [t.unsqueeze(1) for t in T_then])[:, 0]
+            passes &= ~revisits(then.unsqueeze(1), T_then[-1].unsqueeze(1))[:, 0]
         if bool(passes.all()):
             return greedy  # the usual case: one check, not k^6 + 6 K
         lp = torch.log_softmax(logits[:, :6 * K].view(B, 6, K), -1)  # (B, 6, K)
@@ -299,7 +352,7 @@ class CollisionShield:
         room = self.capsules(nxt, centres.unsqueeze(1).expand(-1, n, -1, -1),
                              radii.unsqueeze(1).expand(-1, n, -1), T_nxt)  # (B, M + S) m
         ok = room >= margin
-        fresh = ~revisits(nxt, T_nxt)  # (B, M + S)
+        fresh = ~revisits(nxt, T_nxt[-1])  # (B, M + S)
         top = torch.arange(n, device=dev) < M
         tiers = torch.stack([ok & fresh & top, ok & fresh & ~top, ok & top], 1)  # (B, 3, M + S)
         first = tiers.any(-1).float().argmax(-1)  # (B,) the first tier with a candidate

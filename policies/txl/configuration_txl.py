@@ -255,10 +255,10 @@ class TXLConfig(PreTrainedConfig):
         break. The ones that need the dataset's features are in `validate_features`."""
         problems = []
         if self.kin_goal and not self.kinematics:
-            problems.append(f"policy.kin_goal={self.kin_goal!r} needs policy.kinematics=true (the offset is taken from "
-                            "the TCP it computes)")
+            problems.append(f"policy.kin_goal={self.kin_goal!r} is invalid: allowed \"\" unless policy.kinematics is "
+                            "true (the offset is taken from the TCP it computes)")
         if self.kin_goal_index and not self.kin_goal:
-            problems.append(f"policy.kin_goal_index={self.kin_goal_index} is given without policy.kin_goal")
+            problems.append(f"policy.kin_goal_index={self.kin_goal_index} is given without kin_goal")
         if self.set_index and not self.set_inputs:
             problems.append(f"policy.set_index={self.set_index} is given without policy.set_inputs")
         if self.shield and not (self.kinematics and self.set_inputs):

@@ -18,12 +18,18 @@ from armdata.constants import OBS_SENSORS, OBS_STATE
 
 class TXLController:
     """raw sensor vector (D_raw,) (and, for a policy with cameras, their frames) -> command (A,) int64, through the
-    folder's preprocessor, policy, postprocessor."""
+    folder's preprocessor, policy, postprocessor.
+
+    Per decision it runs the two processor pipelines fused (`processor_txl.FusedProcessors`: exactly what their
+    steps do, without LeRobot's per-call machinery), where the folder's pipelines are the ones this project saves;
+    `pipeline_call` is the same decision through the generic LeRobot pipelines, the reference (the route for any
+    other pipeline, and the baseline of benchmarks/decision_time.py; tests/policies/test_fast_path.py checks that
+    both give the same commands)."""
 
     def __init__(self, policy_dir: str | Path, device: str = "cpu", overrides: dict | None = None):
         """`overrides`: acting-only config fields (ACTING_FIELDS, e.g. {"shield": True}) set on the loaded policy."""
         from policies.txl.folder import load_policy_folder
-        from policies.txl.processor_txl import CleanSensorsProcessorStep
+        from policies.txl.processor_txl import CleanSensorsProcessorStep, FusedProcessors
 
         self.policy, self.pre, self.post = load_policy_folder(Path(policy_dir), device=device)
         if overrides:
@@ -34,6 +40,7 @@ class TXLController:
         cfg = self.policy.config
         self.cameras: list[str] = list(cfg.cameras)  # render these every step and pass them to __call__
         self.image_size = (cfg.image_shape[2], cfg.image_shape[1]) if cfg.cameras else None  # (width, height)
+        self.fused = FusedProcessors.of(self.pre, self.post, cfg)  # None: other pipelines, run generically
 
     def check_channels(self, names: list[str]) -> None:
         """ValueError unless an environment's sensor channels `names` are the ones the policy was trained on."""
@@ -49,14 +56,33 @@ class TXLController:
 
     def __call__(self, raw: np.ndarray, frames: dict[str, np.ndarray] | None = None) -> np.ndarray:
         """`frames`: camera -> (h, w, 3) uint8 image (`render`), for a policy with cameras."""
-        batch = self.pre(self.observation(raw, frames))
-        if not self.keep_output:
-            return self.post(self.policy.select_action(batch))[0].numpy()
-        from policies.txl.heads import head_log_probs
+        import torch
 
-        scores = self.policy.step_scores(batch)  # select_action in its two halves, keeping the scores
-        self._probs = head_log_probs(scores, self.policy.config.action_nvec).exp()[0].numpy()  # (C,)
-        return self.post(self.policy.commands_from(batch[OBS_STATE], scores))[0].numpy()
+        with torch.inference_mode():  # (once here, not per step of select_action; cheaper small ops too)
+            batch = self.batch(raw, frames)
+            if not self.keep_output:
+                return self.command(self.policy.select_action(batch))
+            from policies.txl.heads import head_log_probs
+
+            scores = self.policy.step_scores(batch)  # select_action in its two halves, keeping the scores
+            self._probs = head_log_probs(scores, self.policy.config.action_nvec).exp()[0].numpy()  # (C,)
+            return self.command(self.policy.commands_from(batch[OBS_STATE], scores))
+
+    def pipeline_call(self, raw: np.ndarray, frames: dict[str, np.ndarray] | None = None) -> np.ndarray:
+        """`__call__` (without `keep_output`) through the generic LeRobot pipelines: the reference route."""
+        return self.post(self.policy.select_action(self.pre(self.observation(raw, frames))))[0].numpy()
+
+    def batch(self, raw: np.ndarray, frames: dict[str, np.ndarray] | None = None) -> dict:
+        """The preprocessor's batch for one observation (fused where it can be)."""
+        if self.fused is None or np.ndim(raw) != 1:
+            return self.pre(self.observation(raw, frames))
+        return self.fused.batch(raw, self._images(frames) if self.cameras else None)
+
+    def command(self, action) -> np.ndarray:
+        """The postprocessor's command (A,) of select_action's (1, A) (fused where it can be)."""
+        if self.fused is None:
+            return self.post(action)[0].numpy()
+        return self.fused.command(action)
 
     def output(self) -> tuple[str, list[np.ndarray]] | None:
         """With `keep_output`: the last call's command probabilities, one (K_d,) array per head (joints, gripper)."""
@@ -72,13 +98,19 @@ class TXLController:
 
         obs = {OBS_SENSORS: torch.as_tensor(np.asarray(raw, dtype=np.float32))}
         if self.cameras:
-            missing = [c for c in self.cameras if frames is None or c not in frames]
-            if missing:
-                raise ValueError(f"this policy sees cameras {self.cameras}: pass their frames (missing {missing})")
-            for key, c in zip(self.policy.config.image_keys, self.cameras):
-                # LeRobot's image convention: float (3, h, w) in [0, 1]
-                obs[key] = torch.from_numpy(np.ascontiguousarray(frames[c].transpose(2, 0, 1))).float() / 255.0
+            for key, img in zip(self.policy.config.image_keys, self._images(frames)):
+                obs[key] = img
         return obs
+
+    def _images(self, frames: dict[str, np.ndarray] | None) -> list:
+        """Each camera's frame as LeRobot passes images: float (3, h, w) in [0, 1]."""
+        import torch
+
+        missing = [c for c in self.cameras if frames is None or c not in frames]
+        if missing:
+            raise ValueError(f"this policy sees cameras {self.cameras}: pass their frames (missing {missing})")
+        return [torch.from_numpy(np.ascontiguousarray(frames[c].transpose(2, 0, 1))).float() / 255.0
+                for c in self.cameras]
 
 
 class EnsembleController:
@@ -124,14 +156,14 @@ class EnsembleController:
         from policies.txl.heads import head_log_probs
 
         nvec = self.policy.config.action_nvec
-        obs = self.members[0].observation(raw, frames)  # the members read the same channels and cameras
         probs, states = [], None
-        for m in self.members:
-            batch = m.pre(dict(obs))
-            states = batch[OBS_STATE] if states is None else states  # the first member's, for its shield
-            probs.append(head_log_probs(m.policy.step_scores(batch), nvec).exp())  # (1, C)
-        mean = torch.stack(probs).mean(0).clamp_min(1e-30).log()  # (1, C) log of the members' mean probabilities
-        return self.members[0].post(self.policy.commands_from(states, mean))[0].numpy()
+        with torch.inference_mode():
+            for m in self.members:  # (each cleans the raw readings with its own preprocessor)
+                batch = m.batch(raw, frames)
+                states = batch[OBS_STATE] if states is None else states  # the first member's, for its shield
+                probs.append(head_log_probs(m.policy.step_scores(batch), nvec).exp())  # (1, C)
+            mean = torch.stack(probs).mean(0).clamp_min(1e-30).log()  # (1, C) log of the members' mean probabilities
+            return self.members[0].command(self.policy.commands_from(states, mean))
 
 
 def acting_config(cfg, overrides: dict, post=None):

@@ -28,7 +28,7 @@ from torch import Tensor, nn
 
 from armdata.constants import ACTION, OBS_STATE
 from armdata.errors import ConfigError
-from policies.txl.acting import CollisionShield, ExpectedDecoder, MirrorView, NetworkActor
+from policies.txl.acting import CollisionShield, ExpectedDecoder, MirrorView, NetworkActor, no_grad
 from policies.txl.configuration_txl import TXLConfig
 from policies.txl.files import check_weights, load_config
 from policies.txl.heads import argmax_commands, head_log_probs
@@ -79,13 +79,13 @@ class TXLPolicy(PreTrainedPolicy):
         self.decoder.reset()
         self.collision_shield.reset()
 
-    @torch.no_grad()
+    @no_grad
     def select_action(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
         """One decision per lane: batch[OBS_STATE] (B, D) (and each camera's batch[observation.images.<cam>]
         (B, 3, h, w)) -> command bins (B, A) int64."""
         return self.commands_from(batch[OBS_STATE], self.step_scores(batch))
 
-    @torch.no_grad()
+    @no_grad
     def step_scores(self, batch: dict[str, Tensor]) -> Tensor:
         """The first half of `select_action`: one step of every network with its cached memory (and chunk votes),
         with the mirror view as more lanes -> (B, C) scores whose per-head argmax is the greedy command. One
@@ -96,13 +96,15 @@ class TXLPolicy(PreTrainedPolicy):
             return self.actors[0](states, images, cfg)
         B, nvec = states.size(0), cfg.action_nvec
         if cfg.mirror:  # the mirror image as B more lanes, each with its own memory and chunk votes
-            states = torch.cat([states, self.mirror_view.states(states, cfg)])  # (2B, D)
-        p = torch.stack([head_log_probs(actor(states, images, cfg), nvec).exp() for actor in self.actors]).mean(0)
+            scale, shift, cols = self.mirror_view.tools(cfg, states.device)
+            states = torch.cat([states, self.mirror_view.states(states, cfg, (scale, shift))])  # (2B, D)
+        p = [head_log_probs(actor(states, images, cfg), nvec).exp() for actor in self.actors]
+        p = p[0] if len(p) == 1 else torch.stack(p).mean(0)  # (the mean of one is itself)
         if cfg.mirror:
-            p = 0.5 * (p[:B] + p[B:, self.mirror_view.columns(cfg, self.model_device)])  # back in this scene's frame
+            p = 0.5 * (p[:B] + p[B:, cols])  # back in this scene's frame
         return p.clamp_min(1e-30).log()  # (B, C)
 
-    @torch.no_grad()
+    @no_grad
     def commands_from(self, states: Tensor, scores: Tensor) -> Tensor:
         """The second half of `select_action`: states (B, D), scores (B, C) -> command bins (B, A): the argmax per
         head, or with decode="expected" the decoder's; either through the collision shield with policy.shield."""

@@ -15,6 +15,12 @@ transforms in their saved files (JSON; nothing pickled):
 
 Call `preprocessor.reset()` together with `policy.reset()` at each episode start (the cleaner keeps the last
 valid reading of each channel).
+
+`FusedProcessors` does what both pipelines do to one observation and one command, without LeRobot's generic
+per-call machinery (transitions, dict copies, per-step type checks: ~0.2-0.4 ms a decision on this machine,
+docs/experiments/decision_time.md). It exists only for the pipelines above, as saved (`FusedProcessors.of` says
+None for any other); `policies.txl.controller.TXLController` acts through it and keeps the pipelines as the
+reference (tests/policies/test_fast_path.py checks the two agree bit for bit).
 """
 
 from __future__ import annotations
@@ -25,7 +31,7 @@ from typing import Any
 import numpy as np
 import torch
 from lerobot.configs import PipelineFeatureType, PolicyFeature
-from lerobot.configs.types import FeatureType
+from lerobot.configs.types import FeatureType, NormalizationMode
 from lerobot.processor import (
     ObservationProcessorStep,
     PolicyAction,
@@ -111,12 +117,102 @@ class CommandBinsProcessorStep(PolicyActionProcessorStep):
             raise ValueError(f"command bins {action.tolist()} out of range [0, {nvec.tolist()})")
         return action
 
+    def check_bins(self, action: np.ndarray) -> None:
+        """`action`'s checks on a numpy command (..., A) (the fused postprocessor's; the same errors)."""
+        if self.command_codec is None:
+            return
+        nvec = self._nvec_np
+        if action.dtype != np.int64 or action.shape[-1] != len(nvec):
+            raise ValueError(f"expected int64 command bins (..., {len(nvec)}), got {torch.from_numpy(action).dtype} "
+                             f"{tuple(action.shape)}")
+        if (action < 0).any() or (action >= nvec).any():
+            raise ValueError(f"command bins {action.tolist()} out of range [0, {nvec.tolist()})")
+
+    @property
+    def _nvec_np(self) -> np.ndarray:
+        nvec = getattr(self, "_nvec_cache", None)
+        if nvec is None:
+            nvec = self._nvec_cache = np.asarray(self.command_codec.nvec, dtype=np.int64)
+        return nvec
+
     def joint_deltas(self, action) -> tuple[np.ndarray, bool]:
         """(joint target change in rad (n_joints,), gripper closed) of one command (A,)."""
         return self.command_codec.decode(np.asarray(action))
 
     def transform_features(self, features):
         return features
+
+
+class FusedProcessors:
+    """The saved pre- and postprocessor of a policy folder on one observation, fused (see the module docstring).
+
+    `batch(raw, images)`: raw sensor vector (D_raw,) (and each camera's float (3, h, w) frame) -> the batch
+    `select_action` reads, {observation.state: (1, D) float32, observation.images.<cam>: (1, 3, h, w)}, as the
+    preprocessor makes it: the clean step's own cleaner (so `preprocessor.reset()` resets it), then the batch
+    dimension; rename (empty map), device (cpu, no dtype) and normaliser (IDENTITY) change nothing. (The
+    pipeline's batch also carries the raw vector, which the policy does not read.)
+    `command(action)`: select_action's (1, A) int64 -> the command (A,) int64, as the postprocessor then [0]: the
+    command-bin checks; unnormaliser (IDENTITY) and device (cpu) change nothing."""
+
+    def __init__(self, clean: CleanSensorsProcessorStep, bins: CommandBinsProcessorStep, image_keys: list[str]):
+        self.clean, self.bins, self.image_keys = clean, bins, list(image_keys)
+        if not clean._cleaners:
+            clean._cleaners.append(OnlineCleaner(clean.stats))
+        self.cleaner = clean._cleaners[0]  # lane 0's: the one the pipeline uses for a single observation
+
+    @classmethod
+    def of(cls, pre, post, config: TXLConfig) -> FusedProcessors | None:
+        """The fused pair for pipelines `pre`, `post` of `config`'s policy, or None unless they are exactly the
+        ones `make_txl_pre_post_processors` makes (on the cpu, identity normalisation, no hooks, no renames)."""
+        from lerobot.processor import (
+            AddBatchDimensionProcessorStep,
+            DeviceProcessorStep,
+            NormalizerProcessorStep,
+            RenameObservationsProcessorStep,
+            UnnormalizerProcessorStep,
+        )
+
+        def identity(step, action: bool) -> bool:
+            for key, feat in step.features.items():
+                if (feat.type == FeatureType.ACTION) != action:
+                    continue
+                mode = step.norm_map.get(feat.type, NormalizationMode.IDENTITY)
+                if mode != NormalizationMode.IDENTITY and key in step._tensor_stats:
+                    return False
+            return True
+
+        def on_cpu(step) -> bool:
+            return str(step.device) == "cpu" and step.float_dtype is None
+
+        try:
+            s, t = list(pre.steps), list(post.steps)
+            ok = (len(s) == 5 and len(t) == 3 and str(config.device) == "cpu"
+                  and not (pre.before_step_hooks or pre.after_step_hooks or post.before_step_hooks
+                           or post.after_step_hooks)
+                  and type(s[0]) is RenameObservationsProcessorStep and not s[0].rename_map
+                  and type(s[1]) is CleanSensorsProcessorStep and s[1].stats is not None
+                  and (s[1].raw_key, s[1].state_key) == (OBS_SENSORS, OBS_STATE)
+                  and type(s[2]) is AddBatchDimensionProcessorStep
+                  and type(s[3]) is DeviceProcessorStep and on_cpu(s[3])
+                  and type(s[4]) is NormalizerProcessorStep and identity(s[4], action=False)
+                  and type(t[0]) is UnnormalizerProcessorStep and identity(t[0], action=True)
+                  and type(t[1]) is CommandBinsProcessorStep
+                  and type(t[2]) is DeviceProcessorStep and on_cpu(t[2]))
+        except AttributeError:  # a pipeline of other steps
+            return None
+        return cls(s[1], t[1], config.image_keys if config.cameras else []) if ok else None
+
+    def batch(self, raw: np.ndarray, images: list[torch.Tensor] | None = None) -> dict[str, torch.Tensor]:
+        state = self.cleaner(np.asarray(raw, dtype=np.float32))  # (D,) float32
+        batch = {OBS_STATE: torch.from_numpy(state).unsqueeze(0)}
+        for key, img in zip(self.image_keys, images or ()):
+            batch[key] = img.unsqueeze(0) if img.dim() == 3 else img
+        return batch
+
+    def command(self, action: torch.Tensor) -> np.ndarray:
+        out = action.numpy()
+        self.bins.check_bins(out)
+        return out[0]
 
 
 def make_txl_pre_post_processors(

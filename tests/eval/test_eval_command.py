@@ -139,7 +139,7 @@ def _full_output(tmp_path: Path) -> list[str]:
 
 
 BAD = {
-    "unknown baseline": (lambda t: ["pid", "--task", "grasp"], ["'pid'", "'expert'"]),
+    "unknown baseline": (lambda t: ["mpc", "--task", "grasp"], ["'mpc'", "'expert'", "'pid'", "'qlearning'"]),
     "unknown task": (lambda t: ["expert", "--task", "graps"], ["'graps'", "'grasp'", "'delayed_reach'"]),
     "policy of another task": (lambda t: [str(GRASP), "--task", "path_planning"],
                                ["'path_planning'", "trained for task 'grasp'"]),
@@ -169,8 +169,9 @@ def test_a_bad_input_is_refused_before_any_episode_and_nothing_is_written(case, 
 
 def test_the_baseline_registry_names_what_is_registered():
     assert "expert" in BASELINES and get_baseline("expert").factory.__name__ == "ExpertController"
-    with pytest.raises(ConfigError, match="'qlearning' is not registered: choose one of 'expert'"):
-        get_baseline("qlearning")
+    assert {"expert", "pid", "fuzzy", "qlearning"} <= set(BASELINES)
+    with pytest.raises(ConfigError, match="'mpc' is not registered: choose one of 'expert'.*'pid'"):
+        get_baseline("mpc")
     for b in BASELINES.values():
         assert b.sees and b.seeds and b.summary
 

@@ -183,11 +183,11 @@ def test_bad_kinematics_configs_are_named():
         _config(state_range=[[1.0, 0.0]] * len(NAMES))
     with pytest.raises(ConfigError, match=r"fields x, y, z.*\['a', 'b'\]"):
         _config(set_fields=["a", "b"]).validate_features()
-    with pytest.raises(ConfigError, match=r"policy.kin_goal.*needs policy.kinematics=true"):
+    with pytest.raises(ConfigError, match=r"policy.kin_goal.*unless policy.kinematics is true"):
         _config(kinematics=False, kin_goal="goal_pos")
     with pytest.raises(ConfigError, match=r"kin_goal_index \[6\] must hold the 3 state indices of goal_pos"):
         _config(kin_goal="goal_pos", kin_goal_index=[6]).validate_features()
-    with pytest.raises(ConfigError, match="given without policy.kin_goal"):
+    with pytest.raises(ConfigError, match="given without kin_goal"):
         _config(kin_goal_index=[6, 7, 8])
 
 

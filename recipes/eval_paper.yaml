@@ -1,0 +1,27 @@
+# The paper's comparison (Tables 3 and 4, Figure 6): every method on every cell, through `armdata eval`.
+#   armdata report --suite recipes/eval_paper.yaml --output out/paper [--episodes N] [--workers N] [--dry-run]
+# Runs go to OUT/runs/<method>/<cell>/eval_info.json (cells already done are skipped: a stopped suite resumes);
+# the report (report.md, table3.png, table4.png, figure6.png) to OUT. docs/evaluation.md#the-paper-suite says how
+# long it takes. Decision times are comparable only from --workers 1 runs (the default here).
+episodes: 100  # the paper's test cases per task (section 4.3)
+workers: 1
+seed: 1000000  # held-out seeds start here
+cells:
+  - {task: grasp}
+  - {task: path_planning}
+  - {task: dynamic_obstacles}
+  # Table 4: 380 / 680 / 980 steps per episode
+  - {task: delayed_reach, delay_s: 30}
+  - {task: delayed_reach, delay_s: 60}
+  - {task: delayed_reach, delay_s: 90}
+methods:
+  - {target: pid}        # armdata/baselines/pid.py (the paper's PID control)
+  - {target: fuzzy}      # armdata/baselines/fuzzy.py (fuzzy control)
+  - {target: qlearning}  # armdata/baselines/qlearning.py, pretrained/baselines/qlearning_<task>.npz
+  - {target: expert}     # the scripted expert (privileged: reads the simulator's scene); an extra row
+  # Ours (the paper's "DQL (with Transformer-XL)" row): the shipped policy folders, each alone (no shield).
+  # dynamic_obstacles and delayed_reach have no shipped policy yet: add their folders here when they exist
+  # (their cells show as missing until then).
+  - {target: pretrained/grasp, tasks: [grasp], name: txl_grasp, label: "TXL (pretrained, alone)"}
+  - {target: pretrained/path_planning, tasks: [path_planning], args: [--policy.shield=false],
+     name: txl_path_planning, label: "TXL (pretrained, alone)"}
