@@ -225,8 +225,10 @@ def test_ctrl_c_stops_the_build_and_a_rerun_resumes(tmp_path):
     recipe = write_recipe(tmp_path, "c", {"type": "delayed_reach", "delay_s": 5.0}, episodes=n, workers=2)
     root = tmp_path / "c"
     cmd = [sys.executable, "-m", "armdata.cli", "build", str(recipe), f"--root={root}"]
+    # a terminal's foreground job: Ctrl-C not ignored, even when these tests run in the background (a shell's
+    # background jobs inherit SIGINT ignored, and so would the build)
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
-                            start_new_session=True)
+                            start_new_session=True, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     while _staged(root) < 2 and proc.poll() is None:
         time.sleep(0.01)
     os.killpg(proc.pid, signal.SIGINT)  # what the terminal does: the whole foreground group
