@@ -167,13 +167,17 @@ class CleaningStats:
 
     def _mark_outliers(self, x: np.ndarray) -> np.ndarray:
         """Step 2 on the kept channels (float64; NaN = missing)."""
+        out = x.copy()
+        self._mark_outliers_into(out)
+        return out
+
+    def _mark_outliers_into(self, x: np.ndarray) -> None:
+        """`_mark_outliers` in place."""
         if self.outliers == "clip":
-            return np.clip(x, self.iqr_low, self.iqr_high)  # NaN stays NaN
-        if self.outliers == "drop":
+            np.clip(x, self.iqr_low, self.iqr_high, out=x)  # NaN stays NaN
+        elif self.outliers == "drop":
             with np.errstate(invalid="ignore"):
-                out = (x < self.iqr_low) | (x > self.iqr_high)
-            return np.where(out, np.nan, x)
-        return x
+                x[(x < self.iqr_low) | (x > self.iqr_high)] = np.nan
 
     def _fill(self, x: np.ndarray) -> np.ndarray:
         """Step 3 on a whole episode (T, D_out)."""
@@ -181,8 +185,15 @@ class CleaningStats:
 
     def _normalise(self, x: np.ndarray) -> np.ndarray:
         """Steps 4 and 5."""
-        x = np.clip(x, self.clip_low, self.clip_high)
-        return np.clip((x - self.min) * self._scale, 0.0, 1.0).astype(np.float32)
+        return self._normalise_into(x, np.empty(np.broadcast_shapes(x.shape, self.min.shape), np.float64))
+
+    def _normalise_into(self, x: np.ndarray, out: np.ndarray) -> np.ndarray:
+        """`_normalise` with its float64 work in `out` (x's shape; may be x itself)."""
+        np.clip(x, self.clip_low, self.clip_high, out=out)
+        np.subtract(out, self.min, out=out)
+        np.multiply(out, self._scale, out=out)
+        np.clip(out, 0.0, 1.0, out=out)
+        return out.astype(np.float32)
 
     def transform(self, raw: np.ndarray) -> np.ndarray:
         """(T, D_raw) raw episode -> (T, D_out) float32 in [0, 1]; uses readings on both sides of a gap."""
@@ -293,8 +304,8 @@ class OnlineCleaner:
     A missing reading (NaN) takes the channel's last valid reading in this episode, or the fitted median before
     the first one. Call `reset()` at each episode start.
 
-    It is `CleaningStats._mark_outliers` and `_normalise` on one observation, the same ufuncs on the same values
-    (so the same bits), written into buffers made once: it runs on every decision of a live policy.
+    It runs `CleaningStats`' own steps 2, 4 and 5 on one observation, in buffers made once (it runs on every
+    decision of a live policy).
     """
 
     def __init__(self, stats: CleaningStats):
@@ -315,16 +326,8 @@ class OnlineCleaner:
         s, x, y = self.stats, self._x, self._y
         s._check_width(raw)
         x[...] = raw[s.keep]  # (the float64 cast of raw[keep].astype(np.float64))
-        if s.outliers == "clip":  # step 2 (`_mark_outliers`); NaN stays NaN
-            np.clip(x, s.iqr_low, s.iqr_high, out=x)
-        elif s.outliers == "drop":
-            with np.errstate(invalid="ignore"):
-                x[(x < s.iqr_low) | (x > s.iqr_high)] = np.nan
+        s._mark_outliers_into(x)  # step 2
         np.isnan(x, out=self._valid)
         np.logical_not(self._valid, out=self._valid)
         np.copyto(self._last, x, where=self._valid)  # step 3, causal: the last valid reading
-        np.clip(self._last, s.clip_low, s.clip_high, out=y)  # steps 4-5 (`_normalise`)
-        np.subtract(y, s.min, out=y)
-        np.multiply(y, s._scale, out=y)
-        np.clip(y, 0.0, 1.0, out=y)
-        return y.astype(np.float32)
+        return s._normalise_into(self._last, y)  # steps 4-5

@@ -51,6 +51,49 @@ class Episode:
         return len(self.action)
 
 
+class EpisodeRecorder:
+    """An `Episode` recorded step by step in `env` (frame t: the observation before action t, then what action t
+    did): `observe` before each action, `act` after the env's step, `episode` at the end."""
+
+    def __init__(self, env, cameras: tuple[str, ...] = ()):
+        self.env = env.unwrapped
+        self.rec: dict[str, list] = {k: [] for k in ("sensors", "qpos", "qvel", "mocap", "action", "target",
+                                                     "reward", "terms", "success")}
+        self.images: dict[str, list] = {c: [] for c in cameras}
+
+    def observe(self, obs: np.ndarray, images: dict[str, np.ndarray] | None = None) -> None:
+        d = self.env.physics.data
+        self.rec["sensors"].append(obs)
+        self.rec["qpos"].append(d.qpos.copy())
+        self.rec["qvel"].append(d.qvel.copy())
+        self.rec["mocap"].append(d.mocap_pos.ravel().copy())
+        for c, img in (images or {}).items():
+            self.images.setdefault(c, []).append(img)
+
+    def act(self, action: np.ndarray, reward: float, info: dict) -> None:
+        self.rec["action"].append(action)
+        self.rec["target"].append(info["joint_target"])
+        self.rec["reward"].append(reward)
+        self.rec["terms"].append(info["reward_terms_vec"])
+        self.rec["success"].append(info["is_success"])
+
+    def __len__(self) -> int:
+        return len(self.rec["action"])
+
+    def episode(self, seed: int, success: bool, reason: str = "", plan: str = "") -> Episode:
+        rec, env, T = self.rec, self.env, len(self)
+        done = np.zeros(T, bool)
+        done[-1] = True
+        return Episode(
+            seed=seed, task=env.task.description, success=success, sensor_names=list(env.sensor_names),
+            sensors=np.array(rec["sensors"], np.float32), qpos=np.array(rec["qpos"]), qvel=np.array(rec["qvel"]),
+            mocap_pos=np.array(rec["mocap"]).reshape(T, -1), action=np.array(rec["action"], np.int64),
+            joint_target=np.array(rec["target"], np.float32), reward=np.array(rec["reward"], np.float32),
+            reward_terms=np.array(rec["terms"], np.float32).reshape(T, len(REWARD_TERM_NAMES)), done=done,
+            success_flags=np.array(rec["success"], bool),
+            images={c: np.stack(v) for c, v in self.images.items()}, reason=reason, plan=plan)
+
+
 def episode_seed(base_seed: int, index: int) -> int:
     """Per-episode seed: independent streams for every (recipe seed, episode index), whatever the worker count."""
     return int(np.random.SeedSequence([base_seed, index]).generate_state(1, np.uint32)[0])
@@ -110,19 +153,11 @@ def run_expert_episode(env_cfg: EnvConfig, seed: int, cameras: tuple[str, ...] =
         plan = expert.reset_keeping(plans) if asks_expert else ""
         if plans and plan not in plans:
             return SkippedAttempt(seed=seed, plan=plan)
-        d = env.physics.data
-        rec: dict[str, list] = {k: [] for k in ("sensors", "qpos", "qvel", "mocap", "action", "target", "reward",
-                                                "terms", "success")}
-        images: dict[str, list] = {c: [] for c in cameras}
+        recorder = EpisodeRecorder(env, cameras)
         w, h = image_size
         info: dict = {}
         while True:
-            rec["sensors"].append(obs)
-            rec["qpos"].append(d.qpos.copy())
-            rec["qvel"].append(d.qvel.copy())
-            rec["mocap"].append(d.mocap_pos.ravel().copy())
-            for c in cameras:
-                images[c].append(env.render_camera(c, w, h))
+            recorder.observe(obs, {c: env.render_camera(c, w, h) for c in cameras})
             by_expert = driver is None or (asks_expert and mix_rng.random() < expert_prob)
             # a plan-keeping expert must see every step; a self-imitation build asks it only when it drives
             action = expert.act() if label == "expert" or by_expert else None
@@ -138,25 +173,10 @@ def run_expert_episode(env_cfg: EnvConfig, seed: int, cameras: tuple[str, ...] =
                 executed = action.copy()
                 executed[:n_joints] = np.clip(action[:n_joints] + off, 0, n_bins - 1)
             obs, reward, terminated, truncated, info = env.step(executed)
-            rec["action"].append({"expert": action, "driver": executed, "teacher": taught}[label])
-            rec["target"].append(info["joint_target"])
-            rec["reward"].append(reward)
-            rec["terms"].append(info["reward_terms_vec"])
-            rec["success"].append(info["is_success"])
+            recorder.act({"expert": action, "driver": executed, "teacher": taught}[label], reward, info)
             if terminated or truncated:
                 break
-        T = len(rec["action"])
-        done = np.zeros(T, bool)
-        done[-1] = True
-        return Episode(
-            seed=seed, task=env.task.description, success=bool(info["is_success"]),
-            sensor_names=list(env.sensor_names),
-            sensors=np.array(rec["sensors"], np.float32), qpos=np.array(rec["qpos"]), qvel=np.array(rec["qvel"]),
-            mocap_pos=np.array(rec["mocap"]).reshape(T, -1), action=np.array(rec["action"], np.int64),
-            joint_target=np.array(rec["target"], np.float32), reward=np.array(rec["reward"], np.float32),
-            reward_terms=np.array(rec["terms"], np.float32).reshape(T, len(REWARD_TERM_NAMES)), done=done,
-            success_flags=np.array(rec["success"], bool),
-            images={c: np.stack(v) for c, v in images.items()}, reason=info.get("reason", ""), plan=plan)
+        return recorder.episode(seed, bool(info["is_success"]), info.get("reason", ""), plan)
     finally:
         if own:
             env.close()

@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import concurrent.futures as cf
 import contextlib
-import ctypes
 import dataclasses
 import fcntl
 import importlib
@@ -36,7 +35,6 @@ import os
 import platform
 import re
 import shutil
-import signal
 import subprocess
 import sys
 import threading
@@ -54,6 +52,7 @@ from armdata.dataset.recipe import DaggerConfig, RecipeConfig, load_build_plan, 
 from armdata.dataset.staging import EpisodeStore, StagedEpisode, simulation_key
 from armdata.errors import ConfigError
 from armdata.eval.controller import ControllerLoader
+from armdata.workers import init_worker
 
 USAGE = """usage: armdata build RECIPE [--field=value ...]
 
@@ -184,13 +183,6 @@ def output_state(recipe: RecipeConfig, shard: Shard | None = None) -> str:
 
 
 # --- workers -------------------------------------------------------------------------------------------------
-def _worker_init() -> None:
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is handled by the parent, which stops the pool
-    with contextlib.suppress(Exception):  # Linux: die with the parent, even on kill -9
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
-    os.environ.setdefault("SVT_LOG", "1")
-
-
 _DRIVERS: dict = {}  # per worker process: (loader, policy folder, acting) -> loaded controller (DAgger)
 
 
@@ -260,7 +252,7 @@ def make_executor(workers: int) -> cf.Executor:
     if workers == 1:
         return _InlineExecutor()
     return cf.ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
-                                  initializer=_worker_init)
+                                  initializer=init_worker)
 
 
 def stop_executor(executor: cf.Executor) -> None:
@@ -521,19 +513,29 @@ def check_dagger_policy(recipe: RecipeConfig, controller_loader: ControllerLoade
 
 
 @contextlib.contextmanager
-def _lock(partial: Path):
-    partial.mkdir(parents=True, exist_ok=True)
-    fh = open(partial / "lock", "w")  # noqa: SIM115 - held for the whole build
+def exclusive_lock(lock_file: Path, busy: str, remove: bool = False):
+    """Hold an exclusive, non-blocking flock on `lock_file` for the block (another process holding it: ConfigError
+    `busy`); `remove`: delete the lock file afterwards."""
+    lock_file.parent.mkdir(parents=True, exist_ok=True)
+    fh = open(lock_file, "w")  # noqa: SIM115 - held for the whole block
     try:
         fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except BlockingIOError:
         fh.close()
-        raise ConfigError(f"root={str(partial.with_name(partial.name[:-8]))!r} is invalid: another build is "
-                          f"writing it (lock {partial / 'lock'}); allowed: wait for it, or choose another --root") from None
+        raise ConfigError(busy) from None
     try:
         yield
     finally:
         fh.close()
+        if remove:
+            with contextlib.suppress(OSError):
+                lock_file.unlink()
+
+
+def _lock(partial: Path):
+    return exclusive_lock(partial / "lock", f"root={str(partial.with_name(partial.name[:-8]))!r} is invalid: another "
+                          f"build is writing it (lock {partial / 'lock'}); allowed: wait for it, or choose another "
+                          "--root")
 
 
 def build(recipe: RecipeConfig, *, progress: bool = True,

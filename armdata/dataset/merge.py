@@ -27,7 +27,6 @@ merged dataset is what a single build of the recipe writes, column for column an
 from __future__ import annotations
 
 import contextlib
-import fcntl
 import io
 import json
 import os
@@ -475,23 +474,12 @@ def same_as_single_build(shards: list[ShardDir]) -> tuple[bool, list[int]]:
 
 
 # --- the merge -------------------------------------------------------------------------------------------------
-@contextlib.contextmanager
 def _lock(output: Path):
-    output.parent.mkdir(parents=True, exist_ok=True)
+    from armdata.dataset.build import exclusive_lock
+
     path = output.parent / f".{output.name}.merge-lock"
-    fh = open(path, "w")  # noqa: SIM115 - held for the whole merge
-    try:
-        fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except BlockingIOError:
-        fh.close()
-        raise ConfigError(f"--output={str(output)!r} is invalid: another merge is writing it (lock {path}); "
-                          "allowed: wait for it, or choose another --output") from None
-    try:
-        yield
-    finally:
-        fh.close()
-        with contextlib.suppress(OSError):
-            path.unlink()
+    return exclusive_lock(path, f"--output={str(output)!r} is invalid: another merge is writing it (lock {path}); "
+                          "allowed: wait for it, or choose another --output", remove=True)
 
 
 def _progress(total: int, enabled: bool, desc: str):

@@ -61,10 +61,6 @@ def eval_info(res: ClosedLoopResult, *, controller: dict, seed_start: int, held_
     maxes = np.array([e.max_reward for e in eps], dtype=np.float64)
     lengths = np.array([e.steps for e in eps], dtype=np.float64)
     low, high = wilson_interval(k, n)
-    failures: dict[str, int] = {}
-    for e in eps:
-        if not e.success:
-            failures[e.failure] = failures.get(e.failure, 0) + 1
     times = res.step_ms
     return {
         "per_episode": [{"episode_ix": i, "sum_reward": e.sum_reward, "max_reward": e.max_reward,
@@ -82,7 +78,7 @@ def eval_info(res: ClosedLoopResult, *, controller: dict, seed_start: int, held_
         "controller": controller,
         "success": {"successes": int(k), "episodes": n, "rate": k / n if n else float("nan"),
                     "ci95": [low, high], "ci_method": "wilson"},
-        "failures": dict(sorted(failures.items(), key=lambda x: (-x[1], x[0]))),
+        "failures": dict(sorted(res.failures.items(), key=lambda x: (-x[1], x[0]))),
         "episode_length": {"unit": "steps", "control_hz": env.get("sim", {}).get("control_hz"),
                            **_stats(lengths)},
         "decision_time": {"unit": "ms", **_stats(times), "steps": int(times.size), "torch_threads": res.threads,

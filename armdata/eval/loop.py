@@ -77,13 +77,18 @@ class ClosedLoopResult:
         """(total steps,) every decision's wall time (ms), episode after episode."""
         return np.asarray([t for e in self.episodes for t in e.step_ms], dtype=np.float64)
 
-    def summary(self) -> str:
-        n, k = len(self.episodes), sum(e.success for e in self.episodes)
-        reasons: dict[str, int] = {}
+    @property
+    def failures(self) -> dict[str, int]:
+        """Failed episodes per cause (`EpisodeResult.failure`), in the order the causes first occur."""
+        counts: dict[str, int] = {}
         for e in self.episodes:
             if not e.success:
-                reasons[e.failure] = reasons.get(e.failure, 0) + 1
-        fails = ", ".join(f"{r}: {c}" for r, c in sorted(reasons.items(), key=lambda x: -x[1]))
+                counts[e.failure] = counts.get(e.failure, 0) + 1
+        return counts
+
+    def summary(self) -> str:
+        n, k = len(self.episodes), sum(e.success for e in self.episodes)
+        fails = ", ".join(f"{r}: {c}" for r, c in sorted(self.failures.items(), key=lambda x: -x[1]))
         out = (f"{self.task}: {k}/{n} successful ({100 * k / max(n, 1):.1f} %), mean length "
                f"{np.mean([e.steps for e in self.episodes]):.0f} steps, decision {self.decision_ms:.2f} ms median, "
                f"{self.seconds:.0f} s" + (f"; failures: {fails}" if fails else ""))
@@ -130,10 +135,11 @@ def policy_env_config(policy_dir: str | Path, overrides: list[str] | None = None
     env = {}
     if meta_file.is_file():
         env = json.loads(meta_file.read_text()).get("armdata", {}).get("recipe", {}).get("env", {}) or {}
-    with tempfile.NamedTemporaryFile("w", suffix=".json", delete=False) as f:
-        json.dump(env, f)
-    with draccus.config_type("json"):
-        return draccus.parse(EnvConfig, config_path=f.name, args=list(overrides or []))
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "env.json"
+        path.write_text(json.dumps(env))
+        with draccus.config_type("json"):
+            return draccus.parse(EnvConfig, config_path=str(path), args=list(overrides or []))
 
 
 @dataclass(frozen=True)
@@ -275,54 +281,31 @@ class _Session:
 
 
 class _Frames:
-    """One episode's frames as `armdata.rollout.Episode` records them (frame t: the observation before action t),
-    with the controller's per-step outputs when it keeps them."""
+    """One episode's frames (`armdata.rollout.EpisodeRecorder`), with the controller's per-step outputs when it
+    keeps them."""
 
     def __init__(self, env, ctrl):
-        self.env, self.ctrl = env, ctrl
-        self.rec: dict[str, list] = {k: [] for k in ("sensors", "qpos", "qvel", "mocap", "action", "target",
-                                                     "reward", "terms", "success", "output")}
-        self.images: dict[str, list] = {}
+        from armdata.rollout import EpisodeRecorder
+
+        self.recorder, self.ctrl = EpisodeRecorder(env), ctrl
+        self.outputs: list[list[np.ndarray]] = []
         self.kind = ""
 
     def before_step(self, obs, seen) -> None:
-        d = self.env.unwrapped.physics.data
-        self.rec["sensors"].append(np.asarray(obs, np.float32))
-        self.rec["qpos"].append(d.qpos.copy())
-        self.rec["qvel"].append(d.qvel.copy())
-        self.rec["mocap"].append(d.mocap_pos.ravel().copy())
-        for cam, img in (seen or {}).items():
-            self.images.setdefault(cam, []).append(img)
+        self.recorder.observe(np.asarray(obs, np.float32), seen)
         out = self.ctrl.output() if getattr(self.ctrl, "keep_output", False) else None
         if out is not None:
             self.kind = out[0]
-            self.rec["output"].append([np.asarray(a, np.float32) for a in out[1]])
+            self.outputs.append([np.asarray(a, np.float32) for a in out[1]])
 
     def after_step(self, action, reward, info) -> None:
-        self.rec["action"].append(np.asarray(action, np.int64))
-        self.rec["target"].append(info["joint_target"])
-        self.rec["reward"].append(reward)
-        self.rec["terms"].append(info["reward_terms_vec"])
-        self.rec["success"].append(bool(info["is_success"]))
+        self.recorder.act(np.asarray(action, np.int64), reward, info)
 
     def episode(self, seed: int, success: bool, reason: str):
-        from armdata.constants import REWARD_TERM_NAMES
-        from armdata.rollout import Episode
-
-        r, env = self.rec, self.env.unwrapped
-        T = len(r["action"])
-        done = np.zeros(T, bool)
-        done[-1] = True
-        ep = Episode(seed=seed, task=env.task.description, success=success, sensor_names=list(env.sensor_names),
-                     sensors=np.array(r["sensors"], np.float32), qpos=np.array(r["qpos"]), qvel=np.array(r["qvel"]),
-                     mocap_pos=np.array(r["mocap"]).reshape(T, -1), action=np.array(r["action"], np.int64),
-                     joint_target=np.array(r["target"], np.float32), reward=np.array(r["reward"], np.float32),
-                     reward_terms=np.array(r["terms"], np.float32).reshape(T, len(REWARD_TERM_NAMES)), done=done,
-                     success_flags=np.array(r["success"], bool), images={c: np.stack(v) for c, v in self.images.items()},
-                     reason=reason)
+        ep, o = self.recorder.episode(seed, success, reason), self.outputs
         output = None
-        if len(r["output"]) == T:  # per action dim: (T, K_d)
-            output = (self.kind, [np.stack([o[d] for o in r["output"]]) for d in range(len(r["output"][0]))])
+        if len(o) == len(self.recorder):  # per action dim: (T, K_d)
+            output = (self.kind, [np.stack([step[d] for step in o]) for d in range(len(o[0]))])
         return ep, output
 
 
@@ -363,15 +346,6 @@ def _result(task: str, episodes: list[EpisodeResult], seconds: float, workers: i
 _SESSIONS: dict[str, _Session] = {}  # per worker process: run id -> its session (env + controller, made once)
 
 
-def _worker_init() -> None:
-    import ctypes
-    import signal
-
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is handled by the parent, which stops the pool
-    with contextlib.suppress(Exception):  # Linux: die with the parent, even on kill -9
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
-
-
 def _worker_episode(run: str, controller, env_config, opts: _Options, seed: int) -> tuple[EpisodeResult, int | None]:
     """One episode in a worker process, with the session this run made there on its first episode; and the torch
     threads its controller runs on."""
@@ -385,9 +359,11 @@ def _evaluate_in_workers(controller, env_config, seeds: list[int], opts: _Option
     import concurrent.futures as cf
     import multiprocessing
 
+    from armdata.workers import init_worker
+
     run = uuid.uuid4().hex
     t_start = time.perf_counter()
-    pool = cf.ProcessPoolExecutor(max_workers=min(workers, len(seeds)), initializer=_worker_init,
+    pool = cf.ProcessPoolExecutor(max_workers=min(workers, len(seeds)), initializer=init_worker,
                                   mp_context=multiprocessing.get_context("spawn"))  # MuJoCo + EGL: no fork
     results: dict[int, EpisodeResult] = {}
     threads = None

@@ -253,26 +253,32 @@ def _colors(rows):
     return {label: cmap(i % 10) for i, (label, _) in enumerate(rows)}
 
 
+def _grouped(rows) -> tuple[float, list[tuple[str, str, str, float]]]:
+    """The bar width, and (label, family, task, x) of every method's bar at every Table 3 task: grouped by task."""
+    w = 0.8 / max(1, len(rows))
+    return w, [(label, fam, t, j + (i - (len(rows) - 1) / 2) * w)
+               for i, (label, fam) in enumerate(rows) for j, t in enumerate(TABLE3_TASKS)]
+
+
 def plot_table3(cells, rows, path: Path) -> None:
     import matplotlib.pyplot as plt
-    import numpy as np
 
     fig, ax = plt.subplots(figsize=(10, 4.8))
     colors = _colors(rows)
-    w = 0.8 / max(1, len(rows))
-    for i, (label, fam) in enumerate(rows):
-        x = np.arange(len(TABLE3_TASKS)) + (i - (len(rows) - 1) / 2) * w
-        for j, t in enumerate(TABLE3_TASKS):
-            c = cells.get((label, t, None))
-            if c is not None:
-                lo, hi = c.ci95
-                ax.bar(x[j], 100 * c.rate, w * 0.9, color=colors[label], yerr=[[max(0.0, 100 * (c.rate - lo))], [max(0.0, 100 * (hi - c.rate))]], capsize=2, ecolor="0.3")
-                ax.text(x[j], 1, f"n={c.episodes}", ha="center", va="bottom", fontsize=6, rotation=90, color="w")
-            else:
-                ax.text(x[j], 2, MISSING, ha="center", va="bottom", fontsize=9, color=colors[label])
-            p = PAPER_TABLE3.get(fam, {}).get(t)
-            if p is not None:
-                ax.plot([x[j] - w * 0.45, x[j] + w * 0.45], [p, p], color="k", lw=1.5, ls="--")
+    w, bars = _grouped(rows)
+    for label, fam, t, x in bars:
+        c = cells.get((label, t, None))
+        if c is not None:
+            lo, hi = c.ci95
+            ax.bar(x, 100 * c.rate, w * 0.9, color=colors[label], yerr=[[max(0.0, 100 * (c.rate - lo))],
+                                                                       [max(0.0, 100 * (hi - c.rate))]],
+                   capsize=2, ecolor="0.3")
+            ax.text(x, 1, f"n={c.episodes}", ha="center", va="bottom", fontsize=6, rotation=90, color="w")
+        else:
+            ax.text(x, 2, MISSING, ha="center", va="bottom", fontsize=9, color=colors[label])
+        p = PAPER_TABLE3.get(fam, {}).get(t)
+        if p is not None:
+            ax.plot([x - w * 0.45, x + w * 0.45], [p, p], color="k", lw=1.5, ls="--")
     _legend(ax, rows, colors, paper="paper's figure (dashed)")
     ax.set_xticks(range(len(TABLE3_TASKS)), [TASK_TITLES[t] for t in TABLE3_TASKS])
     ax.set_ylabel("success % (95 % Wilson interval)")
@@ -312,23 +318,20 @@ def plot_table4(cells, rows, path: Path) -> None:
 
 def plot_figure6(cells, rows, path: Path) -> None:
     import matplotlib.pyplot as plt
-    import numpy as np
 
     fig, ax = plt.subplots(figsize=(10, 4.8))
     colors = _colors(rows)
-    w = 0.8 / max(1, len(rows))
-    for i, (label, fam) in enumerate(rows):
-        x = np.arange(len(TABLE3_TASKS)) + (i - (len(rows) - 1) / 2) * w
-        for j, t in enumerate(TABLE3_TASKS):
-            c = cells.get((label, t, None))
-            if c is not None and c.dt_p50:
-                ax.bar(x[j], c.dt_p50, w * 0.9, color=colors[label])
-                if c.dt_p99:
-                    ax.plot([x[j], x[j]], [c.dt_p50, c.dt_p99], color="0.2", lw=1)
-                    ax.plot(x[j], c.dt_p99, marker="_", color="0.2", ms=8)
-            p = PAPER_FIG6_MS.get(fam, {}).get(t)
-            if p is not None:
-                ax.plot(x[j], p, marker="*", color=colors[label], ms=11, mec="k", mew=0.6)
+    w, bars = _grouped(rows)
+    for label, fam, t, x in bars:
+        c = cells.get((label, t, None))
+        if c is not None and c.dt_p50:
+            ax.bar(x, c.dt_p50, w * 0.9, color=colors[label])
+            if c.dt_p99:
+                ax.plot([x, x], [c.dt_p50, c.dt_p99], color="0.2", lw=1)
+                ax.plot(x, c.dt_p99, marker="_", color="0.2", ms=8)
+        p = PAPER_FIG6_MS.get(fam, {}).get(t)
+        if p is not None:
+            ax.plot(x, p, marker="*", color=colors[label], ms=11, mec="k", mew=0.6)
     _legend(ax, rows, colors, paper="paper's mean (star)")
     ax.set_yscale("log")
     ax.set_xticks(range(len(TABLE3_TASKS)), [TASK_TITLES[t] for t in TABLE3_TASKS])

@@ -102,38 +102,28 @@ class CommandBinsProcessorStep(PolicyActionProcessorStep):
 
     def __post_init__(self):
         self.command_codec = CommandCodec.from_dict(self.codec) if self.codec else None
+        self._nvec = None if self.command_codec is None else np.asarray(self.command_codec.nvec, dtype=np.int64)
 
     def get_config(self) -> dict[str, Any]:
         return {"codec": self.codec}
 
     def action(self, action: PolicyAction) -> PolicyAction:
-        if self.command_codec is None:
-            return action
-        nvec = torch.as_tensor(self.command_codec.nvec, device=action.device)
-        if action.dtype != torch.int64 or action.shape[-1] != len(nvec):
-            raise ValueError(f"expected int64 command bins (..., {len(nvec)}), got {action.dtype} "
-                             f"{tuple(action.shape)}")
-        if (action < 0).any() or (action >= nvec).any():
-            raise ValueError(f"command bins {action.tolist()} out of range [0, {nvec.tolist()})")
+        if self.command_codec is not None:
+            self.check_bins(action)
         return action
 
-    def check_bins(self, action: np.ndarray) -> None:
-        """`action`'s checks on a numpy command (..., A) (the fused postprocessor's; the same errors)."""
+    def check_bins(self, action: torch.Tensor | np.ndarray) -> None:
+        """ValueError unless `action` (..., A), a tensor or (the fused postprocessor's) a numpy array, holds int64
+        bins within the codec's class counts."""
         if self.command_codec is None:
             return
-        nvec = self._nvec_np
-        if action.dtype != np.int64 or action.shape[-1] != len(nvec):
-            raise ValueError(f"expected int64 command bins (..., {len(nvec)}), got {torch.from_numpy(action).dtype} "
-                             f"{tuple(action.shape)}")
-        if (action < 0).any() or (action >= nvec).any():
+        nvec = self._nvec
+        dtype = action.dtype if isinstance(action, torch.Tensor) else torch.from_numpy(action).dtype
+        if dtype != torch.int64 or action.shape[-1] != len(nvec):
+            raise ValueError(f"expected int64 command bins (..., {len(nvec)}), got {dtype} {tuple(action.shape)}")
+        high = torch.as_tensor(nvec, device=action.device) if isinstance(action, torch.Tensor) else nvec
+        if (action < 0).any() or (action >= high).any():
             raise ValueError(f"command bins {action.tolist()} out of range [0, {nvec.tolist()})")
-
-    @property
-    def _nvec_np(self) -> np.ndarray:
-        nvec = getattr(self, "_nvec_cache", None)
-        if nvec is None:
-            nvec = self._nvec_cache = np.asarray(self.command_codec.nvec, dtype=np.int64)
-        return nvec
 
     def joint_deltas(self, action) -> tuple[np.ndarray, bool]:
         """(joint target change in rad (n_joints,), gripper closed) of one command (A,)."""
