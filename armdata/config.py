@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import ClassVar
 
 import draccus
 
@@ -82,6 +83,8 @@ class TaskConfig(draccus.ChoiceRegistry):
 
     max_seconds: float = 15.0  # episode time limit (truncation)
     time_threshold_s: float = 10.0  # after this, each step costs `rewards.time_penalty`
+    # fields derived from others when 0 (name -> the fields it follows); see `rederived_env_block`
+    DERIVED: ClassVar[dict[str, tuple[str, ...]]] = {}
 
     @property
     def name(self) -> str:
@@ -158,6 +161,9 @@ class DelayedReachConfig(TaskConfig):
     goal_tolerance: float = 0.04
     max_seconds: float = 0.0  # derived: cue + delay + reach (0 = derive)
     time_threshold_s: float = 0.0  # derived: cue + delay + 0.75 reach (0 = derive)
+    DERIVED: ClassVar[dict[str, tuple[str, ...]]] = {
+        "max_seconds": ("delay_s", "cue_seconds", "reach_seconds"),
+        "time_threshold_s": ("delay_s", "cue_seconds", "reach_seconds")}
 
     def __post_init__(self):
         check(isinstance(self.delay_s, int | float) and self.delay_s >= 0, "task.delay_s", self.delay_s,
@@ -193,6 +199,25 @@ class EnvConfig:
     @property
     def max_steps(self) -> int:
         return math.ceil(self.task.max_seconds * self.sim.control_hz)
+
+
+def rederived_env_block(block: dict, overrides: list[str]) -> dict:
+    """A recipe's `env` block (as saved, derived fields filled in) made ready for `--env.task.<field>=value`-style
+    overrides (`--task.<field>` and `--env.task.<field>` both count): a derived field (`TaskConfig.DERIVED`, e.g.
+    DelayedReach's max_seconds) whose inputs an override changes, and which no override sets itself, goes back to 0
+    so that it is derived again: a policy trained at a 0 s delay and evaluated with --env.task.delay_s=90 gets the
+    90 s episode's time limit, not the 9 s one saved with its data."""
+    task = dict((block or {}).get("task") or {})
+    kind = task.get("type")
+    if kind not in TASKS:
+        return block
+    names = {o.split("=", 1)[0].rsplit(".", 1)[-1] for o in overrides
+             if o.split("=", 1)[0].lstrip("-").removeprefix("env.").startswith("task.")}
+    derived = TaskConfig.get_choice_class(kind).DERIVED
+    changed = {f for f, inputs in derived.items() if f not in names and names & set(inputs)}
+    if not changed:
+        return block
+    return {**block, "task": {**task, **{f: 0.0 for f in changed}}}
 
 
 def task_config(name: str, **kwargs) -> TaskConfig:

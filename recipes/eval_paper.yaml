@@ -20,8 +20,9 @@ methods:
   - {target: qlearning}  # armdata/baselines/qlearning.py, pretrained/baselines/qlearning_<task>.npz
   - {target: expert}     # the scripted expert (privileged: reads the simulator's scene); an extra row
   # Ours (the paper's "DQL (with Transformer-XL)" row): the shipped policy folders, each alone (no shield).
-  # dynamic_obstacles and delayed_reach have no shipped policy yet: add their folders here when they exist
-  # (their cells show as missing until then).
+  # dynamic_obstacles has no shipped policy (docs/experiments/memory.md): its cell shows as missing.
   - {target: pretrained/grasp, tasks: [grasp], name: txl_grasp, label: "TXL (pretrained, alone)"}
   - {target: pretrained/path_planning, tasks: [path_planning], args: [--policy.shield=false],
      name: txl_path_planning, label: "TXL (pretrained, alone)"}
+  - {target: pretrained/delayed_reach, tasks: [delayed_reach], name: txl_delayed_reach,
+     label: "TXL (pretrained, alone)"}

@@ -1,31 +1,39 @@
 # Cross-entropy pretraining of the Transformer-XL policy (paper 3.2.3) on scripted DynamicObstacles: reach the goal while 2-3 obstacles move.
 #   armdata pretrain recipes/pretrain_dynamic_obstacles.yaml [--dataset=PATH ...] [--epochs=N] [--output=DIR] [--policy.d_model=..]
 # Fields: policies/txl/train.py (PretrainConfig) and policies/txl/configuration_txl.py (TXLConfig).
+# pretrained/README.md has the exact commands of the shipped folder; docs/experiments/memory.md the runs with and
+# without memory.
 dataset: [datasets/dynamic_obstacles]        # built by: armdata build recipes/dynamic_obstacles.yaml
 output: out/policy_dynamic_obstacles
-epochs: 60                    # Figure 3 / Table 1 span 15; closed-loop precision needs the later, smaller lr
+epochs: 12
 lanes: 16                     # episodes in parallel (the batch)
 segment_len: 32               # steps per segment; the memory carries mem_len steps across segments
 val_fraction: 0.1             # validation episodes (split by episode)
 seed: 0
 lr: 0.001                     # Adam
-lr_schedule: plateau          # halve after lr_patience epochs without validation improvement (Table 1)
-lr_patience: 5
+lr_warmup: 200                # optimizer steps of linear warm-up at the start of the run
+lr_schedule: step             # halve every lr_patience epochs
+lr_patience: 4
 lr_factor: 0.5
 grad_clip: 1.0
+chunk_weight: 1.0             # the later commands' loss weight (policy.chunk > 1), against 1 for the current one
 policy:
   d_model: 128
   n_layers: 4
   n_heads: 4
   d_head: 32
   d_inner: 512
-  mem_len: 256
+  mem_len: 256                # an episode lasts at most 150 steps: the memory holds all of it
   dropout: 0.1
   dropatt: 0.0
-  gating: residual            # or gru (GTrXL, gate_bias 2)
+  gating: gru                 # GTrXL: LayerNorm on each sublayer's input and gated residuals
+  chunk: 8                    # each step also predicts the next 7 commands (ACT); acting on their temporal ensemble
+  chunk_ensemble: true
+  decode: expected            # each joint's bin nearest its expected change plus the last rounding's residual
   cameras: []                 # dataset cameras whose frames the policy sees, e.g. [front] (datasets built with
                               # --camera.enabled=true); each passes a small CNN into image_dim features
   image_dim: 32
-  set_inputs: []              # numbered channel groups pooled by one shared encoder, e.g. [obstacle] (DeepSets)
+  set_inputs: [obstacle]      # the obstacle slots (position and velocity) pooled by one shared encoder (DeepSets)
   set_dim: 64
-  kinematics: false           # true: D-H points of the joint targets (and, with set_inputs, link clearances)
+  kinematics: true            # D-H points of the joint targets, each obstacle's clearance to each link
+  kin_goal: goal_pos          # the goal's offset from the TCP and its Jacobian-transpose step

@@ -97,6 +97,11 @@ class Task(abc.ABC):
     def before_render(self, physics: ArmPhysics, t: float) -> None:  # noqa: B027 - optional hook
         pass
 
+    def outcome(self, physics: ArmPhysics, t: float) -> dict:
+        """Task-specific facts about the episode so far, reported as `info["task"]` every step (and kept by the
+        evaluation loop from the last step), e.g. which target a reach is heading for. {} = none."""
+        return {}
+
 
 class ArmEnv(gym.Env):
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
@@ -200,7 +205,7 @@ class ArmEnv(gym.Env):
         info = {"is_success": ev.success, "failure": ev.failure, "reason": ev.reason,
                 "reward_terms": dict(zip(REWARD_TERM_NAMES, terms.tolist())), "reward_terms_vec": terms,
                 "contacts": contacts, "unexpected_action": unexpected, "distance": ev.distance,
-                "joint_target": self.joint_target}
+                "joint_target": self.joint_target, "task": self.task.outcome(self.physics, t)}
         return self._observe(), float(terms.sum()), terminated, truncated, info
 
     def render(self):

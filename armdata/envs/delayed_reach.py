@@ -49,6 +49,7 @@ class DelayedReachTask(Task):
         for k, mid in enumerate(physics.target_mocap):
             physics.data.mocap_pos[mid] = self.targets[k]
         self.home_tcp = physics.data.site_xpos[physics.tcp].copy()
+        self._home_dists = np.linalg.norm(self.targets - self.home_tcp, axis=1)
 
     def cue_visible(self, t: float) -> bool:
         return t < self.cfg.cue_seconds
@@ -62,6 +63,17 @@ class DelayedReachTask(Task):
     def before_render(self, physics: ArmPhysics, t: float) -> None:
         for k, g in enumerate(physics.target_geoms):
             physics.model.geom_rgba[g] = _LIT if (k == self.cued and self.cue_visible(t)) else _DIM
+
+    def heading(self, physics: ArmPhysics) -> int | None:
+        """The target the reach is heading for: the one whose distance from the TCP has shrunk the most, as a share
+        of its distance from home; None while the TCP is within `home_radius` of home (no choice made yet)."""
+        tcp = physics.data.site_xpos[physics.tcp]
+        if np.linalg.norm(tcp - self.home_tcp) <= self.cfg.home_radius:
+            return None
+        return int(np.argmin(np.linalg.norm(self.targets - tcp, axis=1) / self._home_dists))
+
+    def outcome(self, physics: ArmPhysics, t: float) -> dict:
+        return {"cued": self.cued, "heading": self.heading(physics)}
 
     def evaluate(self, physics: ArmPhysics, t: float, contacts: dict[str, bool]) -> Evaluation:
         tcp = physics.data.site_xpos[physics.tcp]

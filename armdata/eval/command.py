@@ -98,11 +98,12 @@ class _EnvFile:
 
 def parse_env(block: dict, overrides: list[str], source: str) -> EnvConfig:
     """EnvConfig from a recipe's `env` block plus `--env.<field>=value` overrides; ConfigError naming a bad one."""
+    from armdata.config import rederived_env_block
     from armdata.dataset.recipe import parse_config
 
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "env.yaml"
-        path.write_text(yaml.safe_dump({"env": block or {}}))
+        path.write_text(yaml.safe_dump({"env": rederived_env_block(block or {}, overrides)}))
         return parse_config(_EnvFile, path, list(overrides), source=source).env
 
 

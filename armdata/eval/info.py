@@ -65,7 +65,8 @@ def eval_info(res: ClosedLoopResult, *, controller: dict, seed_start: int, held_
     return {
         "per_episode": [{"episode_ix": i, "sum_reward": e.sum_reward, "max_reward": e.max_reward,
                          "success": bool(e.success), "seed": int(e.seed), "steps": int(e.steps),
-                         "reason": e.failure} for i, e in enumerate(eps)],
+                         "reason": e.failure, **({"task": e.task_info} if e.task_info else {})}
+                        for i, e in enumerate(eps)],
         "aggregated": {
             "avg_sum_reward": float(np.nanmean(sums)) if n else float("nan"),
             "avg_max_reward": float(np.nanmean(maxes)) if n else float("nan"),
@@ -79,6 +80,7 @@ def eval_info(res: ClosedLoopResult, *, controller: dict, seed_start: int, held_
         "success": {"successes": int(k), "episodes": n, "rate": k / n if n else float("nan"),
                     "ci95": [low, high], "ci_method": "wilson"},
         "failures": dict(sorted(res.failures.items(), key=lambda x: (-x[1], x[0]))),
+        **({"heading": _heading(res.heading)} if res.heading is not None else {}),
         "episode_length": {"unit": "steps", "control_hz": env.get("sim", {}).get("control_hz"),
                            **_stats(lengths)},
         "decision_time": {"unit": "ms", **_stats(times), "steps": int(times.size), "torch_threads": res.threads,
@@ -91,6 +93,16 @@ def eval_info(res: ClosedLoopResult, *, controller: dict, seed_start: int, held_
         "env": env,
         "run": run,
     }
+
+
+def _heading(counts: dict[str, int]) -> dict:
+    """DelayedReach's choice of target, apart from the reach: episodes heading for the cued target (with a Wilson
+    interval on their rate), for another target, or never leaving home."""
+    n = sum(counts.values())
+    low, high = wilson_interval(counts["cued"], n)
+    return {**counts, "episodes": n, "rate_cued": counts["cued"] / n if n else float("nan"), "ci95": [low, high],
+            "definition": "the target whose distance from the TCP shrank most as a share of its distance from "
+                          "home, at the episode's last step (none: the TCP never left the home ball)"}
 
 
 def write_eval_info(out_dir: str | Path, info: dict) -> Path:

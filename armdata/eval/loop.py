@@ -52,6 +52,7 @@ class EpisodeResult:
     reset_ms: float = 0.0  # wall time of the controller's reset at the episode start (the expert plans there)
     rollout: object | None = None  # with record=True: the episode's frames, an `armdata.rollout.Episode`
     output: tuple[str, list[np.ndarray]] | None = None  # with record=True: (kind, per action dim (T, K_d))
+    task_info: dict = field(default_factory=dict)  # the task's `outcome()` at the last step (info["task"])
 
     @property
     def failure(self) -> str:
@@ -86,6 +87,19 @@ class ClosedLoopResult:
                 counts[e.failure] = counts.get(e.failure, 0) + 1
         return counts
 
+    @property
+    def heading(self) -> dict[str, int] | None:
+        """For tasks that report a cued target and the one a reach heads for (DelayedReach's `outcome`): episodes
+        that headed for the cued target, for another one, or never left home; None for other tasks. This tells a
+        wrong choice (memory) from a clumsy reach (control)."""
+        infos = [e.task_info for e in self.episodes if "cued" in e.task_info and "heading" in e.task_info]
+        if not infos:
+            return None
+        out = {"cued": 0, "other": 0, "none": 0}
+        for i in infos:
+            out["none" if i["heading"] is None else "cued" if i["heading"] == i["cued"] else "other"] += 1
+        return out
+
     def summary(self) -> str:
         n, k = len(self.episodes), sum(e.success for e in self.episodes)
         fails = ", ".join(f"{r}: {c}" for r, c in sorted(self.failures.items(), key=lambda x: -x[1]))
@@ -101,6 +115,10 @@ class ClosedLoopResult:
         if plans:
             out += "\nsuccess by the expert's plan: " + ", ".join(
                 f"{m} {k}/{n} ({100 * k / n:.0f} %)" for m, (k, n) in sorted(plans.items(), key=lambda x: -x[1][1]))
+        head = self.heading
+        if head is not None:
+            out += (f"\nheaded for the cued target in {head['cued']}/{sum(head.values())} episodes "
+                    f"({head['other']} for another target, {head['none']} never left home)")
         agree = self.agreement
         if agree is not None:
             out += "\non-policy agreement with the expert, per joint: " + " ".join(f"{a:.2f}" for a in agree)
@@ -129,7 +147,7 @@ def policy_env_config(policy_dir: str | Path, overrides: list[str] | None = None
 
     import draccus
 
-    from armdata.config import EnvConfig
+    from armdata.config import EnvConfig, rederived_env_block
 
     meta_file = Path(policy_dir) / "training" / "dataset_meta.json"
     env = {}
@@ -137,7 +155,7 @@ def policy_env_config(policy_dir: str | Path, overrides: list[str] | None = None
         env = json.loads(meta_file.read_text()).get("armdata", {}).get("recipe", {}).get("env", {}) or {}
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "env.json"
-        path.write_text(json.dumps(env))
+        path.write_text(json.dumps(rederived_env_block(env, list(overrides or []))))
         with draccus.config_type("json"):
             return draccus.parse(EnvConfig, config_path=str(path), args=list(overrides or []))
 
@@ -274,7 +292,7 @@ class _Session:
         res = EpisodeResult(seed, success, steps, "" if success else str(info.get("reason", "")),
                             np.mean(same, axis=0).tolist() if opts.agreement else None, plan,
                             sum_reward=float(np.sum(rewards)), max_reward=float(np.max(rewards)), step_ms=times,
-                            reset_ms=reset_ms)
+                            reset_ms=reset_ms, task_info=dict(info.get("task") or {}))
         if frames is not None:
             res.rollout, res.output = frames.episode(seed, success, res.reason)
         return res

@@ -66,6 +66,9 @@ class PretrainConfig:
     lr_factor: float = 0.5
     lr_threshold: float = 1e-4  # relative improvement that counts as "better"
     grad_clip: float = 1.0  # max gradient norm (0 = off)
+    # optimizer steps over which the learning rate rises linearly from lr / lr_warmup to lr at the start of a run
+    # (0 = none): Adam's first steps on long memories are what diverged without it (docs/experiments/memory.md)
+    lr_warmup: int = 0
     # with policy.chunk > 1: the weight of the later commands' mean cross-entropy against 1 for the current one's
     chunk_weight: float = 1.0
     # start from this policy folder's weights (fine-tuning, e.g. on DAgger data); `policy` must describe the same
@@ -97,6 +100,8 @@ class PretrainConfig:
         check(0 < self.lr_factor < 1, "lr_factor", self.lr_factor, "a number in (0, 1)")
         check(self.lr_threshold >= 0, "lr_threshold", self.lr_threshold, ">= 0")
         check(self.grad_clip >= 0, "grad_clip", self.grad_clip, ">= 0 (0 = off)")
+        check(isinstance(self.lr_warmup, int) and not isinstance(self.lr_warmup, bool) and self.lr_warmup >= 0,
+              "lr_warmup", self.lr_warmup, "an integer >= 0 (optimizer steps; 0 = no warm-up)")
         check(isinstance(self.chunk_weight, (int, float)) and not isinstance(self.chunk_weight, bool)
               and self.chunk_weight >= 0, "chunk_weight", self.chunk_weight,
               ">= 0 (the later commands' loss weight with policy.chunk > 1)")
@@ -163,11 +168,13 @@ class LRSchedule:
 
 def run_epoch(policy, episodes, *, lanes: int, seg_len: int, optimizer=None, grad_clip: float = 0.0,
               order: np.ndarray | None = None, epoch: int = 0, progress: bool = False, desc: str = "",
-              chunk_weight: float = 1.0) -> dict:
+              chunk_weight: float = 1.0, warmup: int = 0, step0: int = 0) -> dict:
     """One pass over `episodes` in lanes of consecutive segments; trains when `optimizer` is given. An action-chunk
-    policy (policy.chunk > 1) also trains on each step's later commands, weighted by `chunk_weight`.
+    policy (policy.chunk > 1) also trains on each step's later commands, weighted by `chunk_weight`. While the run's
+    optimizer step (`step0` before this epoch) is below `warmup`, the learning rate is scaled by (step + 1) / warmup.
 
-    Returns {"loss": mean CE over valid steps, "per_head": [...], "samples": valid steps, "seconds": wall time}.
+    Returns {"loss": mean CE over valid steps, "per_head": [...], "samples": valid steps, "steps": optimizer steps,
+    "seconds": wall time}.
     """
     import torch
 
@@ -183,7 +190,8 @@ def run_epoch(policy, episodes, *, lanes: int, seg_len: int, optimizer=None, gra
                       else order)
     n_segments = max(sum(-(-len(episodes[i]) // seg_len) for i in lane) for lane in plan)
     memory = TXLMemory.empty(policy.config, n_lanes)
-    total, total_heads, n_total = 0.0, None, 0
+    total, total_heads, n_total, steps = 0.0, None, 0, 0
+    base_lr = optimizer.param_groups[0]["lr"] if train else 0.0
     t0 = time.perf_counter()
     bar = None
     if progress:
@@ -211,11 +219,15 @@ def run_epoch(policy, episodes, *, lanes: int, seg_len: int, optimizer=None, gra
                         f"segment {i + 1} (lr {lr}): training stopped. Try a lower --lr, --grad_clip=1, or check "
                         "the dataset's observation.state for extreme values")
                 if train:
+                    if step0 + steps < warmup:
+                        for g in optimizer.param_groups:
+                            g["lr"] = base_lr * (step0 + steps + 1) / warmup
                     optimizer.zero_grad(set_to_none=True)
                     loss.backward()
                     if grad_clip > 0:
                         torch.nn.utils.clip_grad_norm_(policy.parameters(), grad_clip)
                     optimizer.step()
+                    steps += 1
                 total += float(per_head.sum()) * n
                 total_heads = per_head * n if total_heads is None else total_heads + per_head * n
                 n_total += n
@@ -225,8 +237,12 @@ def run_epoch(policy, episodes, *, lanes: int, seg_len: int, optimizer=None, gra
                 bar.update(1)
     if bar is not None:
         bar.close()
+    if train:
+        for g in optimizer.param_groups:
+            g["lr"] = base_lr
     return {"loss": total / max(n_total, 1), "per_head": (total_heads / max(n_total, 1)).tolist()
-            if total_heads is not None else [], "samples": n_total, "seconds": time.perf_counter() - t0}
+            if total_heads is not None else [], "samples": n_total, "steps": steps,
+            "seconds": time.perf_counter() - t0}
 
 
 # ================================================================================================================
@@ -317,8 +333,9 @@ def _comparable(cfg: PretrainConfig) -> dict:
     d = draccus.encode(cfg)
     for k in ("epochs", "resume", "progress", "threads", "keep_checkpoints"):
         d.pop(k, None)
-    if not d.get("dataset_repeat"):  # checkpoints from before the field resume as they did
-        d.pop("dataset_repeat", None)
+    for k in ("dataset_repeat", "lr_warmup"):  # off: checkpoints from before the field resume as they did
+        if not d.get(k):
+            d.pop(k, None)
     pol = d.get("policy") or {}
     for k in ("mirror_signs", "mirror_joint_signs"):  # filled from the dataset, which is compared already
         pol.pop(k, None)
@@ -603,11 +620,13 @@ def pretrain(cfg: PretrainConfig) -> list[dict]:
         order = epoch_order(train_eps, cfg.dataset_repeat, cfg.seed, epoch)
         tr = run_epoch(policy, train_eps, lanes=cfg.lanes, seg_len=cfg.segment_len, optimizer=optimizer,
                        grad_clip=cfg.grad_clip, order=order, epoch=epoch, progress=cfg.progress,
-                       chunk_weight=cfg.chunk_weight, desc=f"epoch {epoch + 1}/{cfg.epochs}")
+                       chunk_weight=cfg.chunk_weight, desc=f"epoch {epoch + 1}/{cfg.epochs}",
+                       warmup=cfg.lr_warmup, step0=sum(h.get("steps", 0) for h in history))
         va = run_epoch(policy, val_eps, lanes=cfg.lanes, seg_len=cfg.segment_len, epoch=epoch)
         val_loss = va["loss"] if val_eps else tr["loss"]  # no validation split: the schedule follows training
         rec = {"epoch": epoch + 1, "lr": sched.lr, "train_loss": tr["loss"], "val_loss": va["loss"],
                "train_per_head": tr["per_head"], "val_per_head": va["per_head"], "train_samples": tr["samples"],
+               "steps": tr["steps"],
                "samples_per_s": tr["samples"] / max(tr["seconds"], 1e-9), "seconds": tr["seconds"] + va["seconds"]}
         history.append(rec)
         sched.step(val_loss)

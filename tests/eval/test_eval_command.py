@@ -203,3 +203,19 @@ def test_the_environment_of_a_baseline_is_its_task_recipes():
     plan = EvalPlan.from_args(args, rest, None)
     assert plan.env_config.task.delay_s == 60 and plan.env_config.sensors.noise_std == 0.01  # recipes/*.yaml
     assert plan.seeds == [HELD_OUT_SEED] and plan.env_config != EnvConfig(task=task_config("delayed_reach"))
+
+
+def test_a_delay_override_re_derives_the_time_limit_saved_with_a_shorter_delay():
+    """A policy trained on 0 s delays and evaluated at 90 s gets the 90 s episode's limits, not the 9 s saved with its
+    data; a limit set on the command line stays as set."""
+    from armdata.config import DelayedReachConfig, rederived_env_block
+    from armdata.eval.command import parse_env
+
+    saved = {"task": {"type": "delayed_reach", "delay_s": 0.0, "max_seconds": 9.0, "time_threshold_s": 7.0}}
+    env = parse_env(saved, ["--env.task.delay_s=90"], "test")
+    assert (env.task.max_seconds, env.task.time_threshold_s) == (99.0, 97.0) and env.max_steps == 990
+    assert parse_env(saved, ["--env.task.delay_s=90", "--env.task.max_seconds=50"], "test").task.max_seconds == 50
+    assert parse_env(saved, [], "test").task.max_seconds == 9.0
+    assert rederived_env_block({"task": {"type": "grasp", "max_seconds": 12.0}}, ["--task.lift_height=0.2"]) == {
+        "task": {"type": "grasp", "max_seconds": 12.0}}
+    assert set(DelayedReachConfig.DERIVED) == {"max_seconds", "time_threshold_s"}

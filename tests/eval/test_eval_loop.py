@@ -131,3 +131,37 @@ def test_armdata_never_imports_policies():
         r = subprocess.run([ruff, "check", "--select=TID251", "--stdin-filename", name, "-"], input=trial,
                            capture_output=True, text=True, cwd=REPO)
         assert (r.returncode != 0 and "TID251" in r.stdout) == banned, (name, r.stdout, r.stderr)
+
+
+class _WrongTarget(ExpertController):
+    """The DelayedReach expert, told the wrong cue: a clean reach to a target that was not cued."""
+
+    def reset(self) -> None:
+        task = self.expert.env.task
+        cued = task.cued
+        task.cued = (cued + 1) % task.cfg.n_targets
+        try:
+            super().reset()
+        finally:
+            task.cued = cued
+
+
+def test_delayed_reach_reports_the_target_a_reach_heads_for_apart_from_success():
+    """A wrong choice (memory) and a clumsy reach (control) are told apart: the expert heads for the cued target,
+    an expert told another cue heads for that one, holding at home heads for none."""
+    from armdata.eval.info import eval_info
+
+    env = EnvConfig(task=task_config("delayed_reach", delay_s=1.0, reach_seconds=4.0))
+    seeds = held_out_seeds(2)
+    right = evaluate(ExpertController, env, seeds)
+    assert right.success_rate == 1.0 and right.heading == {"cued": 2, "other": 0, "none": 0}
+    wrong = evaluate(_WrongTarget, env, seeds)
+    assert wrong.success_rate == 0.0 and wrong.heading == {"cued": 0, "other": 2, "none": 0}
+    assert set(wrong.failures) == {"reached a target that was not cued"}
+    hold = evaluate(_Hold, env, seeds)
+    assert hold.heading == {"cued": 0, "other": 0, "none": 2}
+    info = eval_info(wrong, controller={"kind": "test"}, seed_start=seeds[0], held_out="test", env_overrides=[],
+                     env={}, run={})
+    assert info["heading"]["other"] == 2 and info["heading"]["rate_cued"] == 0.0
+    assert all(e["task"]["heading"] != e["task"]["cued"] for e in info["per_episode"])
+    assert evaluate(_Hold, _grasp(), seeds[:1]).heading is None  # tasks without a cue report none

@@ -45,7 +45,8 @@ def test_shipped_folder_reaches_its_recorded_success_on_its_first_held_out_seeds
     seeds = held_out_seeds(N_SEEDS, start=min(recorded), exclude=training_seeds(folder))
     assert set(seeds) <= set(recorded), "closed_loop.json was run on other seeds than the folder holds out"
     assert len(training_seeds(folder)) >= 1000  # recorded in the folder: no dataset is at hand here
-    res = evaluate_closed_loop(folder, policy_env_config(folder), seeds,
+    env = policy_env_config(folder, [a.replace("--env.", "--", 1) for a in record.get("env_overrides") or []])
+    res = evaluate_closed_loop(folder, env, seeds,
                                policy_overrides=record.get("policy_overrides") or None)
     got = [e.success for e in res.episodes]
     want = [recorded[s] for s in seeds]

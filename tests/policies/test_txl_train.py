@@ -69,9 +69,14 @@ def test_table_1_schedules():
 def test_shipped_recipes_parse_and_span_delayed_reach():
     for task in TASKS:
         cfg = draccus.parse(PretrainConfig, config_path=str(ROOT / "recipes" / f"pretrain_{task}.yaml"), args=[])
-        assert cfg.dataset == [f"datasets/{task}"] and cfg.lr == 1e-3 and cfg.lr_patience == 5
-        if task == "delayed_reach":  # 1 s cue + 90 s delay + 8 s reach at 10 Hz
-            assert cfg.policy.n_layers * cfg.policy.mem_len + 1 >= 990
+        if task != "delayed_reach":
+            assert cfg.dataset == [f"datasets/{task}"] and cfg.lr == 1e-3
+            continue
+        # one policy for every delay: the shortest and longest of the paper's (recipes/paper.yaml), and no delay
+        assert cfg.dataset == ["datasets/delayed_reach_0", "datasets/paper/delayed_reach_30",
+                               "datasets/paper/delayed_reach_90"]
+        # one memory hop spans the longest episode (1 s cue + 90 s delay + 8 s reach at 10 Hz), not a relay
+        assert cfg.policy.mem_len >= 990 and cfg.policy.gating == "gru" and cfg.lr_warmup > 0
 
 
 def test_pretrain_command_writes_policy_folder_figure_and_table(trained_policy, capsys):
