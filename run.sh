@@ -9,7 +9,7 @@ source scripts/env.sh
 case "${1:-main}" in
     test)
         shift || true
-        ruff check armdata policies tests benchmarks
+        ruff check armdata policies tests benchmarks plugins
         python -m pytest -q "$@"
         ;;
     main)

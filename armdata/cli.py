@@ -17,9 +17,11 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "build": ("armdata.dataset.build", "build a LeRobot v3 dataset from a recipe (scripted demonstrations)"),
     "merge": ("armdata.dataset.merge", "join the shards of `armdata build --shard=I/N` into the whole dataset"),
     "validate": ("armdata.dataset.validate", "check every invariant of a dataset on disk"),
+    "migrate": ("armdata.dataset.migrate", "rewrite a dataset of the older layout (armdata/1) in the current one"),
     "inspect": ("armdata.dataset.inspect", "box plots and a summary of raw vs cleaned sensor data"),
     "view": ("armdata.viz.view", "show episodes in rerun (or --save a .rrd)"),
     "pretrain": ("policies.txl.train", "pretrain a Transformer-XL policy with cross-entropy on a dataset"),
+    "finetune": ("policies.dqn.train", "fine-tune a pretrained Transformer-XL folder as a DQN, online in the simulator"),
     "ensemble": ("policies.txl.ensemble", "join trained policy folders of one model into one ensemble folder"),
     "experts": ("armdata.experts.evaluate", "measure scripted-expert success over many seeds"),
     "eval": ("armdata.eval.command", "a policy folder or a baseline on held-out seeds -> eval_info.json"),
@@ -29,9 +31,20 @@ COMMANDS: dict[str, tuple[str, str]] = {
 
 
 def load_txl_controller(path: str, acting: dict):
-    """`armdata.eval.ControllerLoader` for Transformer-XL folders (module-level: it pickles by reference into build
-    workers; policies is imported on the first load, so a build without DAgger never imports it)."""
-    from policies.txl.controller import load_controller
+    """`armdata.eval.ControllerLoader` for Transformer-XL folders, and for the Q-policy folders `armdata finetune`
+    writes (config type "txl_dqn"), dispatched on the folder's config type (module-level: it pickles by reference
+    into build workers; policies is imported on the first load, so a build without DAgger never imports it)."""
+    import json
+    from pathlib import Path
+
+    try:
+        kind = json.loads((Path(path) / "config.json").read_text()).get("type")
+    except (OSError, ValueError, AttributeError):
+        kind = None  # the Transformer-XL loader says what is wrong with the folder
+    if kind == "txl_dqn":
+        from policies.dqn.controller import load_controller
+    else:
+        from policies.txl.controller import load_controller
 
     return load_controller(path, acting)
 

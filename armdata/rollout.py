@@ -36,8 +36,9 @@ class Episode:
     qpos: np.ndarray  # (T, nq) float64, before the step's action
     qvel: np.ndarray  # (T, nv) float64
     mocap_pos: np.ndarray  # (T, nmocap * 3) float64
-    action: np.ndarray  # (T, 7) int64
-    joint_target: np.ndarray  # (T, 7) float32, servo targets after the action
+    action: np.ndarray  # (T, 7) int64: the recorded command (the label)
+    joint_target: np.ndarray  # (T, 7) float32, servo targets after the executed action
+    action_target: np.ndarray  # (T, 7) float32, the servo targets `action` reaches from the step's start (rad, gripper)
     reward: np.ndarray  # (T,) float32
     reward_terms: np.ndarray  # (T, len(REWARD_TERM_NAMES)) float32
     done: np.ndarray  # (T,) bool, True on the last frame
@@ -58,7 +59,8 @@ class EpisodeRecorder:
     def __init__(self, env, cameras: tuple[str, ...] = ()):
         self.env = env.unwrapped
         self.rec: dict[str, list] = {k: [] for k in ("sensors", "qpos", "qvel", "mocap", "action", "target",
-                                                     "reward", "terms", "success")}
+                                                     "action_target", "reward", "terms", "success")}
+        self._command = None  # the env's integrated joint targets before this step's action
         self.images: dict[str, list] = {c: [] for c in cameras}
 
     def observe(self, obs: np.ndarray, images: dict[str, np.ndarray] | None = None) -> None:
@@ -67,10 +69,17 @@ class EpisodeRecorder:
         self.rec["qpos"].append(d.qpos.copy())
         self.rec["qvel"].append(d.qvel.copy())
         self.rec["mocap"].append(d.mocap_pos.ravel().copy())
+        self._command = self.env.command.copy()
         for c, img in (images or {}).items():
             self.images.setdefault(c, []).append(img)
 
     def act(self, action: np.ndarray, reward: float, info: dict) -> None:
+        """`action`: the command recorded for this step (the label); its joint targets are computed as the env
+        integrates a command (the env's own operations: equal to `info["joint_target"]` when it was executed)."""
+        p = self.env.physics
+        delta, grip = self.env.codec.decode(np.asarray(action))
+        target = np.clip(self._command + delta, p.joint_low, p.joint_high)
+        self.rec["action_target"].append(np.concatenate([target, [float(grip)]]).astype(np.float32))
         self.rec["action"].append(action)
         self.rec["target"].append(info["joint_target"])
         self.rec["reward"].append(reward)
@@ -88,7 +97,8 @@ class EpisodeRecorder:
             seed=seed, task=env.task.description, success=success, sensor_names=list(env.sensor_names),
             sensors=np.array(rec["sensors"], np.float32), qpos=np.array(rec["qpos"]), qvel=np.array(rec["qvel"]),
             mocap_pos=np.array(rec["mocap"]).reshape(T, -1), action=np.array(rec["action"], np.int64),
-            joint_target=np.array(rec["target"], np.float32), reward=np.array(rec["reward"], np.float32),
+            joint_target=np.array(rec["target"], np.float32),
+            action_target=np.array(rec["action_target"], np.float32).reshape(T, -1), reward=np.array(rec["reward"], np.float32),
             reward_terms=np.array(rec["terms"], np.float32).reshape(T, len(REWARD_TERM_NAMES)), done=done,
             success_flags=np.array(rec["success"], bool),
             images={c: np.stack(v) for c, v in self.images.items()}, reason=reason, plan=plan)

@@ -1,7 +1,10 @@
 #!/usr/bin/env bash
-# Creates .venv on first use with a Python >= 3.12 and installs the project into it (editable, with dev extras).
+# Creates .venv on first use with a Python >= 3.12 and installs the project into it (editable, with its dev and
+# lerobot extras) and the LeRobot plugins under plugins/ (lerobot_env_armdata, lerobot_policy_txl: lerobot imports
+# installed distributions of those names itself, so lerobot-eval / lerobot-train know --env.type=armdata and
+# --policy.type=txl).
 # Source it (`source scripts/env.sh`) to use `armdata` in a shell; ./run.sh does. Safe to re-run: it only
-# reinstalls when pyproject.toml changed. It leaves the caller's shell options alone.
+# reinstalls when pyproject.toml or a plugin's changed. It leaves the caller's shell options alone.
 _armdata_env() {
     local ROOT VENV PY STAMP
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
@@ -40,10 +43,11 @@ if [ ! -x "$VENV/bin/python" ]; then
     "$PY" -m venv "$VENV" || return 1
     "$VENV/bin/python" -m pip install -q --upgrade pip >/dev/null 2>&1 || true
 fi
-STAMP="$VENV/.installed-$(sha1sum "$ROOT/pyproject.toml" | cut -c1-12)"
+STAMP="$VENV/.installed-$(cat "$ROOT/pyproject.toml" "$ROOT"/plugins/*/pyproject.toml | sha1sum | cut -c1-12)"
 if [ ! -f "$STAMP" ]; then
     echo "[env] installing the project and its dependencies (first run: a few minutes, ~6 GB)" >&2
-    if ! "$VENV/bin/python" -m pip install -q -e "$ROOT[dev]" >"$VENV/pip-install.log" 2>&1; then
+    if ! "$VENV/bin/python" -m pip install -q -e "$ROOT[dev,lerobot]" -e "$ROOT/plugins/lerobot_env_armdata" \
+            -e "$ROOT/plugins/lerobot_policy_txl" >"$VENV/pip-install.log" 2>&1; then
         tail -40 "$VENV/pip-install.log" >&2
         echo "error: installing the project failed (full log: $VENV/pip-install.log)" >&2
         return 1

@@ -47,7 +47,8 @@ import draccus
 
 from armdata.actions import CommandCodec
 from armdata.cleaning import fit_cleaning
-from armdata.constants import ARMDATA_META, OBS_SENSORS, OBS_STATE
+from armdata.constants import ARMDATA_META, DATASET_FORMAT, OBS_ENV_STATE, OBS_STATE, RAW_SENSORS
+from armdata.dataset.layout import dataset_format, split_names
 from armdata.dataset.recipe import DaggerConfig, RecipeConfig, load_build_plan, recipe_hash, recipe_to_dict
 from armdata.dataset.staging import EpisodeStore, StagedEpisode, simulation_key
 from armdata.errors import ConfigError
@@ -159,17 +160,23 @@ def output_state(recipe: RecipeConfig, shard: Shard | None = None) -> str:
     if not any(root.iterdir()):
         return "new"
     meta = root / ARMDATA_META
-    existing, existing_shard = None, None
+    existing, existing_shard, fmt = None, None, DATASET_FORMAT
     with contextlib.suppress(OSError, ValueError, KeyError, TypeError):
         m = json.loads(meta.read_text())
         existing = m["recipe_hash"]
         existing_shard = m.get("shard")
+        fmt = dataset_format(m)
     this_shard = None if shard is None else {"index": shard.index, "count": shard.count}
     if existing_shard is not None:
         existing_shard = {k: existing_shard.get(k) for k in ("index", "count")}
-    if existing == recipe_hash(recipe) and existing_shard == this_shard:
-        return "up_to_date"
     is_dataset = (root / "meta" / "info.json").is_file()
+    if existing == recipe_hash(recipe) and existing_shard == this_shard:
+        if fmt == DATASET_FORMAT:
+            return "up_to_date"
+        if not recipe.overwrite:
+            raise ConfigError(f"root={str(root)!r} is invalid: it holds this recipe's dataset in the older layout "
+                              f"{fmt!r}; allowed: `armdata migrate {root}` to rewrite it as {DATASET_FORMAT!r}, or "
+                              "--overwrite=true to build it again")
     if recipe.overwrite and is_dataset:
         return "replace"
     what = (f"shard {existing_shard['index']}/{existing_shard['count']} of this recipe"
@@ -415,8 +422,10 @@ def dataset_card(recipe: RecipeConfig, episodes: list[StagedEpisode], attempts: 
                         + (f" acting with {dg.teacher_acting}" if dg.teacher_acting else "") + " in every state"),
         }[dg.label]
         driver = (f"{kind}: policy `{dg.policy}`{acting} drives (the expert's command with chance {dg.expert_prob}); "
-                  f"`action` is {labels}; \"expert success\" below is the driven episodes' success")
+                  f"`command.bins` (and `action`, its joint targets) is {labels}; \"expert success\" below is the "
+                  "driven episodes' success")
     dropped = ", ".join(report.dropped) or "none"
+    robot, task = split_names(list(names_out))
     kinds = Counter(e.plan for e in episodes if e.plan)
     plans = (f"{', '.join(f'{p} {n}' for p, n in kinds.most_common())}"
              + (f" (only these kinds kept: `plans={recipe.plans}`)" if recipe.plans else "") if kinds else "")
@@ -429,14 +438,29 @@ arm simulated in MuJoCo, built by `armdata build` from a recipe.
 {f"| shard | {shard.index} of {shard.count} (0-based) of the recipe's {recipe.episodes} episodes: join the shards with `armdata merge` |" + chr(10) if shard else ""}| expert success | {successes} of {attempts} attempts; {failed} failed episodes kept (`keep_failed={recipe.keep_failed}`) |
 | driver | {driver} |
 {f"| the expert's plans | {plans} |" + chr(10) if plans else ""}| cameras | {cams} |
-| `observation.state` | {len(names_out)} cleaned, min-max normalised sensor channels in [0, 1] (paper 3.1) |
+| `observation.state` | {len(robot)} of the robot's own channels, cleaned and min-max normalised to [0, 1] (paper 3.1) |
+| `observation.environment_state` | {len(task)} of the task's channels (object, obstacles, goal, targets, cue), likewise |
 | dropped channels | {dropped} |
 | recipe hash | `{recipe_hash(recipe)}` |
 
-Per frame: `observation.state` (cleaned), `observation.sensors` (raw readings, NaN = dropped), `sim.qpos` /
-`sim.qvel` / `sim.mocap_pos` (float64 on disk, for exact replay; LeRobot hands them out as float32, so read the
-parquet files for replay), `action` (discrete command bins per joint, gripper last), `command.joint_target`,
-`next.reward`, `next.reward_terms`, `next.done`, `next.success`, the task string.
+The layout follows LeRobot's conventions (format `{DATASET_FORMAT}`), so that stock LeRobot policies (ACT, Diffusion
+Policy, ...) train on it with `lerobot-train` and normalise every input and target sanely:
+- `action` (float32, 7): the joint position targets in rad that the recorded command reaches (LeRobot's arms record
+  joint targets), then the gripper (0 open, 1 closed). The paper's discrete command (3.2.3) is kept exactly in
+  `command.bins` (int64, one of K bins of target change per joint, gripper last), which armdata's Transformer-XL
+  learns; the env plugin (`lerobot-eval --env.type=armdata`) quantises a continuous target to those bins as the
+  scripted experts do.
+- `observation.state` + `observation.environment_state`, joined, are the cleaned state vector in channel order.
+- Normalisation (lerobot's MEAN_STD, MIN_MAX): every feature a stock policy reads or predicts is float32. In
+  `meta/stats.json` the std of the two cleaned state features is floored at 0.05 (the per-episode stats keep the
+  data's own): their values lie in [0, 1], so every MEAN_STD z-score, here and live, is within +-20. A channel
+  constant in this dataset is exactly 0 after cleaning (live too): MEAN_STD maps it to 0, MIN_MAX to -1; a joint
+  target that never moves is one exact value, normalised to 0 (MEAN_STD) or -1 (MIN_MAX).
+- `sensors.raw` (raw readings, NaN = dropped) lies outside `observation.`, so no stock policy reads a NaN.
+
+Per frame also: `sim.qpos` / `sim.qvel` / `sim.mocap_pos` (float64 on disk, for exact replay; LeRobot hands them out
+as float32, so read the parquet files for replay), `command.joint_target` (servo targets after the executed
+command), `next.reward`, `next.reward_terms`, `next.done`, `next.success`, the task string.
 Each episode's row in `meta/episodes` also has `seed`, `attempt` and `expert_success`{
 ", and `expert_plan` (how the expert planned it at reset)" if plans else ""}.
 
@@ -588,7 +612,7 @@ def build(recipe: RecipeConfig, *, progress: bool = True,
                                      episodes[0].sensor_names)
         recipe_dict = recipe_to_dict(recipe)
         meta = {
-            "format": "armdata/1",
+            "format": DATASET_FORMAT,
             "task": recipe.task,
             "recipe": recipe_dict,
             "recipe_hash": recipe_hash(recipe),
@@ -601,7 +625,8 @@ def build(recipe: RecipeConfig, *, progress: bool = True,
             "attempts": {"total": len(attempts), "succeeded": sum(e.success for e in attempts),
                          "failure_reasons": dict(Counter(e.reason for e in attempts if not e.success)),
                          **({"skipped_plans": dict(skipped)} if skipped else {})},
-            "features": {OBS_STATE: stats.names_out, OBS_SENSORS: episodes[0].sensor_names},
+            "features": dict(zip((OBS_STATE, OBS_ENV_STATE), split_names(stats.names_out)),
+                             **{RAW_SENSORS: episodes[0].sensor_names}),
             "cleaning": {"config": dataclasses.asdict(recipe.cleaning), "stats": stats.to_dict(),
                          "report": report.to_dict()},
             "actions": CommandCodec(recipe.env.actions).to_dict(),

@@ -17,7 +17,8 @@ import numpy as np
 import pyarrow.parquet as pq
 
 from armdata.cleaning import CleaningReport
-from armdata.constants import ARMDATA_META, OBS_SENSORS, OBS_STATE
+from armdata.constants import ARMDATA_META, OBS_ENV_STATE, OBS_STATE, RAW_SENSORS
+from armdata.dataset.layout import check_format
 
 
 @dataclass
@@ -28,18 +29,19 @@ class InspectArgs:
 
 
 def _load(root: Path, max_frames: int) -> tuple[np.ndarray, np.ndarray, list[str], list[str], dict]:
-    meta = json.loads((root / ARMDATA_META).read_text())
+    meta = check_format(root)
     info = json.loads((root / "meta" / "info.json").read_text())
     files = sorted((root / "data").glob("*/*.parquet"))
-    cols = [OBS_SENSORS, OBS_STATE]
-    tables = [pq.read_table(f, columns=cols) for f in files]
-    raw = np.concatenate([np.stack(t.column(OBS_SENSORS).to_numpy(zero_copy_only=False)) for t in tables])
-    state = np.concatenate([np.stack(t.column(OBS_STATE).to_numpy(zero_copy_only=False)) for t in tables])
+    parts = [k for k in (OBS_STATE, OBS_ENV_STATE) if k in info["features"]]
+    tables = [pq.read_table(f, columns=[RAW_SENSORS, *parts]) for f in files]
+    raw = np.concatenate([np.stack(t.column(RAW_SENSORS).to_numpy(zero_copy_only=False)) for t in tables])
+    state = np.concatenate([np.concatenate([np.stack(t.column(k).to_numpy(zero_copy_only=False)) for k in parts],
+                                           axis=1) for t in tables])
     if len(raw) > max_frames:
         keep = np.linspace(0, len(raw) - 1, max_frames).astype(np.int64)
         raw, state = raw[keep], state[keep]
-    names_in = info["features"][OBS_SENSORS]["names"]
-    names_out = info["features"][OBS_STATE]["names"]
+    names_in = info["features"][RAW_SENSORS]["names"]
+    names_out = [n for k in parts for n in info["features"][k]["names"]]
     return raw, state, names_in, names_out, meta
 
 

@@ -7,17 +7,18 @@ The shards (`armdata build RECIPE --shard=I/N`, armdata.dataset.build.Shard) mus
 recipe (same recipe hash, same simulator sources); each is refused otherwise, with the value that is wrong. The
 merged dataset is what a single build of the recipe writes, column for column and stat for stat:
 
-1. The cleaning stage (armdata.cleaning) is fitted again on the raw sensors (`observation.sensors`, stored exactly as
+1. The cleaning stage (armdata.cleaning) is fitted again on the raw sensors (`sensors.raw`, stored exactly as
    staged) of every episode of every shard, in episode order, as a single build fits it: the shards' own fits saw
-   only their episodes. `observation.state` is the transform of the raw sensors by that fit.
-2. Each shard is copied (videos hard-linked) into a scratch directory with its `observation.state`, its
+   only their episodes. `observation.state` and `observation.environment_state` are the transform of the raw
+   sensors by that fit.
+2. Each shard is copied (videos hard-linked) into a scratch directory with its cleaned state columns, their
    per-episode state stats and its info.json rewritten for the joint fit (a shard may even have dropped other
    channels than the joint fit does, which `aggregate_datasets` would refuse as different features), and the
    copies are joined by LeRobot's `aggregate_datasets` (data rows, videos, meta/episodes, tasks).
 3. What `aggregate_datasets` gets wrong or leaves out is redone as `armdata build`'s writer does it: the data files
    get back their fixed-size list columns (it writes variable-size lists), the per-episode stats of the
    bookkeeping columns (episode_index, index, task_index) are recomputed from the merged columns, meta/stats.json
-   is aggregated from the per-episode stats (not from the shards' aggregates; `observation.sensors` over all frames,
+   is aggregated from the per-episode stats (not from the shards' aggregates; `sensors.raw` over all frames,
    NaN-aware), info.json's video info is read from the merged videos, and meta/armdata.json (joint cleaning stats,
    every episode's seed, attempt totals, the shards' provenance), meta/recipe.yaml and README.md are written.
 4. The result is validated (`armdata validate`) in a temporary sibling of DIR and renamed to DIR: DIR never holds a
@@ -41,7 +42,8 @@ from pathlib import Path
 
 import numpy as np
 
-from armdata.constants import ARMDATA_META, OBS_SENSORS, OBS_STATE
+from armdata.constants import ARMDATA_META, OBS_ENV_STATE, OBS_STATE, RAW_SENSORS
+from armdata.dataset.layout import check_format, floor_state_std, split_names
 from armdata.errors import ConfigError
 
 USAGE = """usage: armdata merge SHARD_DIR... --output=DIR
@@ -114,6 +116,7 @@ def read_shards(dirs: list[str | Path]) -> list[ShardDir]:
             what = "a merged dataset" if isinstance(meta, dict) and "merged" in meta else "a whole dataset"
             raise ConfigError(f"SHARD_DIR {str(root)!r} is invalid: it is {what}, not a shard (built without "
                               "--shard); allowed the shards of `armdata build RECIPE --shard=I/N`")
+        check_format(root, meta)  # an older layout: armdata migrate it first
         for k in ("recipe", "recipe_hash", "simulation_key", "episodes", "cleaning"):
             if k not in meta:
                 raise ConfigError(f"SHARD_DIR {str(root)!r} is invalid: its {ARMDATA_META} has no {k!r}")
@@ -201,8 +204,8 @@ def _episode_sensors(root: Path) -> list[np.ndarray]:
 
     sensors, ep_index = [], []
     for f in _data_files(root):
-        t = pq.read_table(f, columns=[OBS_SENSORS, "episode_index"])
-        col = t.column(OBS_SENSORS).combine_chunks()
+        t = pq.read_table(f, columns=[RAW_SENSORS, "episode_index"])
+        col = t.column(RAW_SENSORS).combine_chunks()
         width = col.type.list_size if pa.types.is_fixed_size_list(col.type) else len(col[0])
         sensors.append(col.flatten().to_numpy(zero_copy_only=False).reshape(len(col), width))
         ep_index.append(t.column("episode_index").to_numpy())
@@ -219,8 +222,11 @@ def _link_or_copy(src: Path, dst: Path) -> None:
         shutil.copy2(src, dst)
 
 
-def _state_feature(names: list[str]) -> dict:
-    return {"dtype": "float32", "shape": [len(names)], "names": list(names)}
+def _state_features(names: list[str]) -> dict[str, dict]:
+    """observation.state / observation.environment_state of the joint fit's kept channels (as the writer's)."""
+    robot, task = split_names(list(names))
+    return {k: {"dtype": "float32", "shape": [len(n)], "names": list(n)}
+            for k, n in ((OBS_STATE, robot), (OBS_ENV_STATE, task)) if n}
 
 
 def _fixed_list(col: np.ndarray, typ):
@@ -247,7 +253,10 @@ def prepare_shard(shard: ShardDir, dst: Path, cleaning, sensors: list[np.ndarray
         if p.is_file():
             _link_or_copy(p, dst / p.relative_to(src))
     states = [cleaning.transform(x) for x in sensors]
-    # data: observation.state replaced, every other column as it is
+    feats = _state_features(cleaning.names_out)
+    n_robot = len(feats[OBS_STATE]["names"]) if OBS_STATE in feats else 0
+    parts = [np.concatenate(states) if states else np.zeros((0, len(cleaning.names_out)), np.float32)]
+    # data: the cleaned state columns replaced, every other column as it is
     i = 0
     for f in _data_files(src):
         t = pq.read_table(f)
@@ -255,33 +264,51 @@ def prepare_shard(shard: ShardDir, dst: Path, cleaning, sensors: list[np.ndarray
         n_eps = len(np.unique(ep))
         state = np.concatenate(states[i:i + n_eps]) if n_eps else np.zeros((0, len(cleaning.names_out)), np.float32)
         i += n_eps
-        typ = pa.list_(pa.float32(), len(cleaning.names_out))
-        t = t.set_column(t.schema.get_field_index(OBS_STATE), pa.field(OBS_STATE, typ), _fixed_list(state, typ))
+        cols = dict(zip((OBS_STATE, OBS_ENV_STATE), (state[:, :n_robot], state[:, n_robot:])))
+        for key in (OBS_STATE, OBS_ENV_STATE):
+            if key in t.column_names:
+                t = t.remove_column(t.schema.get_field_index(key))
+            if key in feats:
+                typ = pa.list_(pa.float32(), len(feats[key]["names"]))
+                t = t.append_column(pa.field(key, typ), _fixed_list(np.ascontiguousarray(cols[key]), typ))
         out = dst / f.relative_to(src)
         out.parent.mkdir(parents=True, exist_ok=True)
         pq.write_table(t, out)
-    # per-episode stats of the new state
+    # per-episode stats of the new state columns
     stat_cols = {}
     for st in states:
-        for s, v in _stats_lists(frame_stats(st)).items():
-            stat_cols.setdefault(f"stats/{OBS_STATE}/{s}", []).append(v)
+        for key, x in zip((OBS_STATE, OBS_ENV_STATE), (st[:, :n_robot], st[:, n_robot:])):
+            if key in feats:
+                for s, v in _stats_lists(frame_stats(x)).items():
+                    stat_cols.setdefault(f"stats/{key}/{s}", []).append(v)
     j = 0
     for f in _episodes_files(src):
         t = pq.read_table(f)
         rows = t.num_rows
+        for key in (OBS_STATE, OBS_ENV_STATE):  # a shard's own fit may have had other state columns
+            for name in [c for c in t.column_names if c.startswith(f"stats/{key}/")]:
+                if name not in stat_cols:
+                    t = t.remove_column(t.schema.get_field_index(name))
         for name, values in stat_cols.items():
             arr = pa.array(values[j:j + rows])
             if name in t.column_names:
                 t = t.set_column(t.schema.get_field_index(name), pa.field(name, arr.type), arr)
+            else:
+                t = t.append_column(pa.field(name, arr.type), arr)
         j += rows
         out = dst / f.relative_to(src)
         out.parent.mkdir(parents=True, exist_ok=True)
         pq.write_table(t, out)
     info = json.loads((src / "meta" / "info.json").read_text())
-    info["features"][OBS_STATE] = _state_feature(cleaning.names_out)
+    info["features"] = {k: v for k, v in info["features"].items() if k not in (OBS_STATE, OBS_ENV_STATE)}
+    info["features"] = {**feats, **info["features"]}
     (dst / "meta" / "info.json").write_text(json.dumps(info, indent=4))
     stats = json.loads((src / "meta" / "stats.json").read_text())
-    stats[OBS_STATE] = _stats_lists(frame_stats(np.concatenate(states)))
+    stats = {k: v for k, v in stats.items() if k not in (OBS_STATE, OBS_ENV_STATE)}
+    allx = parts[0]
+    for key, x in zip((OBS_STATE, OBS_ENV_STATE), (allx[:, :n_robot], allx[:, n_robot:])):
+        if key in feats:
+            stats[key] = _stats_lists(frame_stats(x))
     (dst / "meta" / "stats.json").write_text(json.dumps(stats, indent=4))
 
 
@@ -365,10 +392,10 @@ def _finish_episodes_and_stats(out: Path, features: dict, durations: dict[str, l
     cols: dict[str, list] = {k: [] for k in ("episode_index", "index", "task_index")}
     sensors = []
     for f in _data_files(out):
-        t = pq.read_table(f, columns=[*cols, OBS_SENSORS])
+        t = pq.read_table(f, columns=[*cols, RAW_SENSORS])
         for k in cols:
             cols[k].append(t.column(k).to_numpy())
-        s = t.column(OBS_SENSORS).combine_chunks()
+        s = t.column(RAW_SENSORS).combine_chunks()
         sensors.append(s.flatten().to_numpy(zero_copy_only=False).reshape(len(s), s.type.list_size))
     data = {k: np.concatenate(v) for k, v in cols.items()}
     numeric = [k for k, v in features.items() if v["dtype"] not in ("video", "image", "string")]
@@ -398,8 +425,8 @@ def _finish_episodes_and_stats(out: Path, features: dict, durations: dict[str, l
                         for k in (*numeric, *videos)}
             ep_stats_list.append(ep_stats)
         pq.write_table(pa.Table.from_pylist(rows), f)
-    stats = aggregate_stats(ep_stats_list)
-    stats[OBS_SENSORS] = frame_stats(np.concatenate(sensors))
+    stats = floor_state_std(aggregate_stats(ep_stats_list))
+    stats[RAW_SENSORS] = frame_stats(np.concatenate(sensors))
     write_stats({k: stats[k] for k in features if k in stats}, out)
 
 
@@ -450,7 +477,8 @@ def merged_meta(shards: list[ShardDir], output: Path, cleaning, report, same: bo
         "attempts": {"total": sum(a.get("total", 0) for a in att),
                      "succeeded": sum(a.get("succeeded", 0) for a in att),
                      "failure_reasons": dict(reasons), **({"skipped_plans": dict(skipped)} if skipped else {})},
-        "features": {OBS_STATE: cleaning.names_out, OBS_SENSORS: cleaning.names_in},
+        "features": dict(zip((OBS_STATE, OBS_ENV_STATE), split_names(cleaning.names_out)),
+                         **{RAW_SENSORS: cleaning.names_in}),
         "cleaning": {"config": first["cleaning"]["config"], "stats": cleaning.to_dict(), "report": report.to_dict()},
         "actions": first.get("actions"),
         "merged": {"shards": len(shards), "same_as_single_build": same,
@@ -507,7 +535,6 @@ def merge(shard_dirs: list[str | Path], output: str | Path, *, progress: bool = 
     from lerobot.datasets import aggregate_datasets
 
     from armdata.cleaning import fit_cleaning
-    from armdata.dataset.build import dataset_card
     from armdata.dataset.recipe import parse_recipe
     from armdata.dataset.validate import validate_dataset
 
@@ -528,7 +555,7 @@ def merge(shard_dirs: list[str | Path], output: str | Path, *, progress: bool = 
                 per_shard.append(_episode_sensors(s.root))
                 bar.update(1)
             bar.close()
-            sensor_names = info0["features"][OBS_SENSORS]["names"]
+            sensor_names = info0["features"][RAW_SENSORS]["names"]
             cleaning, report = fit_cleaning(cfg, [x for xs in per_shard for x in xs], sensor_names)
             # 2. shard copies with the joint state, joined by aggregate_datasets
             bar = _progress(len(shards), progress, "preparing shards")
@@ -548,8 +575,10 @@ def merge(shard_dirs: list[str | Path], output: str | Path, *, progress: bool = 
                                    chunk_size=info0.get("chunks_size"))
             shutil.rmtree(work / "inputs")
             # 3. what aggregate_datasets does not do as the build does
-            features = {k: {**v, "shape": tuple(v["shape"])} for k, v in info0["features"].items()}
-            features[OBS_STATE] = {**_state_feature(cleaning.names_out), "shape": (len(cleaning.names_out),)}
+            features = {k: {**v, "shape": tuple(v["shape"])} for k, v in info0["features"].items()
+                        if k not in (OBS_STATE, OBS_ENV_STATE)}
+            features = {**{k: {**v, "shape": tuple(v["shape"])} for k, v in _state_features(cleaning.names_out).items()},
+                        **features}
             _restore_data_schema(out, features)
             _finish_episodes_and_stats(out, features, video_durations(shards, features))
             info = _finish_info(out, features)
@@ -559,7 +588,7 @@ def merge(shard_dirs: list[str | Path], output: str | Path, *, progress: bool = 
             buf = io.StringIO()
             draccus.dump(recipe, buf)
             (out / "meta" / "recipe.yaml").write_text(buf.getvalue())
-            _write_card(out, recipe, meta, report, cleaning, info, dataset_card)
+            write_card(out, recipe, meta, report, cleaning, info)
             # 4. validate, then into place
             problems = validate_dataset(out)
             if problems:
@@ -593,10 +622,14 @@ def _warn_versions(shards: list[ShardDir]) -> None:
               "would simulate", file=sys.stderr)
 
 
-def _write_card(out: Path, recipe, meta: dict, report, cleaning, info, dataset_card) -> None:
+def write_card(out: Path, recipe, meta: dict, report, cleaning, info) -> None:
+    """README.md (the dataset card) of a dataset written from existing episodes (a merge, a migration), as the
+    build writes it."""
     from types import SimpleNamespace
 
     from lerobot.datasets.utils import create_lerobot_dataset_card
+
+    from armdata.dataset.build import dataset_card
 
     eps = [SimpleNamespace(length=e["length"], success=e["success"], plan=e.get("plan", ""), task=None)
            for e in meta["episodes"]]

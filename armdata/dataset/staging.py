@@ -29,9 +29,10 @@ import numpy as np
 import armdata
 from armdata.constants import (
     ACTION,
+    COMMAND_BINS,
     DONE,
     JOINT_TARGET,
-    OBS_SENSORS,
+    RAW_SENSORS,
     REWARD,
     REWARD_TERMS,
     SIM_MOCAP_POS,
@@ -42,11 +43,11 @@ from armdata.constants import (
 from armdata.dataset.stats import frame_stats
 
 # the staged array behind each frame feature of the dataset
-SOURCES = {OBS_SENSORS: "sensors", SIM_QPOS: "qpos", SIM_QVEL: "qvel", SIM_MOCAP_POS: "mocap_pos", ACTION: "action",
-           JOINT_TARGET: "joint_target", REWARD: "reward", REWARD_TERMS: "reward_terms", DONE: "done",
-           SUCCESS: "success_flags"}
-ARRAY_FIELDS = ("sensors", "qpos", "qvel", "mocap_pos", "action", "joint_target", "reward", "reward_terms", "done",
-                "success_flags")
+SOURCES = {RAW_SENSORS: "sensors", SIM_QPOS: "qpos", SIM_QVEL: "qvel", SIM_MOCAP_POS: "mocap_pos",
+           ACTION: "action_target", COMMAND_BINS: "action", JOINT_TARGET: "joint_target", REWARD: "reward",
+           REWARD_TERMS: "reward_terms", DONE: "done", SUCCESS: "success_flags"}
+ARRAY_FIELDS = ("sensors", "qpos", "qvel", "mocap_pos", "action", "joint_target", "action_target", "reward",
+                "reward_terms", "done", "success_flags")
 # Files whose content determines the episodes; a change invalidates staged episodes.
 _SIM_SOURCES = ("sim", "envs", "experts", "rollout.py", "sensors.py", "actions.py", "config.py", "constants.py")
 

@@ -16,9 +16,16 @@ its pandas index). Checks, each reported with its tag:
   [stats]       meta/stats.json has every feature and stat, with the right shapes, consistent with the data
   [videos]      every video file exists, has the feature's resolution, and holds exactly `length` frames per
                 episode in [from_timestamp, to_timestamp)
-  [state]       observation.state finite and in [0, 1], and equal to the stored cleaning transform applied to
-                observation.sensors
-  [actions]     action bins inside the stored command codec's range
+  [format]      meta/armdata.json's format is this armdata's layout (an older one: run `armdata migrate`)
+  [layout]      LeRobot's conventions: observation.state holds the robot's channels and
+                observation.environment_state the task's (both float32, joined = the cleaning's kept channels in
+                order), nothing else under `observation.` but camera videos, the raw readings in sensors.raw;
+                action float32 and finite, its gripper equal to command.bins'; the cleaned state's std in
+                stats.json floored at 0.05 (MEAN_STD z within +-20); a channel of observation.* or action that
+                MEAN_STD / MIN_MAX would divide by a zero spread is exactly constant
+  [state]       the cleaned state finite and in [0, 1], and equal to the stored cleaning transform applied to
+                sensors.raw
+  [actions]     command.bins inside the stored command codec's range
   [provenance]  meta/armdata.json: recipe and its hash, per-episode seeds/success, git commit, versions,
                 cleaning stats, command codec; README.md dataset card
 
@@ -36,7 +43,18 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from armdata.constants import ACTION, ARMDATA_META, DONE, OBS_SENSORS, OBS_STATE
+from armdata.constants import (
+    ACTION,
+    ARMDATA_META,
+    COMMAND_BINS,
+    DATASET_FORMAT,
+    DONE,
+    OBS_ENV_STATE,
+    OBS_IMAGES,
+    OBS_STATE,
+    RAW_SENSORS,
+)
+from armdata.dataset.layout import STATE_STD_FLOOR, dataset_format, is_robot_channel, old_layout_message
 
 _DEFAULT = {"timestamp": "float32", "frame_index": "int64", "episode_index": "int64", "index": "int64",
             "task_index": "int64"}
@@ -88,6 +106,10 @@ def validate_dataset(root: str | Path) -> list[str]:
     info = _read_json(root / "meta" / "info.json", p, "files")
     if not isinstance(info, dict):
         return p.items
+    meta = _read_json(root / ARMDATA_META, p, "provenance")
+    if isinstance(meta, dict) and dataset_format(meta) != DATASET_FORMAT:
+        p.add("format", old_layout_message(root, dataset_format(meta)))
+        return p.items  # every check below is of this format's layout
     features = _check_info(info, p)
     fps = info.get("fps") if isinstance(info.get("fps"), int | float) and info.get("fps", 0) > 0 else None
 
@@ -103,8 +125,9 @@ def validate_dataset(root: str | Path) -> list[str]:
         _check_stats(stats, data, features, p)
     if episodes is not None:
         _check_videos(root, info, features, episodes, fps, p)
-    meta = _read_json(root / ARMDATA_META, p, "provenance")
     _check_provenance(root, meta, info, features, episodes, data, p)
+    if data is not None and isinstance(stats, dict):
+        _check_layout(features, data, stats, p)
     return p.items
 
 
@@ -377,7 +400,7 @@ def _check_stats(stats: dict, data: dict, features: dict, p: Problems) -> None:
             x = data[k].astype(np.float64).reshape(n, -1)
             if int(np.asarray(st["count"])[0]) != n:
                 p.add("stats", f"{k!r} count is {st['count']}, the data has {n} frames")
-            if k == OBS_SENSORS:  # NaN = dropped reading: stats ignore them
+            if k == RAW_SENSORS:  # NaN = dropped reading: stats ignore them
                 x = np.where(np.isnan(x).all(axis=0), 0.0, x)
                 mn, mx, mean = np.nanmin(x, axis=0), np.nanmax(x, axis=0), np.nanmean(x, axis=0)
             else:
@@ -483,37 +506,99 @@ def _check_provenance(root: Path, meta, info: dict, features: dict, eps, data, p
         except (KeyError, TypeError, ValueError) as e:
             p.add("provenance", f"command codec cannot be read: {e!r}")
         else:
-            if data is not None and ACTION in data:
-                a = data[ACTION]
+            if data is not None and COMMAND_BINS in data:
+                a = data[COMMAND_BINS]
                 if a.shape[1] != len(codec.nvec) or np.any(a < 0) or np.any(a >= codec.nvec[None, :]):
-                    p.add("actions", f"action values outside the command codec's bins {codec.nvec.tolist()}")
+                    p.add("actions", f"{COMMAND_BINS} values outside the command codec's bins {codec.nvec.tolist()}")
 
-    state_ft, sensor_ft = features.get(OBS_STATE), features.get(OBS_SENSORS)
-    if data is None or OBS_STATE not in data:
-        if state_ft is None:
-            p.add("state", f"feature {OBS_STATE!r} is missing")
+    parts = [k for k in (OBS_STATE, OBS_ENV_STATE) if k in features]
+    if not parts:
+        p.add("state", f"neither {OBS_STATE!r} nor {OBS_ENV_STATE!r} is a feature")
         return
-    s = data[OBS_STATE]
+    if data is None or any(k not in data for k in parts):
+        return
+    s = np.concatenate([data[k].reshape(len(data[k]), -1) for k in parts], axis=1)
+    names = [n for k in parts for n in (features[k].get("names") or [])]
+    what = " + ".join(parts)
     if not np.all(np.isfinite(s)):
-        p.add("state", f"{OBS_STATE} has {int((~np.isfinite(s)).sum())} NaN/inf values")
+        p.add("state", f"{what} has {int((~np.isfinite(s)).sum())} NaN/inf values")
     elif s.min(initial=0) < 0 or s.max(initial=0) > 1:
-        p.add("state", f"{OBS_STATE} leaves [0, 1] (min {s.min():.4g}, max {s.max():.4g})")
+        p.add("state", f"{what} leaves [0, 1] (min {s.min():.4g}, max {s.max():.4g})")
     if stats is None:
         return
-    if state_ft is not None and list(state_ft.get("names") or []) != stats.names_out:
-        p.add("state", f"{OBS_STATE} names differ from the cleaning stats' kept channels")
+    if names != stats.names_out:
+        p.add("state", f"{what} names differ from the cleaning stats' kept channels")
+    sensor_ft = features.get(RAW_SENSORS)
     if sensor_ft is not None and list(sensor_ft.get("names") or []) != stats.names_in:
-        p.add("state", f"{OBS_SENSORS} names differ from the cleaning stats' input channels")
-    if OBS_SENSORS in data and "episode_index" in data and data[OBS_SENSORS].shape[1] == len(stats.names_in) \
+        p.add("state", f"{RAW_SENSORS} names differ from the cleaning stats' input channels")
+    if RAW_SENSORS in data and "episode_index" in data and data[RAW_SENSORS].shape[1] == len(stats.names_in) \
             and s.shape[1] == len(stats.names_out):
         ep = data["episode_index"]
         bounds = np.r_[0, np.flatnonzero(np.diff(ep)) + 1, len(ep)]
         for a, b in zip(bounds[:-1], bounds[1:]):
-            again = stats.transform(data[OBS_SENSORS][a:b])
+            again = stats.transform(data[RAW_SENSORS][a:b])
             if not np.array_equal(np.nan_to_num(again, nan=-1), np.nan_to_num(s[a:b], nan=-1)):
-                p.add("state", f"{OBS_STATE} of episode {int(ep[a])} is not the stored cleaning transform of its "
-                      f"{OBS_SENSORS}")
+                p.add("state", f"{what} of episode {int(ep[a])} is not the stored cleaning transform of its "
+                      f"{RAW_SENSORS}")
                 break
+
+
+def _check_layout(features: dict, data: dict, stats: dict, p: Problems) -> None:
+    """LeRobot's conventions, so that a stock policy's inputs (observation.*) and target (action) normalise."""
+    for key in (OBS_STATE, OBS_ENV_STATE):
+        ft = features.get(key)
+        if ft is None:
+            continue
+        if ft.get("dtype") != "float32" or len(ft.get("shape") or []) != 1:
+            p.add("layout", f"{key!r} is {ft.get('dtype')} {ft.get('shape')}, expected float32 of one dimension")
+        robot = [n for n in (ft.get("names") or []) if is_robot_channel(n) != (key == OBS_STATE)]
+        if robot:
+            p.add("layout", f"{key!r} holds {robot[:5]}, which belong in "
+                  f"{OBS_ENV_STATE if key == OBS_STATE else OBS_STATE!r}")
+    stray = [k for k, ft in features.items() if k.startswith("observation.") and k not in (OBS_STATE, OBS_ENV_STATE)
+             and not (k.startswith(OBS_IMAGES + ".") and ft.get("dtype") in ("video", "image"))]
+    if stray:
+        p.add("layout", f"features {stray} lie under 'observation.': stock LeRobot policies would take them as "
+              f"inputs (the raw readings belong in {RAW_SENSORS!r})")
+    if RAW_SENSORS not in features:
+        p.add("layout", f"feature {RAW_SENSORS!r} (the raw readings) is missing")
+    act, bins = features.get(ACTION), features.get(COMMAND_BINS)
+    if act is None or act.get("dtype") != "float32":
+        p.add("layout", f"feature {ACTION!r} is {None if act is None else act.get('dtype')}, expected float32 (the "
+              "joint targets: LeRobot's normaliser casts its stats to the action's dtype)")
+    if bins is None or bins.get("dtype") != "int64":
+        p.add("layout", f"feature {COMMAND_BINS!r} is {None if bins is None else bins.get('dtype')}, expected int64 "
+              "(the discrete command)")
+    if ACTION in data:
+        a = data[ACTION]
+        if not np.all(np.isfinite(a)):
+            p.add("layout", f"{ACTION} has {int((~np.isfinite(a)).sum())} NaN/inf values")
+        if COMMAND_BINS in data and data[COMMAND_BINS].shape == a.shape \
+                and not np.array_equal(a[:, -1], data[COMMAND_BINS][:, -1].astype(np.float32)):
+            p.add("layout", f"the gripper of {ACTION} (last entry) differs from {COMMAND_BINS}' at "
+                  f"{int((a[:, -1] != data[COMMAND_BINS][:, -1]).sum())} frames")
+    # the cleaned state's std floored, so that MEAN_STD keeps its values (in [0, 1]) within +-20
+    for key in (OBS_STATE, OBS_ENV_STATE):
+        if key in data and isinstance(stats.get(key), dict):
+            x = data[key].reshape(len(data[key]), -1).astype(np.float64)
+            want = np.maximum(x.std(axis=0), STATE_STD_FLOOR)
+            got = np.asarray(stats[key].get("std", []), np.float64).reshape(-1)
+            if got.shape != want.shape or not np.allclose(got, want, rtol=1e-4, atol=1e-6):
+                p.add("layout", f"{key} std in meta/stats.json is not the data's floored at {STATE_STD_FLOOR} (which "
+                      "keeps MEAN_STD z-scores of the cleaned state within +-20)")
+    # a zero spread in stats.json (std for MEAN_STD, max - min for MIN_MAX) is only harmless for a constant channel
+    for key in (OBS_STATE, OBS_ENV_STATE, ACTION):
+        if key not in data or not isinstance(stats.get(key), dict):
+            continue
+        x = data[key].reshape(len(data[key]), -1)
+        st = stats[key]
+        flat = (np.asarray(st.get("std", []), np.float64) == 0) | (np.asarray(st.get("max", []), np.float64)
+                                                                   == np.asarray(st.get("min", []), np.float64))
+        if flat.shape != (x.shape[1],):
+            continue
+        moving = [j for j in np.flatnonzero(flat) if np.any(x[:, j] != x[0, j])]
+        if moving:
+            p.add("layout", f"{key} channels {moving[:5]} have a zero spread in meta/stats.json but vary in the data")
 
 
 def main(argv: list[str]) -> int:

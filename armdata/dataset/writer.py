@@ -32,11 +32,13 @@ from armdata.cleaning import CleaningStats
 from armdata.constants import (
     ACTION,
     ARMDATA_META,
+    COMMAND_BINS,
     DONE,
     JOINT_TARGET,
+    OBS_ENV_STATE,
     OBS_IMAGES,
-    OBS_SENSORS,
     OBS_STATE,
+    RAW_SENSORS,
     REWARD,
     REWARD_TERM_NAMES,
     REWARD_TERMS,
@@ -45,6 +47,7 @@ from armdata.constants import (
     SIM_QVEL,
     SUCCESS,
 )
+from armdata.dataset.layout import floor_state_std, split_names, split_state
 from armdata.dataset.staging import SOURCES, StagedEpisode
 from armdata.dataset.stats import frame_stats
 
@@ -84,6 +87,26 @@ def video_key(camera: str) -> str:
     return f"{OBS_IMAGES}.{camera}"
 
 
+def state_features(state_names: list[str]) -> dict[str, dict]:
+    """observation.state (the robot's channels) and observation.environment_state (the task's) of the cleaned
+    state's channel names, each only if it has a channel."""
+    robot, task = split_names(list(state_names))
+    out = {}
+    for key, names in ((OBS_STATE, robot), (OBS_ENV_STATE, task)):
+        if names:
+            out[key] = {"dtype": "float32", "shape": (len(names),), "names": list(names)}
+    return out
+
+
+def state_columns(state: np.ndarray, features: dict) -> dict[str, np.ndarray]:
+    """The cleaned (T, D) state as its on-disk columns (those of `features`)."""
+    n_robot = features[OBS_STATE]["shape"][0] if OBS_STATE in features else 0
+    robot, task = split_state(np.asarray(state, dtype=np.float32), n_robot)
+    # a one-channel feature is a scalar column (LeRobot's convention for shape (1,))
+    return {k: v.reshape(len(v)) if features[k]["shape"] == (1,) else v
+            for k, v in ((OBS_STATE, robot), (OBS_ENV_STATE, task)) if k in features}
+
+
 def dataset_features(sensor_names: list[str], state_names: list[str], arrays: dict[str, np.ndarray],
                      cameras: dict[str, tuple[int, int]]) -> dict[str, dict]:
     """LeRobot feature spec (dtype, shape, names) of our frames; `arrays` is one staged episode's arrays."""
@@ -93,12 +116,13 @@ def dataset_features(sensor_names: list[str], state_names: list[str], arrays: di
         return {"dtype": dtype, "shape": (width,), "names": names}
 
     f = {
-        OBS_STATE: vec("float32", len(state_names), list(state_names)),
-        OBS_SENSORS: vec("float32", len(sensor_names), list(sensor_names)),
+        **state_features(state_names),
+        RAW_SENSORS: vec("float32", len(sensor_names), list(sensor_names)),
         SIM_QPOS: vec("float64", arrays["qpos"].shape[1]),
         SIM_QVEL: vec("float64", arrays["qvel"].shape[1]),
         SIM_MOCAP_POS: vec("float64", arrays["mocap_pos"].shape[1]),
-        ACTION: vec("int64", n_act, joint_names(n_act)),
+        ACTION: vec("float32", n_act, joint_names(n_act)),
+        COMMAND_BINS: vec("int64", n_act, joint_names(n_act)),
         JOINT_TARGET: vec("float32", n_act, joint_names(n_act)),
         REWARD: vec("float32", 1),
         REWARD_TERMS: vec("float32", len(REWARD_TERM_NAMES), list(REWARD_TERM_NAMES)),
@@ -116,7 +140,7 @@ def episode_columns(arrays: dict[str, np.ndarray], state: np.ndarray, features: 
                     start: int, task_index: int, fps: int) -> dict[str, np.ndarray]:
     """Every non-video column of one episode, as numpy arrays in the on-disk dtypes."""
     T = len(state)
-    cols = {OBS_STATE: state.astype(np.float32, copy=False)}
+    cols = state_columns(state, features)
     for key, src in SOURCES.items():
         if key in features:
             a = np.asarray(arrays[src]).astype(features[key]["dtype"], copy=False)
@@ -182,14 +206,15 @@ def write_dataset(out: Path, episodes: Sequence[StagedEpisode], cleaning: Cleani
             file_bytes += table.nbytes
 
             # raw features' stats come from the worker that staged the episode; these depend on the dataset
-            ep_stats = {k: frame_stats(cols[k]) for k in (OBS_STATE, "episode_index", "index", "task_index")}
+            ep_stats = {k: frame_stats(cols[k]) for k in (OBS_STATE, OBS_ENV_STATE, "episode_index", "index",
+                                                          "task_index") if k in features}
             ep_stats.update({k: raw_stats[src] for k, src in SOURCES.items() if k in features})
             ep_stats.update({k: raw_stats[k] for k in ("timestamp", "frame_index")})
             ep_stats = {k: ep_stats[k] for k in numeric}  # feature order
             for cam in cameras:
                 ep_stats[video_key(cam)] = {k: np.asarray(v) for k, v in ep.image_stats[cam].items()}
             ep_stats_list.append(ep_stats)
-            all_sensors.append(cols[OBS_SENSORS])
+            all_sensors.append(cols[RAW_SENSORS])
 
             rows.append({"episode_index": i, "tasks": [ep.task], "length": ep.length,
                          "data/chunk_index": chunk, "data/file_index": file,
@@ -256,8 +281,8 @@ def write_dataset(out: Path, episodes: Sequence[StagedEpisode], cleaning: Cleani
         info.features[key]["info"] = get_video_info(first_video, video_encoder=rgb_encoder_defaults())
     write_info(info, out)
 
-    stats = aggregate_stats(ep_stats_list)
-    stats[OBS_SENSORS] = frame_stats(np.concatenate(all_sensors))  # NaN-aware over all frames, not per episode
+    stats = floor_state_std(aggregate_stats(ep_stats_list))  # MEAN_STD z of the cleaned state within +-20
+    stats[RAW_SENSORS] = frame_stats(np.concatenate(all_sensors))  # NaN-aware over all frames, not per episode
     write_stats({k: stats[k] for k in features if k in stats}, out)  # aggregate_stats' order is a set's
 
     (out / ARMDATA_META).write_text(json.dumps(armdata_meta, indent=1, allow_nan=False))

@@ -140,6 +140,17 @@ def check_rerun(path: Path) -> None:
         raise ConfigError(f"--rerun needs the viewer: {e}") from None
 
 
+def trained_as(folder: Path, meta: dict) -> dict:
+    """How a policy folder was trained, as eval_info.json records it (the report names its row from it): the
+    config's policy type, and for a fine-tuned folder its `armdata finetune` init and method."""
+    cfg = json.loads((folder / "config.json").read_text())
+    out = {"type": cfg.get("type")}
+    ft = meta.get("finetune")
+    if ft:
+        out |= {"init": ft.get("init"), "method": ft.get("method"), "env_steps": ft.get("env_steps")}
+    return out
+
+
 @dataclass
 class EvalPlan:
     """Everything one `armdata eval` run needs, checked (`from_args`) before any episode runs."""
@@ -216,7 +227,8 @@ class EvalPlan:
             held_out = (f"from {args.seed} up, skipping the {len(exclude)} training seeds recorded in "
                         f"{folder / TRAINING_META}")
             plan_kind, factory, name = "policy", FolderController(controller_loader, str(folder), acting), str(folder)
-            controller = {"kind": "policy", "name": str(folder), "acting": acting}
+            controller = {"kind": "policy", "name": str(folder), "acting": acting,
+                          "trained": trained_as(folder, meta)}
             default_name = folder.resolve().name
         if env_config.task.name != task:
             raise ConfigError(f"--env.task.type={env_config.task.name!r} is invalid with --task={task!r}: the "

@@ -6,7 +6,9 @@ files, each cell from our runs (with its 95 % Wilson interval and episode count)
 
 Rows (methods): `pid`, `fuzzy`, `qlearning` (the paper's PID, fuzzy and classic Q-learning), our Transformer-XL
 policy folders (the paper's "DQL (with Transformer-XL)"; labelled `TXL (<the folder's parent>)`, plus any
-`--policy.` acting overrides, or the label a suite gives), and `expert` (the privileged scripted expert, an extra
+`--policy.` acting overrides, or the label a suite gives; a fine-tuned folder is `TXL + DQN (...)`, and the
+fine-tuning baselines `MLP DQN`, `GTrXL DQN from scratch`, `TXL + self-imitation`, by how `armdata finetune` grew
+them, which eval_info.json's `controller.trained` records), and `expert` (the privileged scripted expert, an extra
 row the paper has not). Table 3: success on grasp / path_planning / dynamic_obstacles; Table 4: delayed_reach
 success per delay (30/60/90 s, read from the run's env `task.delay_s`); Figure 6: decision time per step, p50 and
 p99 (ms, log axis; ours are ms, the paper's means hundreds of ms). A cell without a run is shown as missing ("—"),
@@ -60,7 +62,12 @@ PAPER_FIG6_MS = {  # mean decision time (ms), section 4.2's text
     "txl": {"grasp": 180, "path_planning": 200, "dynamic_obstacles": 220},
 }
 BASELINE_LABELS = {"pid": "PID", "fuzzy": "fuzzy", "qlearning": "Q-learning", "expert": "expert (privileged)"}
-ORDER = ("pid", "fuzzy", "qlearning", "txl", "expert")
+# a fine-tuned folder's row, by its `armdata finetune` (init, method): (label stem, family)
+FINETUNED = {("pretrained", "dqn"): ("TXL + DQN", "txl"),
+             ("pretrained", "self_imitation"): ("TXL + self-imitation", "self_imitation"),
+             ("scratch", "dqn"): ("GTrXL DQN from scratch", "dqn_scratch"),
+             ("mlp", "dqn"): ("MLP DQN", "mlp_dqn")}
+ORDER = ("pid", "fuzzy", "qlearning", "mlp_dqn", "dqn_scratch", "self_imitation", "txl", "expert")
 MISSING = "—"
 LABEL_FILE = "suite_cell.json"  # a suite run's label for its cell, beside its eval_info.json
 
@@ -103,7 +110,9 @@ def _label(info: dict, path: Path) -> tuple[str, str]:
         acting = ctrl.get("acting") or {}
         extra = "; " + ", ".join(f"{k}={str(v).lower() if isinstance(v, bool) else v}"
                                  for k, v in sorted(acting.items())) if acting else ""
-        return f"TXL ({parent}{extra})", "txl"
+        trained = ctrl.get("trained") or {}
+        stem, fam = FINETUNED.get((trained.get("init"), trained.get("method")), ("TXL", "txl"))
+        return f"{stem} ({parent}{extra})", fam
     return BASELINE_LABELS.get(name, name), family
 
 

@@ -23,13 +23,14 @@ import pyarrow.parquet as pq
 
 from armdata.config import EnvConfig
 from armdata.constants import (
-    ACTION,
     ARMDATA_META,
+    COMMAND_BINS,
     DONE,
     JOINT_TARGET,
+    OBS_ENV_STATE,
     OBS_IMAGES,
-    OBS_SENSORS,
     OBS_STATE,
+    RAW_SENSORS,
     REWARD,
     REWARD_TERM_NAMES,
     REWARD_TERMS,
@@ -40,7 +41,7 @@ from armdata.constants import (
 from armdata.errors import ConfigError
 from armdata.viz.episode import EncodedVideo, EpisodeData
 
-_COLUMNS = (SIM_QPOS, SIM_MOCAP_POS, OBS_SENSORS, OBS_STATE, ACTION, JOINT_TARGET, REWARD, REWARD_TERMS, DONE,
+_COLUMNS = (SIM_QPOS, SIM_MOCAP_POS, RAW_SENSORS, OBS_STATE, OBS_ENV_STATE, COMMAND_BINS, JOINT_TARGET, REWARD, REWARD_TERMS, DONE,
             SUCCESS)
 _PASS_THROUGH = {"av1": "av1", "libdav1d": "av1", "libaom-av1": "av1"}  # PyAV decoder name -> VideoStream codec
 
@@ -68,12 +69,15 @@ class ArmDataset:
             raise ConfigError(f"dataset {str(root)!r} is invalid: no {ARMDATA_META} (not built by `armdata build`); "
                               "the viewer needs its recipe to rebuild the scene")
         self.info = json.loads(info_path.read_text())
-        self.meta = json.loads(meta_path.read_text())
+        from armdata.dataset.layout import check_format
+
+        self.meta = check_format(self.root, json.loads(meta_path.read_text()))
         self.fps = float(self.info["fps"])
         features = self.info["features"]
         self.features = features
-        self.sensor_names = list(features[OBS_SENSORS]["names"])
-        self.state_names = list(features.get(OBS_STATE, {}).get("names") or [])
+        self.sensor_names = list(features[RAW_SENSORS]["names"])
+        self._state_keys = [k for k in (OBS_STATE, OBS_ENV_STATE) if k in features]
+        self.state_names = [n for k in self._state_keys for n in (features[k].get("names") or [])]
         self.video_keys = [k for k, v in features.items() if v.get("dtype") == "video"]
         ep_files = sorted((self.root / "meta" / "episodes").glob("chunk-*/file-*.parquet"))
         if not ep_files:
@@ -132,11 +136,14 @@ class ArmDataset:
             clip = self._video(key, row, T)
             (videos if isinstance(clip, EncodedVideo) else images)[cam] = clip
         seed = next((e.get("seed") for e in self.meta.get("episodes", []) if e.get("episode_index") == index), None)
+        # the cleaned state vector (what a Transformer-XL reads): observation.state + observation.environment_state
+        state = (np.concatenate([a[k] for k in self._state_keys], axis=1)
+                 if self._state_keys and all(k in a for k in self._state_keys) else None)
         task = (row.get("tasks") or [""])[0]
         return EpisodeData(
             fps=self.fps, qpos=a[SIM_QPOS], mocap_pos=a.get(SIM_MOCAP_POS), sensor_names=self.sensor_names,
-            sensors=a[OBS_SENSORS], state_names=self.state_names if OBS_STATE in a else [],
-            state=a.get(OBS_STATE), action=a[ACTION].astype(np.int64), joint_target=a[JOINT_TARGET],
+            sensors=a[RAW_SENSORS], state_names=self.state_names if state is not None else [], state=state,
+            action=a[COMMAND_BINS].astype(np.int64), joint_target=a[JOINT_TARGET],
             reward=a[REWARD].reshape(T), reward_terms=a[REWARD_TERMS], done=a[DONE].reshape(T).astype(bool),
             success=a[SUCCESS].reshape(T).astype(bool), videos=videos, images=images,
             reward_term_names=tuple(self.features.get(REWARD_TERMS, {}).get("names") or REWARD_TERM_NAMES),

@@ -19,10 +19,10 @@ import logging
 import re
 from dataclasses import dataclass, field
 
-from lerobot.configs import NormalizationMode, PreTrainedConfig
+from lerobot.configs import FeatureType, NormalizationMode, PreTrainedConfig
 from lerobot.optim import AdamConfig
 
-from armdata.constants import ACTION, OBS_IMAGES, OBS_STATE
+from armdata.constants import ACTION, OBS_ENV_STATE, OBS_IMAGES, OBS_STATE
 from armdata.errors import ConfigError, check, check_choice
 from armdata.sim.dh import TABLES
 
@@ -356,8 +356,26 @@ class TXLConfig(PreTrainedConfig):
             out.append(f"shield_topk {self.shield_topk} exceeds the {joints[0]} bins per joint")
         return out
 
+    def join_state_features(self) -> None:
+        """A dataset's `observation.state` (the robot's channels) and `observation.environment_state` (the task's),
+        as lerobot's `make_policy` copies them into input_features, become the one state vector the policy reads
+        (the preprocessor joins the two in the same order)."""
+        ins = self.input_features or {}
+        if OBS_ENV_STATE not in ins:
+            return
+        task = ins.pop(OBS_ENV_STATE)
+        robot = ins.get(OBS_STATE)
+        if robot is None:  # a dataset with task channels only
+            ins[OBS_STATE] = type(task)(type=FeatureType.STATE, shape=tuple(task.shape))
+            return
+        if len(robot.shape) != 1 or len(task.shape) != 1:
+            raise ConfigError(f"input_features {OBS_STATE!r} {tuple(robot.shape)} and {OBS_ENV_STATE!r} "
+                              f"{tuple(task.shape)} must both be 1-D to be joined into the policy's state")
+        ins[OBS_STATE] = type(robot)(type=robot.type, shape=(robot.shape[0] + task.shape[0],))
+
     # --- PreTrainedConfig interface ----------------------------------------------------------------------------
     def validate_features(self) -> None:
+        self.join_state_features()
         problems = []
         ins = self.input_features or {}
         outs = self.output_features or {}

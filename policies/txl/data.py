@@ -21,7 +21,8 @@ import pyarrow.parquet as pq
 
 from armdata.actions import CommandCodec
 from armdata.cleaning import CleaningStats
-from armdata.constants import ACTION, ARMDATA_META, OBS_IMAGES, OBS_SENSORS, OBS_STATE
+from armdata.constants import ARMDATA_META, COMMAND_BINS, OBS_ENV_STATE, OBS_IMAGES, OBS_STATE, RAW_SENSORS
+from armdata.dataset.layout import OldLayoutError, check_format
 
 
 class DatasetError(ValueError):
@@ -64,23 +65,27 @@ def read_armdata_meta(root: Path) -> DatasetMeta:
         raise FileNotFoundError(f"{root} is not an armdata dataset: missing {', '.join(missing)} "
                                 "(build one with `armdata build recipes/<task>.yaml`)")
     info = json.loads(info_path.read_text())
-    meta = json.loads(meta_path.read_text())
+    try:  # a dataset of an older layout: `armdata migrate` it
+        meta = check_format(root, json.loads(meta_path.read_text()))
+    except OldLayoutError as e:
+        raise DatasetError(str(e)) from None
     feats = info.get("features", {})
     problems = []
-    if OBS_STATE not in feats or feats[OBS_STATE].get("dtype") != "float32":
-        problems.append(f"feature {OBS_STATE!r} (float32) is missing from meta/info.json")
-    if ACTION not in feats or feats[ACTION].get("dtype") != "int64":
-        problems.append(f"feature {ACTION!r} (int64 command bins) is missing from meta/info.json")
+    parts = state_keys(feats)  # the policy's state: observation.state + observation.environment_state, joined
+    if not parts or any(feats[k].get("dtype") != "float32" for k in parts):
+        problems.append(f"features {OBS_STATE!r} / {OBS_ENV_STATE!r} (float32) are missing from meta/info.json")
+    if COMMAND_BINS not in feats or feats[COMMAND_BINS].get("dtype") != "int64":
+        problems.append(f"feature {COMMAND_BINS!r} (int64 command bins) is missing from meta/info.json")
     if "actions" not in meta:
         problems.append(f"{ARMDATA_META} has no 'actions' (the command codec)")
     if problems:
         raise DatasetError(f"dataset {root}: " + "; ".join(problems))
     codec = CommandCodec.from_dict(meta["actions"])
-    n_actions = int(feats[ACTION]["shape"][0])
+    n_actions = int(feats[COMMAND_BINS]["shape"][0])
     if n_actions != len(codec.nvec):
-        raise DatasetError(f"dataset {root}: {ACTION} has {n_actions} entries but the command codec has "
+        raise DatasetError(f"dataset {root}: {COMMAND_BINS} has {n_actions} entries but the command codec has "
                            f"{len(codec.nvec)} heads ({codec.nvec.tolist()})")
-    state_names = feats[OBS_STATE].get("names") or [f"s{i}" for i in range(feats[OBS_STATE]["shape"][0])]
+    state_names = [n for k in parts for n in (feats[k].get("names") or [f"{k}.{i}" for i in range(feats[k]["shape"][0])])]
     cleaning = meta.get("cleaning") or None
     if cleaning is not None and "stats" in cleaning:  # {"config", "stats", "report"} as `armdata build` writes it
         cleaning = cleaning["stats"]
@@ -93,6 +98,11 @@ def read_armdata_meta(root: Path) -> DatasetMeta:
                                                                  int(dims["width"]))
     return DatasetMeta(root=root, fps=int(info["fps"]), state_names=list(state_names), n_actions=n_actions,
                        codec=codec, cleaning=cleaning, armdata=meta, info=info, image_shapes=image_shapes)
+
+
+def state_keys(features: dict) -> list[str]:
+    """The dataset features whose columns, joined in this order, are the cleaned state a policy reads."""
+    return [k for k in (OBS_STATE, OBS_ENV_STATE) if k in features]
 
 
 @dataclass
@@ -123,18 +133,19 @@ def load_episodes(meta: DatasetMeta, dataset_id: int = 0, reference: CleaningSta
     if not files:
         raise DatasetError(f"dataset {meta.root}: no parquet files under data/")
     reclean = reference is not None and meta.cleaning is not None and reference.to_dict() != meta.cleaning.to_dict()
-    cols = ["episode_index", "frame_index", ACTION] + ([OBS_SENSORS] if reclean else [OBS_STATE])
+    parts = state_keys(meta.info.get("features", {}))
+    cols = ["episode_index", "frame_index", COMMAND_BINS] + ([RAW_SENSORS] if reclean else parts)
     try:
         table = pq.read_table(files, columns=cols) if len(files) > 1 else pq.read_table(files[0], columns=cols)
     except Exception as e:  # pyarrow raises several types; the message names the column or file
         raise DatasetError(f"dataset {meta.root}: cannot read columns {cols} from data/: {e}") from e
     ep = table.column("episode_index").to_numpy()
     fr = table.column("frame_index").to_numpy()
-    actions = _fixed_list(table.column(ACTION), np.int64)
+    actions = _fixed_list(table.column(COMMAND_BINS), np.int64)
     if reclean:
-        x = _fixed_list(table.column(OBS_SENSORS), np.float64)
+        x = _fixed_list(table.column(RAW_SENSORS), np.float64)
     else:
-        x = _fixed_list(table.column(OBS_STATE), np.float32)
+        x = np.concatenate([_fixed_list(table.column(k), np.float32) for k in parts], axis=1)
     order = np.lexsort((fr, ep))
     ep, fr, actions, x = ep[order], fr[order], actions[order], x[order]
     bounds = np.flatnonzero(np.diff(ep)) + 1
@@ -151,7 +162,7 @@ def load_episodes(meta: DatasetMeta, dataset_id: int = 0, reference: CleaningSta
             raise DatasetError(f"dataset {meta.root}: episode {e.index} has command bins outside "
                                f"[0, {nvec.tolist()})")
         if not np.isfinite(e.states).all():
-            raise DatasetError(f"dataset {meta.root}: episode {e.index} has non-finite {OBS_STATE} values")
+            raise DatasetError(f"dataset {meta.root}: episode {e.index} has non-finite {' + '.join(parts)} values")
     if cameras:
         per_cam = [episode_frames(meta, c, {e.index: len(e) for e in episodes}) for c in cameras]
         for e in episodes:

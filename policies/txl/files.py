@@ -42,9 +42,11 @@ def check_files(path: Path, names=POLICY_FILES + PROCESSOR_FILES) -> None:
                                 f"(a complete folder has {', '.join(names)})")
 
 
-def load_config(path: Path) -> TXLConfig:
-    """config.json -> TXLConfig; unknown keys, another policy type or invalid values raise PolicyFolderError. Keys of
-    removed options at their old defaults are dropped (`configuration_txl.drop_removed_fields`)."""
+def load_config(path: Path, config_cls: type = TXLConfig, policy_type: str = "txl",
+                hint: str = "load it with that policy's class, e.g. lerobot's make_policy"):
+    """config.json -> `config_cls` (TXLConfig, or a subclass such as the fine-tuned DQNConfig of `policy_type`);
+    unknown keys, another policy type or invalid values raise PolicyFolderError (`hint` says what to do with another
+    type). Keys of removed options at their old defaults are dropped (`configuration_txl.drop_removed_fields`)."""
     import draccus
 
     path = Path(path)
@@ -57,19 +59,18 @@ def load_config(path: Path) -> TXLConfig:
     if not isinstance(raw, dict):
         raise PolicyFolderError(f"{file} must hold a JSON object, got {type(raw).__name__}")
     ptype = raw.pop("type", None)
-    if ptype != "txl":
-        raise PolicyFolderError(f"{file} is a config for policy type {ptype!r}, not 'txl' "
-                                "(load it with that policy's class, e.g. lerobot's make_policy)")
+    if ptype != policy_type:
+        raise PolicyFolderError(f"{file} is a config for policy type {ptype!r}, not {policy_type!r} ({hint})")
     try:
         raw = drop_removed_fields(raw, str(file))
     except ConfigError as e:
         raise PolicyFolderError(str(e)) from None
-    known = {f.name for f in dataclasses.fields(TXLConfig)}
+    known = {f.name for f in dataclasses.fields(config_cls)}
     unknown = sorted(set(raw) - known)
     if unknown:
         raise PolicyFolderError(f"{file} has unknown keys {unknown}; valid keys are {sorted(known)}")
     try:
-        return draccus.decode(TXLConfig, raw)
+        return draccus.decode(config_cls, raw)
     except Exception as e:  # draccus decoding errors, wrapping our ConfigError from __post_init__
         raise PolicyFolderError(f"{file} has an invalid value: {root_cause(e)}") from e
 

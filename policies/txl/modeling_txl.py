@@ -26,7 +26,7 @@ import torch
 from lerobot.policies.pretrained import PreTrainedPolicy
 from torch import Tensor, nn
 
-from armdata.constants import ACTION, OBS_STATE
+from armdata.constants import ACTION, COMMAND_BINS, OBS_ENV_STATE, OBS_STATE
 from armdata.errors import ConfigError
 from policies.txl.acting import CollisionShield, ExpectedDecoder, MirrorView, NetworkActor, no_grad
 from policies.txl.configuration_txl import TXLConfig
@@ -139,9 +139,14 @@ class TXLPolicy(PreTrainedPolicy):
         """Cross-entropy on whole sequences without memory (LeRobot trainer path).
 
         batch[OBS_STATE] (B, T, D) or (B, D); batch[ACTION] (B, T, A) or (B, A); optional "action_is_pad" (B, T).
+        A LeRobotDataset batch of an armdata dataset works as it comes: its `observation.environment_state` is
+        joined to `observation.state` (the policy's state, as the preprocessor joins them) and its int64
+        `command.bins` are the targets (its float `action` is the joint targets, for stock policies).
         """
         self._check_trainable()
-        states, actions, images = batch[OBS_STATE], batch[ACTION], self.images_of(batch)
+        states = batch[OBS_STATE] if OBS_ENV_STATE not in batch else (
+            torch.cat([batch[OBS_STATE], batch[OBS_ENV_STATE]], dim=-1) if OBS_STATE in batch else batch[OBS_ENV_STATE])
+        actions, images = batch.get(COMMAND_BINS, batch[ACTION]), self.images_of(batch)
         if states.dim() == 2:
             states, actions = states[:, None], actions[:, None]
             images = None if images is None else images[:, None]

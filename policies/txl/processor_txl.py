@@ -6,8 +6,11 @@ transforms in their saved files (JSON; nothing pickled):
   policy_preprocessor.json   rename -> txl_clean_sensors -> add batch dim -> device -> normalizer
       `txl_clean_sensors` holds the dataset's `CleaningStats` (armdata.cleaning, paper 3.1) and applies them
       causally with `OnlineCleaner` (one per lane): raw `observation.sensors` (NaN = dropped reading) ->
-      `observation.state` in [0, 1]. An observation that already has `observation.state` (a dataset batch)
-      passes through. The normalizer is IDENTITY for every feature type: the state is already normalised
+      `observation.state` in [0, 1]. An observation without the raw vector (a dataset batch) passes through, its
+      `observation.state` and `observation.environment_state` joined into the one state vector the policy reads
+      (a dataset's robot and task channels, armdata.dataset.layout). A lane whose `observation.episode_step` is 0
+      (lerobot-eval's env plugin sends it) starts a new episode: its cleaner is reset first. The normalizer is
+      IDENTITY for every feature type: the state is already normalised
       (formula 5) and the actions are int64 bins.
   policy_postprocessor.json  unnormalizer -> txl_command_bins -> device cpu
       `txl_command_bins` holds the command codec (`CommandCodec.to_dict()`: K, bin deltas in rad per step) and
@@ -44,7 +47,7 @@ from lerobot.processor import (
 
 from armdata.actions import CommandCodec
 from armdata.cleaning import CleaningStats, OnlineCleaner
-from armdata.constants import OBS_SENSORS, OBS_STATE
+from armdata.constants import OBS_ENV_STATE, OBS_EPISODE_STEP, OBS_SENSORS, OBS_STATE
 from policies.txl.configuration_txl import TXLConfig
 
 
@@ -65,8 +68,12 @@ class CleanSensorsProcessorStep(ObservationProcessorStep):
         return {"cleaning": self.cleaning, "raw_key": self.raw_key, "state_key": self.state_key}
 
     def observation(self, observation: dict) -> dict:
-        if self.state_key in observation:
-            return observation
+        if not (self.raw_key in observation and self.stats is not None):
+            parts = [k for k in (self.state_key, OBS_ENV_STATE) if k in observation]
+            if parts:  # a dataset batch: the robot's channels and the task's, joined in channel order
+                joined = torch.cat([observation.pop(k) for k in parts], dim=-1)
+                observation[self.state_key] = joined  # the task's channels now live in the state alone
+                return observation
         if self.raw_key not in observation:
             raise KeyError(f"observation has neither {self.state_key!r} nor raw {self.raw_key!r} "
                            f"(keys: {sorted(observation)})")
@@ -78,6 +85,10 @@ class CleanSensorsProcessorStep(ObservationProcessorStep):
         rows = raw[None] if raw.ndim == 1 else raw
         while len(self._cleaners) < len(rows):
             self._cleaners.append(OnlineCleaner(self.stats))
+        step = observation.get(OBS_EPISODE_STEP)
+        if step is not None:  # lanes at the first step of an episode forget the last one's readings
+            for i in np.flatnonzero(np.asarray(torch.as_tensor(step).reshape(len(rows), -1)[:, 0]) == 0):
+                self._cleaners[i].reset()
         state = np.stack([c(r) for c, r in zip(self._cleaners, rows)])  # (B, D_out) float32
         observation[self.state_key] = torch.from_numpy(state[0] if raw.ndim == 1 else state)
         return observation

@@ -648,23 +648,12 @@ def main(argv: list[str] | None = None) -> int:
     """`armdata pretrain RECIPE [--field=value ...]` (`--dataset` may repeat)."""
     import draccus
 
-    argv = list(sys.argv[1:] if argv is None else argv)
-    if not argv or argv[0] in ("-h", "--help"):
-        print(__doc__)
-        print("Fields (recipe keys / --field=value):")
-        try:
-            draccus.parse(PretrainConfig, args=["--help"])
-        except SystemExit:
-            pass
-        return 0
-    recipe, rest = argv[0], argv[1:]
-    if recipe.startswith("--"):
-        print("armdata pretrain: the first argument must be a recipe file (e.g. recipes/pretrain_grasp.yaml)",
-              file=sys.stderr)
-        return 2
-    if not Path(recipe).is_file():
-        print(f"armdata pretrain: recipe {recipe!r} not found", file=sys.stderr)
-        return 2
+    from policies.recipe_cli import recipe_argv
+
+    got = recipe_argv("armdata pretrain", PretrainConfig, __doc__, argv, "recipes/pretrain_grasp.yaml")
+    if isinstance(got, int):
+        return got
+    recipe, rest = got
     try:
         args = _merge_dataset_args(rest)
         cfg = draccus.parse(PretrainConfig, config_path=recipe, args=args)

@@ -13,7 +13,7 @@ import pyarrow.parquet as pq
 import pytest
 from dataset_helpers import DIRTY, build_ok, write_recipe
 
-from armdata.constants import ARMDATA_META, OBS_STATE, SUCCESS
+from armdata.constants import ARMDATA_META, COMMAND_BINS, OBS_ENV_STATE, OBS_STATE, SUCCESS
 from armdata.dataset.build import main, staging_root
 from armdata.dataset.validate import validate_dataset
 
@@ -63,8 +63,13 @@ def test_small_build_is_valid_loads_in_lerobot_and_records_provenance(grasp_data
     # the dead tcp_acc channels (~90 % NaN) are dropped by formula 2
     dropped = [c["name"] for c in meta["cleaning"]["report"]["channels"] if c["dropped"]]
     assert dropped == ["tcp_acc.x", "tcp_acc.y", "tcp_acc.z"]
-    assert ds.meta.features[OBS_STATE]["names"] == meta["cleaning"]["stats"]["names_out"]
-    state = np.stack([ds[i][OBS_STATE].numpy() for i in range(0, len(ds), 7)])
+    # LeRobot's layout: the robot's channels, then the task's; joined, the cleaning's kept channels in order
+    names = ds.meta.features[OBS_STATE]["names"] + ds.meta.features[OBS_ENV_STATE]["names"]
+    assert names == meta["cleaning"]["stats"]["names_out"]
+    assert ds.meta.features[OBS_ENV_STATE]["names"] == [n for n in names if n.startswith(("object_pos", "object_yaw"))]
+    assert meta["format"] == "armdata/2"
+    state = np.stack([np.concatenate([ds[i][OBS_STATE].numpy(), ds[i][OBS_ENV_STATE].numpy()])
+                      for i in range(0, len(ds), 7)])
     assert np.isfinite(state).all() and state.min() >= 0 and state.max() <= 1
     assert (grasp_dataset / "README.md").is_file() and (grasp_dataset / "meta/recipe.yaml").is_file()
     assert not staging_root(grasp_dataset).exists()  # staging is removed once the dataset is in place
@@ -136,12 +141,13 @@ def test_plans_keep_the_scenes_planned_so_with_the_frames_an_unfiltered_build_gi
                for p in set(plans_all) - {want}}
     assert meta["attempts"]["skipped_plans"] == {p: k for p, k in skipped.items() if k} != {}
     assert meta["attempts"]["total"] == n  # the attempts simulated, not those stopped once planned
-    cols = ["action", "command.joint_target", "episode_index"]
+    cols = ["action", COMMAND_BINS, "command.joint_target", "episode_index"]
     a = pq.read_table(tmp_path / "all/data/chunk-000/file-000.parquet", columns=cols).to_pandas()
     b = pq.read_table(tmp_path / "some/data/chunk-000/file-000.parquet", columns=cols).to_pandas()
     for new_index, e in enumerate(first):
         ea, eb = a[a.episode_index == e["episode_index"]], b[b.episode_index == new_index]
         assert np.array_equal(np.stack(ea["action"]), np.stack(eb["action"]))
+        assert np.array_equal(np.stack(ea[COMMAND_BINS]), np.stack(eb[COMMAND_BINS]))
         assert np.array_equal(np.stack(ea["command.joint_target"]), np.stack(eb["command.joint_target"]))
     t = pq.read_table(tmp_path / "some/meta/episodes/chunk-000/file-000.parquet")
     assert t.column("expert_plan").to_pylist() == [want] * n
@@ -304,8 +310,13 @@ def test_a_dagger_build_drives_with_the_controllers_its_loader_gives(tmp_path, c
     assert validate_dataset(root) == []
     meta = json.loads((root / ARMDATA_META).read_text())
     env_cfg = parse_recipe(recipe, args[1:]).env
-    table = pq.read_table(sorted((root / "data").glob("**/*.parquet")), columns=["episode_index", "action"])
+    table = pq.read_table(sorted((root / "data").glob("**/*.parquet")),
+                          columns=["episode_index", COMMAND_BINS, "action", "command.joint_target"])
     for e in meta["episodes"]:
         ref = run_expert_episode(env_cfg, e["seed"], driver=_HoldController({}), expert_prob=0.0)
         rows = np.array(table.column("episode_index").to_pylist()) == e["episode_index"]
-        assert np.array_equal(np.array(table.column("action").to_pylist())[rows], ref.action)
+        assert np.array_equal(np.array(table.column(COMMAND_BINS).to_pylist())[rows], ref.action)
+        # `action`: the joint targets of the expert's labels, not those of the commands the driver executed
+        target = np.array(table.column("action").to_pylist())[rows]
+        assert np.array_equal(target, ref.action_target)
+        assert not np.array_equal(target, np.array(table.column("command.joint_target").to_pylist())[rows])

@@ -11,7 +11,7 @@ import pytest
 from dataset_helpers import DIRTY, build_ok, write_recipe
 from test_build import SHORT_DR, dataset_files
 
-from armdata.constants import ARMDATA_META, OBS_SENSORS, OBS_STATE
+from armdata.constants import ARMDATA_META, OBS_ENV_STATE, OBS_STATE, RAW_SENSORS
 from armdata.dataset.build import Shard
 from armdata.dataset.build import main as build_main
 from armdata.dataset.merge import main as merge_main
@@ -101,8 +101,9 @@ def test_each_shard_is_a_valid_dataset_recording_which_shard_it_is(built):
     # a shard's own cleaning fit saw only its episodes: its state differs from the whole build's
     s0, w = _columns(built["shards"][0]), _columns(built["whole"])
     n0 = len(s0["index"])
-    assert np.array_equal(s0[OBS_SENSORS], w[OBS_SENSORS][:n0], equal_nan=True)
-    assert not np.array_equal(s0[OBS_STATE], w[OBS_STATE][:n0])
+    assert np.array_equal(s0[RAW_SENSORS], w[RAW_SENSORS][:n0], equal_nan=True)
+    assert not (np.array_equal(s0[OBS_STATE], w[OBS_STATE][:n0])
+                and np.array_equal(s0[OBS_ENV_STATE], w[OBS_ENV_STATE][:n0]))
 
 
 def test_rebuilding_a_shard_and_remerging_are_no_ops(built, capsys):

@@ -9,7 +9,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from armdata.constants import ARMDATA_META, OBS_STATE
+from armdata.constants import ACTION, ARMDATA_META, COMMAND_BINS, OBS_ENV_STATE, OBS_STATE, RAW_SENSORS
 from armdata.dataset.validate import main, validate_dataset
 
 DATA = "data/chunk-000/file-000.parquet"
@@ -139,13 +139,53 @@ def _data_footer_missing(root):
     p.write_bytes(p.read_bytes()[:-100])
 
 
-def _action_out_of_range(root):
+def _poke(root, key, fn):
     def poke(t):
-        a = np.stack(t.column("action").to_numpy(zero_copy_only=False)).copy()
-        a[0, 0] = 99
-        return set_column(t, "action", list(a))
+        a = np.stack(t.column(key).to_numpy(zero_copy_only=False)).copy()
+        fn(a)
+        return set_column(t, key, list(a))
 
     edit_parquet(root / DATA, poke)
+
+
+def _action_out_of_range(root):
+    _poke(root, COMMAND_BINS, lambda a: a.__setitem__((0, 0), 99))
+
+
+def _old_layout(root):
+    edit_json(root / ARMDATA_META, lambda d: d.update(format="armdata/1"))
+
+
+def _raw_sensors_under_observation(root):
+    edit_json(root / "meta/info.json", lambda d: d["features"].update({"observation.sensors": d["features"].pop(RAW_SENSORS)}))
+
+
+def _int_action(root):
+    edit_json(root / "meta/info.json", lambda d: d["features"][ACTION].update(dtype="int64"))
+
+
+def _nan_in_action(root):
+    _poke(root, ACTION, lambda a: a.__setitem__((2, 1), np.nan))
+
+
+def _gripper_differs(root):
+    _poke(root, ACTION, lambda a: a.__setitem__((4, 6), 1 - a[4, 6]))
+
+
+def _robot_channel_in_environment_state(root):
+    def move(d):
+        f = d["features"]
+        f[OBS_ENV_STATE]["names"][0], f[OBS_STATE]["names"][0] = f[OBS_STATE]["names"][0], f[OBS_ENV_STATE]["names"][0]
+
+    edit_json(root / "meta/info.json", move)
+
+
+def _state_std_not_floored(root):
+    edit_json(root / "meta/stats.json", lambda d: d[OBS_STATE].update(std=[1e-3] * len(d[OBS_STATE]["std"])))
+
+
+def _zero_spread_of_a_varying_channel(root):
+    edit_json(root / "meta/stats.json", lambda d: d[ACTION].update(std=[0.0] * len(d[ACTION]["std"])))
 
 
 def _done_missing_on_last_frame(root):
@@ -184,7 +224,15 @@ CORRUPTIONS = {
     "recipe does not match its hash": (_recipe_tampered, "provenance", "recipe_hash"),
     "dataset card missing": (_card_missing, "provenance", "README.md"),
     "parquet without footer": (_data_footer_missing, "files", "cannot be read"),
-    "action outside the codec's bins": (_action_out_of_range, "actions", "bins"),
+    "command bins outside the codec's bins": (_action_out_of_range, "actions", "bins"),
+    "the layout before LeRobot's conventions": (_old_layout, "format", "armdata migrate"),
+    "raw sensors under observation.": (_raw_sensors_under_observation, "layout", "lie under 'observation.'"),
+    "an int64 action": (_int_action, "layout", "expected float32"),
+    "NaN in the action": (_nan_in_action, "layout", "NaN"),
+    "action's gripper != the bins'": (_gripper_differs, "layout", "gripper"),
+    "a robot channel in environment_state": (_robot_channel_in_environment_state, "layout", "belong in"),
+    "zero spread of a varying channel": (_zero_spread_of_a_varying_channel, "layout", "zero spread"),
+    "the cleaned state's std not floored": (_state_std_not_floored, "layout", "floored at 0.05"),
     "done not on the last frame": (_done_missing_on_last_frame, "episodes", "next.done"),
     "column dtype != feature": (_schema_dtype_changed, "schema", "next.reward"),
     "codebase version": (_info_version, "info", "codebase_version"),

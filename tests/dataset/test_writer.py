@@ -12,10 +12,13 @@ from armdata.cleaning import CleaningConfig, fit_cleaning
 from armdata.constants import (
     ACTION,
     ARMDATA_META,
+    COMMAND_BINS,
+    DATASET_FORMAT,
     DONE,
     JOINT_TARGET,
-    OBS_SENSORS,
+    OBS_ENV_STATE,
     OBS_STATE,
+    RAW_SENSORS,
     REWARD,
     REWARD_TERM_NAMES,
     REWARD_TERMS,
@@ -46,7 +49,7 @@ class HandMadeEpisode:
         self.task = "reach: a hand-made episode"
         self.success = True
         self.reason = ""
-        self.sensor_names = ["a.x", "a.y", "b.z"]
+        self.sensor_names = ["joint_pos.j1", "joint_pos.j2", "goal_pos.z"]  # two of the robot's, one of the task's
         self.sensors = rng.normal(size=(T, 3)).astype(np.float32)
         self.sensors[2:4, 1] = np.nan
         self.qpos = rng.normal(size=(T, 4))  # float64: must stay exact
@@ -54,6 +57,7 @@ class HandMadeEpisode:
         self.mocap_pos = rng.normal(size=(T, 6))
         self.action = np.concatenate([rng.integers(0, 11, (T, 6)), rng.integers(0, 2, (T, 1))], axis=1)
         self.joint_target = rng.normal(size=(T, 7)).astype(np.float32)
+        self.action_target = np.concatenate([rng.normal(size=(T, 6)), self.action[:, 6:]], axis=1).astype(np.float32)
         self.reward = np.arange(T, dtype=np.float32) + self.seed
         self.reward_terms = rng.normal(size=(T, len(REWARD_TERM_NAMES))).astype(np.float32)
         self.done = np.arange(T) == T - 1
@@ -78,7 +82,7 @@ def write_hand_made(tmp_path, lengths, cameras=(), plans=None, **writer_kw):
         staged.append(store.save(i, ep, fps=10, video=encoder_settings() if cameras else None))
     stats, report = fit_cleaning(CleaningConfig(), [s.arrays()["sensors"] for s in staged], staged[0].sensor_names)
     recipe = {"name": "hand-made"}
-    meta = {"task": "reach", "recipe": recipe, "recipe_hash": recipe_hash(recipe), "git_commit": None,
+    meta = {"format": DATASET_FORMAT, "task": "reach", "recipe": recipe, "recipe_hash": recipe_hash(recipe), "git_commit": None,
             "versions": {"armdata": "test", "lerobot": "test"}, "cleaning": {"stats": stats.to_dict()},
             "episodes": [{"seed": s.seed, "success": s.success} for s in staged],
             "actions": CommandCodec(ActionConfig()).to_dict()}
@@ -98,9 +102,15 @@ def test_lerobot_loads_every_feature_with_the_values_written(tmp_path):
     root, staged, stats = write_hand_made(tmp_path, [7, 5, 9])
     ds = load(root)
     assert len(ds) == 21 and ds.num_episodes == 3 and ds.fps == 10
-    assert ds.meta.features[OBS_SENSORS]["names"] == ["a.x", "a.y", "b.z"]
+    assert ds.meta.features[RAW_SENSORS]["names"] == ["joint_pos.j1", "joint_pos.j2", "goal_pos.z"]
+    assert ds.meta.features[OBS_STATE]["names"] == ["joint_pos.j1", "joint_pos.j2"]
+    assert ds.meta.features[OBS_ENV_STATE]["names"] == ["goal_pos.z"]
     assert ds.meta.features[REWARD_TERMS]["names"] == list(REWARD_TERM_NAMES)
-    assert ds.meta.features[ACTION]["names"] == ["j1", "j2", "j3", "j4", "j5", "j6", "gripper"]
+    assert ds.meta.features[ACTION]["names"] == ds.meta.features[COMMAND_BINS]["names"] == \
+        ["j1", "j2", "j3", "j4", "j5", "j6", "gripper"]
+    # what stock policies read (observation.*) and predict (action) is float; nothing else is under observation.
+    assert {k for k in ds.meta.features if k.startswith("observation.")} == {OBS_STATE, OBS_ENV_STATE}
+    assert ds.meta.features[ACTION]["dtype"] == "float32" and ds.meta.features[COMMAND_BINS]["dtype"] == "int64"
     g = 0
     for e, s in enumerate(staged):
         a = s.arrays()
@@ -111,10 +121,13 @@ def test_lerobot_loads_every_feature_with_the_values_written(tmp_path):
             assert item["index"].item() == g
             assert item["timestamp"].item() == pytest.approx(t / 10)
             assert item["task"] == "reach: a hand-made episode"
-            np.testing.assert_array_equal(item[OBS_STATE].numpy(), state[t])
-            np.testing.assert_array_equal(item[OBS_SENSORS].numpy(), a["sensors"][t])  # NaN where dropped
-            np.testing.assert_array_equal(item[ACTION].numpy(), a["action"][t])
-            assert item[ACTION].dtype.is_floating_point is False
+            np.testing.assert_array_equal(item[OBS_STATE].numpy(), state[t, :2])
+            np.testing.assert_array_equal(item[OBS_ENV_STATE].numpy(), state[t, 2:])
+            np.testing.assert_array_equal(item[RAW_SENSORS].numpy(), a["sensors"][t])  # NaN where dropped
+            np.testing.assert_array_equal(item[COMMAND_BINS].numpy(), a["action"][t])
+            assert item[COMMAND_BINS].dtype.is_floating_point is False
+            np.testing.assert_array_equal(item[ACTION].numpy(), a["action_target"][t])
+            assert item[ACTION].dtype.is_floating_point is True
             np.testing.assert_array_equal(item[JOINT_TARGET].numpy(), a["joint_target"][t])
             assert item[REWARD].item() == a["reward"][t]
             np.testing.assert_array_equal(item[REWARD_TERMS].numpy(), a["reward_terms"][t])
@@ -138,9 +151,9 @@ def test_stats_json_holds_lerobot_stats_consistent_with_the_data(tmp_path):
     assert st[REWARD]["std"][0] == pytest.approx(rewards.std())
     assert st["index"]["count"][0] == 14
     sensors = np.concatenate([s.arrays()["sensors"] for s in staged])
-    np.testing.assert_allclose(st[OBS_SENSORS]["mean"], np.nanmean(sensors, axis=0), rtol=1e-6)  # NaN ignored
+    np.testing.assert_allclose(st[RAW_SENSORS]["mean"], np.nanmean(sensors, axis=0), rtol=1e-6)  # NaN ignored
     for key in ("min", "max", "mean", "std", "count", "q01", "q10", "q50", "q90", "q99"):
-        assert key in st[OBS_STATE]
+        assert key in st[OBS_STATE] and key in st[OBS_ENV_STATE] and key in st[ACTION]
 
 
 def test_stat_keys_and_quantiles_are_lerobots():

@@ -94,6 +94,21 @@ def test_policy_acting_overrides_make_their_own_row_and_a_duplicate_cell_keeps_t
     assert cells[("PID", "grasp", None)].successes == 50 and any("two runs" in n for n in notes)
 
 
+@pytest.mark.parametrize("init, method, label, family", [
+    ("pretrained", "dqn", "TXL + DQN (tuned)", "txl"), ("mlp", "dqn", "MLP DQN (tuned)", "mlp_dqn"),
+    ("scratch", "dqn", "GTrXL DQN from scratch (tuned)", "dqn_scratch"),
+    ("pretrained", "self_imitation", "TXL + self-imitation (tuned)", "self_imitation")])
+def test_fine_tuned_folders_and_their_baselines_get_rows_of_their_own(tmp_path, init, method, label, family):
+    info = _write(tmp_path / "runs" / "ft", task="grasp", kind="policy", name="out/tuned/grasp", k=9, n=10)
+    d = json.loads(info.read_text())
+    d["controller"]["trained"] = {"type": "txl_dqn", "init": init, "method": method, "env_steps": 2000}
+    info.write_text(json.dumps(d))
+    _write(tmp_path / "runs" / "txl", task="grasp", kind="policy", name="out/policies/grasp", k=5, n=10)
+    cells, _ = collect(tmp_path / "runs")
+    assert cells[(label, "grasp", None)].family == family and cells[(label, "grasp", None)].successes == 9
+    assert cells[("TXL (policies)", "grasp", None)].successes == 5  # a pretrained folder's row, as before
+
+
 def test_bad_inputs_are_refused(tmp_path, runs, capsys):
     assert main(["report", str(tmp_path / "nope")]) == 2
     assert "does not exist" in capsys.readouterr().err

@@ -14,7 +14,7 @@ import numpy as np
 
 from armdata.actions import ActionConfig, CommandCodec
 from armdata.cleaning import CleaningConfig, fit_cleaning
-from armdata.constants import ACTION, ARMDATA_META, OBS_SENSORS, OBS_STATE
+from armdata.constants import ACTION, ARMDATA_META, COMMAND_BINS, DATASET_FORMAT, OBS_STATE, RAW_SENSORS
 
 RAW_NAMES = [f"sensor.{i}" for i in range(7)]
 
@@ -57,14 +57,17 @@ def commands_for(state: np.ndarray, bins: int = 11) -> np.ndarray:
 def write_synthetic_dataset(root: Path, n_episodes: int = 6, seed: int = 0) -> Path:
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
+    from armdata.dataset.writer import state_columns, state_features
+
     codec = CommandCodec(ActionConfig())
     raws = synthetic_episodes(n_episodes, seed)
     stats, _ = fit_cleaning(CleaningConfig(), raws, RAW_NAMES)
-    D = len(stats.names_out)
-    features = {
-        OBS_STATE: {"dtype": "float32", "shape": (D,), "names": list(stats.names_out)},
-        OBS_SENSORS: {"dtype": "float32", "shape": (7,), "names": RAW_NAMES},
-        ACTION: {"dtype": "int64", "shape": (7,), "names": [f"j{i + 1}" for i in range(6)] + ["gripper"]},
+    names = [f"j{i + 1}" for i in range(6)] + ["gripper"]
+    features = {  # the layout `armdata build` writes (armdata.dataset.layout)
+        **state_features(stats.names_out),
+        RAW_SENSORS: {"dtype": "float32", "shape": (7,), "names": RAW_NAMES},
+        ACTION: {"dtype": "float32", "shape": (7,), "names": names},
+        COMMAND_BINS: {"dtype": "int64", "shape": (7,), "names": names},
     }
     ds = LeRobotDataset.create(repo_id="local/txl_synthetic", fps=10, features=features, root=root,
                                use_videos=False)
@@ -72,12 +75,15 @@ def write_synthetic_dataset(root: Path, n_episodes: int = 6, seed: int = 0) -> P
         for raw in raws:
             state = stats.transform(raw)
             act = commands_for(state)
+            cols = state_columns(state, features)
+            target = np.concatenate([np.cumsum(codec.deltas[act[:, :6]], axis=0), act[:, 6:]], axis=1)
             for t in range(len(raw)):
-                ds.add_frame({OBS_STATE: state[t], OBS_SENSORS: raw[t], ACTION: act[t], "task": "synthetic"})
+                ds.add_frame({**{k: v[t] for k, v in cols.items()}, RAW_SENSORS: raw[t], COMMAND_BINS: act[t],
+                              ACTION: target[t].astype(np.float32), "task": "synthetic"})
             ds.save_episode()
     finally:
         ds.finalize()
-    meta = {"task": "synthetic", "actions": codec.to_dict(), "cleaning": stats.to_dict(),
+    meta = {"format": DATASET_FORMAT, "task": "synthetic", "actions": codec.to_dict(), "cleaning": stats.to_dict(),
             "recipe": {"name": "synthetic", "env": {"task": {"type": "synthetic"}}}}
     (root / ARMDATA_META).write_text(json.dumps(meta, indent=1))
     return root

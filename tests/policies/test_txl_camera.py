@@ -123,10 +123,10 @@ def test_a_camera_policy_can_drive_a_dagger_build(camera_policy, tmp_path):
     recipe = str(REPO / "recipes/grasp.yaml")
     args = ["--episodes=1", "--workers=1", "--env.task.max_seconds=1", "--dagger.expert_prob=0.0"]
     assert armdata_main(["build", recipe, *args, f"--root={tmp_path / 'd'}", f"--dagger.policy={camera_policy}"]) == 0
-    table = pq.read_table(sorted((tmp_path / "d/data").glob("**/*.parquet")), columns=["action"])
+    table = pq.read_table(sorted((tmp_path / "d/data").glob("**/*.parquet")), columns=["command.bins"])
     seed = json.loads((tmp_path / "d/meta/armdata.json").read_text())["episodes"][0]["seed"]
     ref = run_expert_episode(parse_recipe(recipe, args).env, seed, driver=TXLController(camera_policy), expert_prob=0.0)
-    assert np.array_equal(np.array(table.column("action").to_pylist()), ref.action)
+    assert np.array_equal(np.array(table.column("command.bins").to_pylist()), ref.action)
 
 
 def test_lerobot_builds_a_camera_policy_and_trains_it_on_its_own_dataset_batches(camera_dataset):

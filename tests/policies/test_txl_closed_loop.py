@@ -81,12 +81,12 @@ def test_dagger_build_is_driven_by_the_policy_and_labelled_by_the_expert(trained
                                         "label": "expert", "acting": {}, "teacher": None, "teacher_acting": {}}
     assert [e["attempt"] for e in meta["episodes"]] == [0, 1]  # every attempt is kept, whatever its outcome
     assert "DAgger: policy" in (root / "README.md").read_text()
-    table = pq.read_table(sorted((root / "data").glob("**/*.parquet")), columns=["episode_index", "action"])
+    table = pq.read_table(sorted((root / "data").glob("**/*.parquet")), columns=["episode_index", "command.bins"])
     env_cfg = parse_recipe(recipe, args).env
     for e in meta["episodes"]:
         ref = run_expert_episode(env_cfg, e["seed"], driver=TXLController(trained_policy), expert_prob=0.25)
         rows = np.array(table.column("episode_index").to_pylist()) == e["episode_index"]
-        assert np.array_equal(np.array(table.column("action").to_pylist())[rows], ref.action)
+        assert np.array_equal(np.array(table.column("command.bins").to_pylist())[rows], ref.action)
     capsys.readouterr()
     assert armdata_main(["build", recipe, *args, f"--root={tmp_path / 'x'}",
                          f"--dagger.policy={tmp_path / 'missing'}"]) != 0
@@ -113,14 +113,14 @@ def test_self_imitation_build_keeps_the_shielded_policys_own_commands(path_plann
     meta = json.loads((root / "meta/armdata.json").read_text())
     assert meta["recipe"]["dagger"]["label"] == "driver" and meta["recipe"]["dagger"]["acting"] == {"shield": True}
     assert "self-imitation: policy" in (root / "README.md").read_text()
-    table = pq.read_table(sorted((root / "data").glob("**/*.parquet")), columns=["episode_index", "action"])
+    table = pq.read_table(sorted((root / "data").glob("**/*.parquet")), columns=["episode_index", "command.bins"])
     env_cfg = parse_recipe(recipe, args).env
     for e in meta["episodes"]:
         shielded = TXLController(path_planning_policy, overrides={"shield": True})
         ref = run_expert_episode(env_cfg, e["seed"], driver=shielded, expert_prob=0.0, label="driver")
         expert_labelled = run_expert_episode(env_cfg, e["seed"], driver=shielded, expert_prob=0.0)
         rows = np.array(table.column("episode_index").to_pylist()) == e["episode_index"]
-        assert np.array_equal(np.array(table.column("action").to_pylist())[rows], ref.action)
+        assert np.array_equal(np.array(table.column("command.bins").to_pylist())[rows], ref.action)
         assert ref.qpos.tobytes() == expert_labelled.qpos.tobytes()  # the same drive, other labels
         assert not np.array_equal(ref.action, expert_labelled.action)
     # a tiny policy never reaches the goal in 1.5 s: without keep_failed nothing is kept, and the error says who failed
@@ -153,7 +153,7 @@ def test_a_shielded_teacher_labels_the_states_its_unshielded_self_drives_into(pa
     meta = json.loads((root / "meta/armdata.json").read_text())
     assert [e["attempt"] for e in meta["episodes"]] == [0, 1]
     assert "DAgger with a policy teacher" in (root / "README.md").read_text()
-    table = pq.read_table(sorted((root / "data").glob("**/*.parquet")), columns=["episode_index", "action"])
+    table = pq.read_table(sorted((root / "data").glob("**/*.parquet")), columns=["episode_index", "command.bins"])
     env_cfg = parse_recipe(recipe, args).env
     for e in meta["episodes"]:
         ref = run_expert_episode(env_cfg, e["seed"], driver=TXLController(path_planning_policy), expert_prob=0.0,
@@ -161,7 +161,7 @@ def test_a_shielded_teacher_labels_the_states_its_unshielded_self_drives_into(pa
         own = run_expert_episode(env_cfg, e["seed"], driver=TXLController(path_planning_policy), expert_prob=0.0,
                                  label="driver")
         rows = np.array(table.column("episode_index").to_pylist()) == e["episode_index"]
-        assert np.array_equal(np.array(table.column("action").to_pylist())[rows], ref.action)
+        assert np.array_equal(np.array(table.column("command.bins").to_pylist())[rows], ref.action)
         assert ref.qpos.tobytes() == own.qpos.tobytes() and not np.array_equal(ref.action, own.action)
 
 

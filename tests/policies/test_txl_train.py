@@ -179,12 +179,12 @@ def test_several_datasets_share_the_reference_cleaning(synthetic_dataset, synthe
     first dataset's transform, the one the policy folder applies live."""
     import pyarrow.parquet as pq
 
-    from armdata.constants import OBS_SENSORS
+    from armdata.constants import RAW_SENSORS
 
     ref, per = load_datasets([synthetic_dataset, synthetic_dataset_b])
     assert [len(p) for p in per] == [6, 4]
     table = pq.read_table(sorted((synthetic_dataset_b / "data").glob("**/*.parquet")))
-    raw = np.asarray(table.column(OBS_SENSORS).to_pylist(), dtype=np.float64)
+    raw = np.asarray(table.column(RAW_SENSORS).to_pylist(), dtype=np.float64)
     ep = table.column("episode_index").to_numpy()
     np.testing.assert_allclose(per[1][0].states, ref.cleaning.transform(raw[ep == 0]), atol=1e-6)
     out = tmp_path / "p"

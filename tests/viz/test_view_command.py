@@ -10,7 +10,7 @@ import pyarrow.parquet as pq
 import pytest
 from rrd_helpers import chunks, column, temporal_rows
 
-from armdata.constants import ACTION, OBS_SENSORS, OBS_STATE
+from armdata.constants import COMMAND_BINS, OBS_ENV_STATE, OBS_STATE, RAW_SENSORS
 from armdata.viz.logger import sensor_groups
 from armdata.viz.view import main
 
@@ -31,9 +31,9 @@ def _lengths(dataset: Path) -> list[int]:
 
 
 def _actions(dataset: Path, episode: int) -> np.ndarray:
-    t = pq.read_table(next((dataset / "data").glob("chunk-*/file-*.parquet")), columns=[ACTION, "episode_index"],
+    t = pq.read_table(next((dataset / "data").glob("chunk-*/file-*.parquet")), columns=[COMMAND_BINS, "episode_index"],
                       filters=[("episode_index", "=", episode)])
-    return np.array(t[ACTION].to_pylist())
+    return np.array(t[COMMAND_BINS].to_pylist())
 
 
 def _expected_entities(dataset: Path, prefix: str) -> list[str]:
@@ -44,8 +44,9 @@ def _expected_entities(dataset: Path, prefix: str) -> list[str]:
     out += [f"{prefix}/command/bin/{j}" for j in joints] + [f"{prefix}/command/joint_target"]
     out += [f"{prefix}/gripper/opening", f"{prefix}/gripper/command"]
     out += [f"{prefix}/reward/total", f"{prefix}/reward/terms", f"{prefix}/status/done", f"{prefix}/status/success"]
-    out += [f"{prefix}/sensors/raw/{g}" for g in sensor_groups(info["features"][OBS_SENSORS]["names"])]
-    out += [f"{prefix}/sensors/cleaned/{g}" for g in sensor_groups(info["features"][OBS_STATE]["names"])]
+    out += [f"{prefix}/sensors/raw/{g}" for g in sensor_groups(info["features"][RAW_SENSORS]["names"])]
+    cleaned = info["features"][OBS_STATE]["names"] + info["features"][OBS_ENV_STATE]["names"]
+    out += [f"{prefix}/sensors/cleaned/{g}" for g in sensor_groups(cleaned)]
     return out
 
 

@@ -1,0 +1,83 @@
+"""A fine-tuned folder as an `armdata.eval.controller.Controller`: raw sensor readings in, one command out.
+
+`load_controller(path, acting)` is the `ControllerLoader` `armdata eval FOLDER` is handed for folders of type
+"txl_dqn" (armdata/cli.py dispatches on the folder's config type). A Q-policy has no acting-only fields: it acts
+by the per-branch argmax of its Q-values (the pretrained acting pipeline is inside Q, as its prior).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from armdata.errors import ConfigError
+
+
+class DQNController:
+    """raw (D_raw,) -> command (A,) int64 through the folder's preprocessor (fused, as `TXLController` does),
+    `DQNPolicy.select_action` and the postprocessor's bin check."""
+
+    cameras: tuple[str, ...] = ()
+    image_size = None
+
+    def __init__(self, policy, pre, post):
+        from policies.txl.processor_txl import FusedProcessors
+
+        if policy.config.cameras:
+            raise ConfigError(f"a Q-policy with cameras ({policy.config.cameras}) is not supported")
+        self.policy, self.pre, self.post = policy, pre, post
+        self.fused = FusedProcessors.of(pre, post, policy.config)
+        self.sensor_names = list(self.fused.clean.stats.names_in) if self.fused is not None else None
+
+    @classmethod
+    def from_folder(cls, path: str | Path) -> DQNController:
+        from policies.dqn.folder import load_folder
+
+        return cls(*load_folder(path))
+
+    def check_channels(self, names: list[str]) -> None:
+        if self.sensor_names is not None and list(names) != self.sensor_names:
+            raise ValueError(f"the policy was trained on sensor channels {self.sensor_names}, the environment has "
+                             f"{list(names)}")
+
+    def reset(self) -> None:
+        self.policy.reset()
+        self.pre.reset()
+
+    @property
+    def keep_output(self) -> bool:
+        """True (a recording loop sets it): keep each call's Q-values for `output()`."""
+        return self.policy.keep_q
+
+    @keep_output.setter
+    def keep_output(self, on: bool) -> None:
+        self.policy.keep_q = bool(on)
+
+    def output(self) -> tuple[str, list[np.ndarray]] | None:
+        """With `keep_output`: the last call's Q-values, one (K_d,) array per branch (joints, gripper)."""
+        q = self.policy.last_q
+        if q is None:
+            return None
+        q = q[0].float().numpy()
+        bounds = np.cumsum([0, *self.policy.config.action_nvec])
+        return "q_values", [q[a:b] for a, b in zip(bounds[:-1], bounds[1:])]
+
+    def __call__(self, raw: np.ndarray, frames: dict[str, np.ndarray] | None = None) -> np.ndarray:
+        import torch
+
+        from armdata.constants import OBS_SENSORS
+
+        with torch.inference_mode():
+            if self.fused is not None:
+                return self.fused.command(self.policy.select_action(self.fused.batch(raw)))
+            batch = self.pre({OBS_SENSORS: torch.as_tensor(np.asarray(raw, dtype=np.float32))})
+            return self.post(self.policy.select_action(batch))[0].numpy()
+
+
+def load_controller(path: str | Path, acting: dict | None = None) -> DQNController:
+    """The `ControllerLoader` of fine-tuned folders (module-level: it pickles by reference into eval workers)."""
+    if acting:
+        raise ConfigError(f"--policy.{next(iter(acting))} is invalid for the Q-policy folder {str(path)!r}: it has no "
+                          "acting-only fields (it acts by the argmax of its Q-values)")
+    return DQNController.from_folder(path)

@@ -1,0 +1,30 @@
+# Online deep Q-learning from the pretrained DynamicObstacles folder (paper 3.3): Q on the frozen Transformer-XL's per-step
+# features, initialised to the folder's own commands, the expert's demonstrations kept in replay (DQfD margin).
+#   armdata finetune recipes/finetune_dynamic_obstacles.yaml [--env_steps=N] [--output=DIR] [--resume=true] [--field=value ..]
+# Fields: policies/dqn/train.py (FinetuneConfig); docs/finetune.md says what each does.
+# budget: not measured yet (no run of this recipe has finished here; docs/experiments/finetune.md)
+policy: pretrained/dynamic_obstacles   # not shipped: no pretrained DynamicObstacles policy yet (docs/experiments/memory.md)
+task: dynamic_obstacles
+output: out/finetune_dynamic_obstacles
+env_steps: 50000
+gamma: 0.98              # 0.99 fails the discount check (penalised past 10 s)
+n_step: 10
+batch_size: 256
+lr: 0.0001
+updates_per_step: 0.25     # learner updates per online env step
+learning_starts: 1000      # online transitions before the first update
+demo_episodes: 4          # expert episodes per lane (2 workers x 2 lanes); only successful ones are kept
+demo_ratio: 0.25           # share of each batch from the demonstrations
+margin: 0.8                # DQfD's large margin on the demonstrated command
+value_warmup: 500          # updates in which only the state value learns (the commands stay the pretrained ones)
+bootstrap: greedy          # double DQN: the online network's command at s' (by the acting rule), the target's value
+explore: nudge             # one-bin moves around the greedy command, never uniform commands from this start
+eps_start: 0.05
+eps_end: 0.01
+workers: 2
+lanes: 2
+round_steps: 32
+eval_every: 5000
+eval_episodes: 50
+q:
+  deviate: 2.0             # a joint leaves the pretrained command only for a bin whose Q is higher by > 2
