@@ -1,6 +1,7 @@
 """What one Transformer-XL decision costs: `select_action` with cached memory vs recomputing the whole context.
 
     python benchmarks/decision_latency.py [--steps 990] [--threads 1] [--mem-len 256]
+    python benchmarks/decision_latency.py --policy pretrained/delayed_reach     # table 1 for a shipped folder
 
 Default policy size (TXLConfig defaults), random weights (the cost does not depend on their values), one CPU thread,
 state width of the DelayedReach environment. Prints four tables:
@@ -356,13 +357,23 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--camera-px", type=int, default=96, help="camera frame size of table 3 (0: skip it)")
     ap.add_argument("--set-episodes", type=int, default=20, help="PathPlanning episodes of table 4 (0: skip it)")
     ap.add_argument("--only-sets", action="store_true", help="run table 4 alone")
+    ap.add_argument("--policy", default="", help="a policy folder (e.g. pretrained/delayed_reach): table 1 with its "
+                    "weights and acting settings (random states of its width), the other tables skipped")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     if args.only_sets:
         set_table(args.set_episodes)
         return 0
-    D = _state_dim()
-    policy = make_policy(D, args.mem_len)
+    if args.policy:
+        from pathlib import Path
+
+        from policies.txl.folder import load_policy_folder
+
+        policy = load_policy_folder(Path(args.policy))[0].eval()
+        D = policy.config.state_dim
+    else:
+        D = _state_dim()
+        policy = make_policy(D, args.mem_len)
     cfg = policy.config
     T = args.steps
     gen = torch.Generator().manual_seed(1)
@@ -401,6 +412,9 @@ def main(argv: list[str] | None = None) -> int:
             print(f"targets: median <= 1 ms: {'met' if allmed <= 1 else 'MISSED'} ({allmed:.3f}); p99 <= 3 ms: "
                   f"{'met' if allp99 <= 3 else 'MISSED'} ({allp99:.3f}); >= 20x at 900 steps: "
                   f"{'met' if rmed / med >= 20 else 'MISSED'} ({rmed / med:.0f}x)")
+
+        if args.policy:
+            return 0
 
         # --- table 2: the levers, at the end of the episode -------------------------------------------------------
         tail = min(200, T)

@@ -26,3 +26,11 @@ methods:
      name: txl_path_planning, label: "TXL (pretrained, alone)"}
   - {target: pretrained/delayed_reach, tasks: [delayed_reach], name: txl_delayed_reach,
      label: "TXL (pretrained, alone)"}
+  # The memoryless MLP DQN baseline (issue 38's, `armdata finetune --init=mlp`, 10,000 env steps from scratch per
+  # task; pretrained/README.md): there is no DynamicObstacles folder to grow it from, so that cell is missing.
+  - {target: pretrained/baselines/mlp_dqn_grasp, tasks: [grasp], name: mlp_dqn_grasp, family: mlp_dqn,
+     label: "MLP DQN (10,000 env steps)"}
+  - {target: pretrained/baselines/mlp_dqn_path_planning, tasks: [path_planning], name: mlp_dqn_path_planning, family: mlp_dqn,
+     label: "MLP DQN (10,000 env steps)"}
+  - {target: pretrained/baselines/mlp_dqn_delayed_reach, tasks: [delayed_reach], name: mlp_dqn_delayed_reach, family: mlp_dqn,
+     label: "MLP DQN (10,000 env steps)"}

@@ -7,7 +7,8 @@ policy: pretrained/delayed_reach
 task: delayed_reach
 output: out/finetune_delayed_reach
 env_steps: 100000
-env_overrides: []         # e.g. [--task.delay_s=90]: fine-tune at one delay (default: the folder's env)
+env_overrides: [--task.delay_s=30]  # the env is the folder's training env (its first dataset's: no delay) with
+                                    # these changes; the paper's first Table 4 cell
 gamma: 0.998             # passes the discount check at 30, 60 and 90 s; 0.998^900 = 0.17 keeps the reach
                          # visible at the cue (0.99^900 = 1e-4 would not)
 n_step: 10

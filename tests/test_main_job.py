@@ -36,7 +36,8 @@ def test_the_main_job_runs_the_whole_pipeline_and_reports_every_cell(tmp_path):
     report = json.loads((out / "eval" / "report.json").read_text())
     cells = {(c["method"], c["task"], c["delay_s"]): c for c in report["cells"]}
     expected = [(m, t, d) for m in ("PID", "fuzzy", "Q-learning", "expert (privileged)") for t, d in ALL_CELLS]
-    expected += [("TXL (pretrained, alone)", t, d) for t, d in ALL_CELLS if t != "dynamic_obstacles"]
+    expected += [(m, t, d) for m in ("TXL (pretrained, alone)", "MLP DQN (10,000 env steps)") for t, d in ALL_CELLS
+                 if t != "dynamic_obstacles"]
     expected += [("TXL (policies)", "grasp", None), ("TXL (policies)", "path_planning", None),
                  ("TXL + DQN (tuned)", "grasp", None), ("MLP DQN (tuned)", "grasp", None)]
     missing = [k for k in expected if k not in cells]
@@ -49,6 +50,8 @@ def test_the_main_job_runs_the_whole_pipeline_and_reports_every_cell(tmp_path):
     assert cells[("MLP DQN (tuned)", "grasp", None)]["family"] == "mlp_dqn"
     assert cells[("TXL + DQN (tuned)", "grasp", None)]["family"] == "txl"
     # our policies have no DynamicObstacles folder: that cell is shown missing, never filled
+    assert not any(m in ("TXL (pretrained, alone)", "MLP DQN (10,000 env steps)") and t == "dynamic_obstacles"
+                   for m, t, _ in cells)
     md = (out / "eval" / "report.md").read_text()
     row = next(line for line in md.splitlines() if line.startswith("| TXL (pretrained, alone) |"))
     assert "—" in row
