@@ -47,7 +47,7 @@ from lerobot.processor import (
 
 from armdata.actions import CommandCodec
 from armdata.cleaning import CleaningStats, OnlineCleaner
-from armdata.constants import OBS_ENV_STATE, OBS_EPISODE_STEP, OBS_SENSORS, OBS_STATE
+from armdata.constants import ACTION, COMMAND_BINS, OBS_ENV_STATE, OBS_EPISODE_STEP, OBS_SENSORS, OBS_STATE
 from policies.txl.configuration_txl import TXLConfig
 
 
@@ -246,8 +246,21 @@ def make_txl_pre_post_processors(
         raise ValueError(f"command codec classes {CommandCodec.from_dict(codec).nvec.tolist()} do not match "
                          f"policy.action_nvec {config.action_nvec}")
     s = make_default_policy_processor_steps(config, dataset_stats)
-    return make_policy_processor_pipelines(
+    pre, post = make_policy_processor_pipelines(
         input_steps=[s.rename_observations, CleanSensorsProcessorStep(cleaning=cleaning), s.add_batch_dim,
                      s.to_device, s.normalize],
         output_steps=[s.unnormalize, CommandBinsProcessorStep(codec=codec), s.to_cpu],
     )
+    pre.to_transition = bins_as_action
+    return pre, post
+
+
+def bins_as_action(batch: dict) -> dict:
+    """LeRobot's batch -> transition, with a dataset batch's int64 `command.bins` as the action the policy learns
+    (lerobot-train's batch carries the float joint targets as `action`, for stock policies, and the transition keeps
+    no other column)."""
+    from lerobot.processor.converters import batch_to_transition
+
+    if COMMAND_BINS in batch:
+        batch = {**batch, ACTION: batch[COMMAND_BINS]}
+    return batch_to_transition(batch)

@@ -122,3 +122,31 @@ def test_lerobot_train_learns_act_on_an_armdata_dataset(state_dataset, tmp_path)
     model = out / "checkpoints/last/pretrained_model"
     assert {"config.json", "model.safetensors", "policy_preprocessor.json", "train_config.json"} <= \
         {p.name for p in model.iterdir()}
+
+
+def test_lerobot_train_learns_our_txl_from_the_command_bins_and_lerobot_eval_runs_it(state_dataset, tmp_path):
+    """`lerobot-train --policy.type=txl`: a fresh Transformer-XL learns the int64 `command.bins` (not the float
+    joint targets in `action`) from the state and environment state joined, and its checkpoint acts in our task
+    through `lerobot-eval` (its preprocessor cleans the live raw sensors with the dataset's statistics)."""
+    out = tmp_path / "txl"
+    cmd = [sys.executable, "-m", "lerobot.scripts.lerobot_train", "--policy.type=txl", "--policy.d_model=16",
+           "--policy.n_layers=1", "--policy.n_heads=2", "--policy.d_head=8", "--policy.d_inner=16",
+           "--policy.mem_len=4", "--dataset.repo_id=local/grasp", f"--dataset.root={state_dataset}",
+           "--policy.device=cpu", "--policy.push_to_hub=false", "--steps=4", "--batch_size=4", "--num_workers=0",
+           "--save_freq=4", "--log_freq=1", "--env_eval_freq=0", f"--output_dir={out}"]
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "OMP_NUM_THREADS": "1", "MUJOCO_GL": "egl"}
+    r = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    ce = [float(x.split(" ce:")[1].split()[0]) for x in r.stderr.splitlines() if " ce:" in x]
+    # 7 heads of cross-entropy over 11 (or 2) classes: about 6 x ln 11 + ln 2 = 15.1 at the start, finite
+    assert len(ce) == 4 and all(np.isfinite(ce)) and max(ce) < 30, ce
+    model = out / "checkpoints/last/pretrained_model"
+    ev = tmp_path / "eval"
+    cmd = [sys.executable, "-m", "lerobot.scripts.lerobot_eval", f"--policy.path={model}", "--env.type=armdata",
+           "--env.task=grasp", "--eval.n_episodes=1", "--eval.batch_size=1", "--policy.device=cpu",
+           "--seed=1000000", f"--output_dir={ev}"]
+    r = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    import json
+
+    assert json.loads((ev / "eval_info.json").read_text())["overall"]["n_episodes"] == 1
