@@ -2,7 +2,8 @@
 # features, initialised to the folder's own commands, the expert's demonstrations kept in replay (DQfD margin).
 #   armdata finetune recipes/finetune_path_planning.yaml [--env_steps=N] [--output=DIR] [--resume=true] [--field=value ..]
 # Fields: policies/dqn/train.py (FinetuneConfig); docs/finetune.md says what each does.
-# budget: not measured yet (no run of this recipe has finished here; docs/experiments/finetune.md)
+# budget: 50,000 env steps took 873 s of wall time here with --workers=1 (1 actor x 2 lanes), 20,000 took 284 s
+# (docs/experiments/finetune.md)
 policy: pretrained/path_planning
 task: path_planning
 output: out/finetune_path_planning
