@@ -34,14 +34,9 @@ def load_txl_controller(path: str, acting: dict):
     """`armdata.eval.ControllerLoader` for Transformer-XL folders, and for the Q-policy folders `armdata finetune`
     writes (config type "txl_dqn"), dispatched on the folder's config type (module-level: it pickles by reference
     into build workers; policies is imported on the first load, so a build without DAgger never imports it)."""
-    import json
-    from pathlib import Path
+    from policies.dqn.folder import POLICY_TYPE, folder_type
 
-    try:
-        kind = json.loads((Path(path) / "config.json").read_text()).get("type")
-    except (OSError, ValueError, AttributeError):
-        kind = None  # the Transformer-XL loader says what is wrong with the folder
-    if kind == "txl_dqn":
+    if folder_type(path) == POLICY_TYPE:  # None (no readable config): the Transformer-XL loader says what is wrong
         from policies.dqn.controller import load_controller
     else:
         from policies.txl.controller import load_controller
