@@ -2,7 +2,8 @@
 # features, initialised to the folder's own commands, the expert's demonstrations kept in replay (DQfD margin).
 #   armdata finetune recipes/finetune_delayed_reach.yaml [--env_steps=N] [--output=DIR] [--resume=true] [--field=value ..]
 # Fields: policies/dqn/train.py (FinetuneConfig); docs/finetune.md says what each does.
-# budget: not measured yet (no run of this recipe has finished here; docs/experiments/finetune.md)
+# budget: 10,000 env steps with --workers=1 took 5 min 40 s here (3 evaluations of 20 episodes included); the
+# 100,000 below, about an hour by that rate, has not been run (docs/experiments/finetune.md)
 policy: pretrained/delayed_reach
 task: delayed_reach
 output: out/finetune_delayed_reach
@@ -20,7 +21,6 @@ demo_episodes: 2        # expert episodes per lane (2 workers x 2 lanes); only s
 demo_ratio: 0.25           # share of each batch from the demonstrations
 margin: 0.8                # DQfD's large margin on the demonstrated command
 value_warmup: 500          # updates in which only the state value learns (the commands stay the pretrained ones)
-bootstrap: greedy          # double DQN: the online network's command at s' (by the acting rule), the target's value
 explore: nudge             # one-bin moves around the greedy command, never uniform commands from this start
 eps_start: 0.05
 eps_end: 0.01

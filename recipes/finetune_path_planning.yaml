@@ -18,7 +18,6 @@ demo_episodes: 4          # expert episodes per lane (2 workers x 2 lanes); only
 demo_ratio: 0.25           # share of each batch from the demonstrations
 margin: 0.8                # DQfD's large margin on the demonstrated command
 value_warmup: 500          # updates in which only the state value learns (the commands stay the pretrained ones)
-bootstrap: greedy          # double DQN: the online network's command at s' (by the acting rule), the target's value
 explore: nudge             # one-bin moves around the greedy command, never uniform commands from this start
 eps_start: 0.05
 eps_end: 0.01

@@ -266,7 +266,7 @@ class Lane:
         self.obs = None
 
     def finish(self, success: bool, reason: str, truncated: bool, out: Round, rows: list[tuple]) -> None:
-        from policies.dqn.losses import discounted_returns
+        from policies.dqn.discount import discounted_returns
 
         mc = discounted_returns(self.rewards, self.gamma)
         demo = self.mode == "expert"

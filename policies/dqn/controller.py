@@ -12,9 +12,10 @@ from pathlib import Path
 import numpy as np
 
 from armdata.errors import ConfigError
+from policies.txl.controller import FolderController
 
 
-class DQNController:
+class DQNController(FolderController):
     """raw (D_raw,) -> command (A,) int64 through the folder's preprocessor (fused, as `TXLController` does),
     `DQNPolicy.select_action` and the postprocessor's bin check."""
 
@@ -35,15 +36,6 @@ class DQNController:
         from policies.dqn.folder import load_folder
 
         return cls(*load_folder(path))
-
-    def check_channels(self, names: list[str]) -> None:
-        if self.sensor_names is not None and list(names) != self.sensor_names:
-            raise ValueError(f"the policy was trained on sensor channels {self.sensor_names}, the environment has "
-                             f"{list(names)}")
-
-    def reset(self) -> None:
-        self.policy.reset()
-        self.pre.reset()
 
     @property
     def keep_output(self) -> bool:

@@ -17,6 +17,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numpy as np
+
 
 @dataclass(frozen=True)
 class DiscountCheck:
@@ -37,8 +39,13 @@ class DiscountCheck:
                 f"before the penalty {self.success_in_time:.3f}")
 
 
-def discounted(rewards: list[float], gamma: float) -> float:
-    return float(sum(r * gamma ** k for k, r in enumerate(rewards)))
+def discounted_returns(rewards, gamma: float) -> np.ndarray:
+    """Monte Carlo returns G_t = sum_k gamma^k r_{t+k} of one episode's rewards (T,) -> (T,) float64: the filter
+    G_t = r_t + gamma G_{t+1} run backwards."""
+    from scipy.signal import lfilter
+
+    r = np.asarray(rewards, dtype=np.float64)
+    return lfilter([1.0], [1.0, -gamma], r[::-1])[::-1].copy()
 
 
 def check_discount(env, gamma: float) -> DiscountCheck:
@@ -52,4 +59,5 @@ def check_discount(env, gamma: float) -> DiscountCheck:
     quick_steps = max(1, min(first - 1, T))
     quick = [0.0] * (quick_steps - 1) + [r.success]
     return DiscountCheck(gamma=gamma, steps=T, penalty_from=first, fail_at_once=r.failure + r.collision,
-                         slowest_success=discounted(slow, gamma), success_in_time=discounted(quick, gamma))
+                         slowest_success=float(discounted_returns(slow, gamma)[0]),
+                         success_in_time=float(discounted_returns(quick, gamma)[0]))

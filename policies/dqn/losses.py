@@ -54,12 +54,3 @@ def margin_loss(q: Tensor, actions: Tensor, nvec: list[int], margin: float) -> T
     return (best - qb.gather(-1, actions[..., None]).squeeze(-1)).mean(-1)
 
 
-def discounted_returns(rewards: Tensor | list[float], gamma: float) -> Tensor:
-    """Monte Carlo returns G_t = sum_k gamma^k r_{t+k} of one episode's rewards (T,) -> (T,)."""
-    r = torch.as_tensor(rewards, dtype=torch.float64)
-    out = torch.empty_like(r)
-    g = 0.0
-    for t in range(len(r) - 1, -1, -1):
-        g = float(r[t]) + gamma * g
-        out[t] = g
-    return out

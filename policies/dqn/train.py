@@ -51,7 +51,6 @@ from policies.dqn.actors import EXPLORE_MODES
 from policies.dqn.folder import INITS
 
 METHODS = ("dqn", "self_imitation")
-BOOTSTRAPS = ("greedy", "pretrained")
 CHECKPOINTS_DIR = "checkpoints"
 POLICY_DIR = "pretrained_model"
 STATE_DIR = "training_state"
@@ -101,11 +100,6 @@ class FinetuneConfig:
     margin: float = 0.8  # DQfD's large margin
     margin_weight: float = 1.0  # its weight (lambda_2)
     value_warmup: int = 500  # first updates in which only the state value learns
-    # the command the TD target bootstraps with at the state n steps on, valued by the target network: "greedy"
-    # (double DQN: the online network's greedy command, by the rule it acts with) or "pretrained" (the pretrained
-    # command there: Q evaluates the pretrained policy, and acting greedily on it is one step of policy
-    # improvement over it, with no max inside the target to feed overestimation back into itself)
-    bootstrap: str = "greedy"
     # exploration around the greedy command: "nudge" (one-bin moves of each joint with chance eps, a gripper flip
     # with chance eps_gripper); "uniform" (the whole command uniform with chance eps: the from-scratch baselines)
     explore: str = "nudge"
@@ -171,7 +165,6 @@ class FinetuneConfig:
         number("margin", lambda v: v >= 0, ">= 0")
         number("margin_weight", lambda v: v >= 0, ">= 0")
         check_choice("explore", self.explore, EXPLORE_MODES)
-        check_choice("bootstrap", self.bootstrap, BOOTSTRAPS)
         for name in ("eps_start", "eps_end", "eps_gripper"):
             number(name, lambda v: 0 <= v <= 1, "a probability in [0, 1]")
         check(isinstance(self.resume, bool), "resume", self.resume, "true or false")
@@ -201,9 +194,6 @@ class FinetuneConfig:
                             f"({self.batch_size}) online transitions before the first update")
         if self.replay_size < self.batch_size:
             problems.append(f"replay_size={self.replay_size} is invalid: allowed >= batch_size ({self.batch_size})")
-        if self.bootstrap == "pretrained" and self.init != "pretrained":
-            problems.append(f"bootstrap='pretrained' is invalid with init={self.init!r}: allowed init='pretrained' "
-                            "(there is no pretrained command to bootstrap with)")
         if self.method == "self_imitation" and self.init != "pretrained":
             problems.append(f"method='self_imitation' is invalid with init={self.init!r}: allowed init='pretrained' "
                             "(it imitates the pretrained policy's own successes)")
@@ -256,12 +246,9 @@ class Learner:
         self.q.train()
         q = self.q(batch.x, batch.prior)  # (B, C)
         q_sa = chosen_q(q, batch.action, nvec)  # (B, A)
-        with torch.no_grad():  # bootstrap with the command the policy would take there (its acting rule)
+        with torch.no_grad():  # double DQN: the online network picks by its acting rule, the target network values
             pretrained = None if batch.prior_next is None else argmax_commands(batch.prior_next, nvec)
-            if cfg.bootstrap == "pretrained":
-                pick = pretrained
-            else:
-                pick = greedy(self.q(batch.x_next, batch.prior_next), pretrained, nvec, self.deviate)
+            pick = greedy(self.q(batch.x_next, batch.prior_next), pretrained, nvec, self.deviate)
             y = td_target(self.target(batch.x_next, batch.prior_next), pick, batch.ret, batch.disc, nvec)  # (B,)
         td = td_loss(q_sa, y, cfg.huber_delta).mean()
         warm = self.updates < cfg.value_warmup

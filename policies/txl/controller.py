@@ -1,6 +1,7 @@
 """Transformer-XL policy folders as controllers (`armdata.eval.controller.Controller`): raw sensor readings in,
 one discrete command out, through each folder's preprocessor, policy and postprocessor.
 
+- `FolderController`: what every folder's controller shares (the Q-policy's `DQNController` too).
 - `TXLController`: one folder (`armdata pretrain --output`), optionally with acting-only overrides.
 - `EnsembleController`: several folders of one task acting as one controller.
 - `acting_config`: a folder's config with acting-only fields (`ACTING_FIELDS`) changed and checked.
@@ -16,7 +17,24 @@ import numpy as np
 from armdata.constants import OBS_SENSORS, OBS_STATE
 
 
-class TXLController:
+class FolderController:
+    """What a controller over a policy folder shares: the sensor-channel check and the per-episode reset of the
+    policy and its preprocessor (`policy`, `pre` and `sensor_names` set by the subclass)."""
+
+    sensor_names: list[str] | None = None
+
+    def check_channels(self, names: list[str]) -> None:
+        """ValueError unless an environment's sensor channels `names` are the ones the policy was trained on."""
+        if self.sensor_names is not None and list(names) != self.sensor_names:
+            raise ValueError(f"the policy was trained on sensor channels {self.sensor_names}, the environment has "
+                             f"{list(names)}")
+
+    def reset(self) -> None:
+        self.policy.reset()
+        self.pre.reset()
+
+
+class TXLController(FolderController):
     """raw sensor vector (D_raw,) (and, for a policy with cameras, their frames) -> command (A,) int64, through the
     folder's preprocessor, policy, postprocessor.
 
@@ -41,16 +59,6 @@ class TXLController:
         self.cameras: list[str] = list(cfg.cameras)  # render these every step and pass them to __call__
         self.image_size = (cfg.image_shape[2], cfg.image_shape[1]) if cfg.cameras else None  # (width, height)
         self.fused = FusedProcessors.of(self.pre, self.post, cfg)  # None: other pipelines, run generically
-
-    def check_channels(self, names: list[str]) -> None:
-        """ValueError unless an environment's sensor channels `names` are the ones the policy was trained on."""
-        if self.sensor_names is not None and list(names) != self.sensor_names:
-            raise ValueError(f"the policy was trained on sensor channels {self.sensor_names}, the environment has "
-                             f"{list(names)}")
-
-    def reset(self) -> None:
-        self.policy.reset()
-        self.pre.reset()
 
     keep_output = False  # True (a recording loop sets it): keep each call's per-head probabilities for `output()`
 

@@ -13,16 +13,6 @@ TINY = ["--policy.d_model=32", "--policy.n_layers=2", "--policy.n_heads=2", "--p
         "--threads=1"]
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_torch_thread():
-    import torch
-
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 @pytest.fixture(scope="session")
 def grasp_dataset(tmp_path_factory) -> Path:
     """30 expert Grasp episodes (about 2,000 states), built by `armdata build recipes/grasp.yaml`."""

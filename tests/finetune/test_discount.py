@@ -13,7 +13,7 @@ import yaml
 from armdata.config import EnvConfig, task_config
 from armdata.constants import TASKS
 from armdata.errors import ConfigError
-from policies.dqn.discount import check_discount, discounted
+from policies.dqn.discount import check_discount
 from policies.dqn.train import FinetuneConfig, Setup
 
 REPO = Path(__file__).resolve().parents[2]
@@ -49,10 +49,9 @@ def test_the_check_can_fail_a_discount_too_close_to_one(task):
 def test_the_returns_are_the_rewards_discounted_step_by_step():
     env = EnvConfig(task=task_config("grasp"))  # 120 steps, penalty from step 91 (t > 9 s)
     c = check_discount(env, 0.9)
-    slow = [0.0] * 90 + [-1.0] * 30
-    slow[-1] += 10.0
     assert c.steps == 120 and c.penalty_from == 91
-    assert c.slowest_success == pytest.approx(discounted(slow, 0.9))
+    # -1 on steps 91..120 (discounted by 0.9^90..0.9^119), +10 on step 120
+    assert c.slowest_success == pytest.approx(-sum(0.9 ** k for k in range(90, 120)) + 10 * 0.9 ** 119)
     assert c.fail_at_once == -7.0 and c.success_in_time == pytest.approx(10 * 0.9 ** 89)
 
 

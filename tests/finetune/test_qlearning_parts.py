@@ -10,20 +10,13 @@ import torch
 
 from armdata.eval.seeds import HELD_OUT_SEED
 from policies.dqn.actors import Exploration, NStep, TrainingSeeds, run_seeds
-from policies.dqn.losses import chosen_q, discounted_returns, greedy_value, margin_loss, td_loss, td_target
+from policies.dqn.discount import discounted_returns
+from policies.dqn.losses import chosen_q, greedy_value, margin_loss, td_loss, td_target
 from policies.dqn.modeling_dqn import QHead, branch_columns, branches, centred, greedy
 from policies.txl.heads import argmax_commands
 
 NVEC = [11] * 6 + [2]
 C = sum(NVEC)
-
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
 
 
 def test_the_q_head_starts_with_the_priors_argmax_in_every_branch():
@@ -150,8 +143,7 @@ def test_nstep_returns_bootstrap_through_a_time_limit_and_not_through_a_terminat
 
 
 def test_discounted_returns():
-    torch.testing.assert_close(discounted_returns([1.0, 0.0, 2.0], 0.5),
-                               torch.tensor([1.5, 1.0, 2.0], dtype=torch.float64))
+    np.testing.assert_allclose(discounted_returns([1.0, 0.0, 2.0], 0.5), [1.5, 1.0, 2.0])
 
 
 def test_training_seeds_skip_the_recorded_ones_and_stay_below_the_held_out_range():

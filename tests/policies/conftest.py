@@ -14,17 +14,6 @@ import pytest
 from policy_helpers import REPO, TINY_TRAINING, tiny_policy_config, write_synthetic_dataset
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_torch_thread():
-    """Tiny models: one thread is as fast, and immune to contention on a shared 2-core machine."""
-    import torch
-
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 @pytest.fixture(scope="session")
 def synthetic_dataset(tmp_path_factory) -> Path:
     return write_synthetic_dataset(tmp_path_factory.mktemp("txl") / "synthetic", n_episodes=6, seed=0)
