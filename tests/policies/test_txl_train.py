@@ -72,9 +72,10 @@ def test_shipped_recipes_parse_and_span_delayed_reach():
         if task != "delayed_reach":
             assert cfg.dataset == [f"datasets/{task}"] and cfg.lr == 1e-3
             continue
-        # one policy for every delay: the shortest and longest of the paper's (recipes/paper.yaml), and no delay
+        # one policy for every delay: each of the paper's (recipes/paper.yaml; a delay missing from the data is
+        # chosen wrongly, docs/experiments/memory.md), and no delay
         assert cfg.dataset == ["datasets/delayed_reach_0", "datasets/paper/delayed_reach_30",
-                               "datasets/paper/delayed_reach_90"]
+                               "datasets/paper/delayed_reach_60", "datasets/paper/delayed_reach_90"]
         # one memory hop spans the longest episode (1 s cue + 90 s delay + 8 s reach at 10 Hz), not a relay
         assert cfg.policy.mem_len >= 990 and cfg.policy.gating == "gru" and cfg.lr_warmup > 0
 
