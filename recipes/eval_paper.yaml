@@ -28,9 +28,9 @@ methods:
      label: "TXL (pretrained, alone)"}
   # Ours fine-tuned as a DQN (`armdata finetune`, pretrained/README.md#fine-tuned-as-a-dqn-finetuned), alone.
   - {target: pretrained/finetuned/grasp, tasks: [grasp], name: txl_dqn_grasp, family: txl,
-     label: "TXL + DQN (6,000 env steps)"}
+     label: "TXL + DQN (fine-tuned, alone)"}  # 6,016 env steps
   - {target: pretrained/finetuned/path_planning, tasks: [path_planning], name: txl_dqn_path_planning, family: txl,
-     label: "TXL + DQN (20,000 env steps)"}
+     label: "TXL + DQN (fine-tuned, alone)"}  # 20,032 env steps
   # The memoryless MLP DQN baseline (issue 38's, `armdata finetune --init=mlp`, 10,000 env steps from scratch per
   # task; pretrained/README.md): there is no DynamicObstacles folder to grow it from, so that cell is missing.
   - {target: pretrained/baselines/mlp_dqn_grasp, tasks: [grasp], name: mlp_dqn_grasp, family: mlp_dqn,

@@ -40,7 +40,8 @@ def test_the_main_job_runs_the_whole_pipeline_and_reports_every_cell(tmp_path):
                  if t != "dynamic_obstacles"]
     expected += [("TXL (policies)", "grasp", None), ("TXL (policies)", "path_planning", None),
                  ("TXL + DQN (tuned)", "grasp", None), ("MLP DQN (tuned)", "grasp", None),
-                 ("TXL + DQN (6,000 env steps)", "grasp", None), ("TXL + DQN (20,000 env steps)", "path_planning", None)]
+                 ("TXL + DQN (fine-tuned, alone)", "grasp", None),
+                 ("TXL + DQN (fine-tuned, alone)", "path_planning", None)]
     missing = [k for k in expected if k not in cells]
     assert not missing, f"cells missing from the report: {missing} (has {sorted(cells)})"
     for key in expected:
