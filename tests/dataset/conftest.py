@@ -1,15 +1,11 @@
 """Small real datasets, built once per session by the real simulator and experts (short episodes, few of them)."""
 
-import os
 import shutil
-import tempfile
 from pathlib import Path
 
 import pytest
 from dataset_helpers import DIRTY, build_ok, write_recipe
 
-# LeRobotDataset caches Arrow files under $HF_HOME/datasets: keep them out of the user's home
-os.environ.setdefault("HF_DATASETS_CACHE", tempfile.mkdtemp(prefix="armdata-hf-datasets-"))
 
 @pytest.fixture(scope="session")
 def workdir(tmp_path_factory) -> Path:

@@ -6,14 +6,9 @@ distribution named lerobot_policy_* / lerobot_env_*), so these tests also check 
 
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 
 import pytest
-
-os.environ.setdefault("HF_DATASETS_CACHE", tempfile.mkdtemp(prefix="armdata-hf-datasets-"))
-os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 SHORT_DR = {"type": "delayed_reach", "delay_s": 2.0}  # ~110 frames per episode
 
