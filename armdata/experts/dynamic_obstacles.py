@@ -53,6 +53,10 @@ _MAX_SWEEP = 1.0  # m: longest obstacle sweep the geometric planner's checker ha
 
 
 class DynamicObstaclesExpert(Expert):
+    # the kind of the executed geometric candidate (`method`): a direct joint-space line, an RRTConnect path clear of
+    # every sweep (by the margin, or merely outside it), of all sweeps but one, or around a snapshot of the obstacles
+    PLANS = ("line", "sweeps", "sweeps-touching", "sweeps-but", "snapshot", "none")
+
     def __init__(self, env: DynamicObstaclesEnv):
         super().__init__(env)
         p = env.physics
@@ -65,6 +69,7 @@ class DynamicObstaclesExpert(Expert):
         self.plan: np.ndarray = np.zeros((1, 6))  # (T, 6) command target per control step
         self.margin = np.nan  # the margin the executed plan keeps (nan: no plan)
         self.candidate = ""  # which geometric candidate was executed
+        self.method = "none"  # its kind, one of PLANS ("none": no plan arrives in time)
 
     @property
     def planned(self) -> bool:
@@ -80,7 +85,7 @@ class DynamicObstaclesExpert(Expert):
         goals = goal_configs(self.ik, start, task.goal_q, task.goal, GOAL_SHIFT * task.cfg.goal_tolerance, rng,
                              IK_SEEDS)
         goals = sorted((g for g in goals if ck.valid(g)), key=lambda g: float(np.abs(g - start).max()))
-        self.plan, self.margin, self.candidate = np.array([start]), np.nan, ""
+        self.plan, self.margin, self.candidate, self.method = np.array([start]), np.nan, "", "none"
         if not goals:
             return  # no goal configuration free of the table and the arm itself: hold still (reported failed)
         cache: dict[str, np.ndarray | None] = {}
@@ -90,14 +95,14 @@ class DynamicObstaclesExpert(Expert):
                 planners[window] = SpaceTimePlanner(self.geometry, obstacles, env.dt, env.max_steps - HOLD_STEPS - 1,
                                                     self.max_step, window=window, hold_steps=HOLD_STEPS)
             st = planners[window]
-            for name, path in self._candidates(start, goals, obstacles, margin, seed, cache):
+            for kind, name, path in self._candidates(start, goals, obstacles, margin, seed, cache):
                 dense = st.densify(path)
                 for relax_goal in (False, True):
                     # the task's goal_q (unlike other goal configurations) is clear at all times too
                     ends = (True, relax_goal and bool(np.array_equal(path[-1], task.goal_q)))
                     timed = st.plan(dense, self._margins(dense, margin, relax_goal), ends)
                     if timed is not None:
-                        self.plan, self.margin, self.candidate = timed, margin, name
+                        self.plan, self.margin, self.candidate, self.method = timed, margin, name, kind
                         return
         # nothing arrives in time: hold still (the episode times out and is reported failed)
 
@@ -110,26 +115,27 @@ class DynamicObstaclesExpert(Expert):
 
     def _candidates(self, start: np.ndarray, goals: list[np.ndarray], obstacles: SegmentObstacles, margin: float,
                     seed: int, cache: dict):
-        """Geometric joint paths (name, (N, 6)) from start to a goal, generated lazily in order (RRT results are
-        cached by name across margins)."""
+        """Geometric joint paths (kind, name, (N, 6)) from start to a goal, generated lazily in order (RRT results
+        are cached by name across margins)."""
         ck = self.checker
         ck.set_obstacles()
         ck.margin = margin
         for n, g in enumerate(goals[:LINES]):
             line = np.array([start, g])
             if ck.path_valid(line):
-                yield f"line{n}", line
+                yield "line", f"line{n}", line
         a, b, r = obstacles.a, obstacles.b, obstacles.radius
         sweeps = {"seg_a": a, "seg_b": b, "seg_radii": r}
-        sets = [("sweeps", sweeps, margin), ("sweeps-touching", sweeps, 0.0)]
-        sets += [(f"snapshot{t:g}s", {"centres": obstacles.positions(t), "radii": r}, margin)
+        sets = [("sweeps", "sweeps", sweeps, margin), ("sweeps-touching", "sweeps-touching", sweeps, 0.0)]
+        sets += [("snapshot", f"snapshot{t:g}s", {"centres": obstacles.positions(t), "radii": r}, margin)
                  for t in SNAPSHOT_TIMES[:3]]
         for o in range(len(a) if len(a) > 1 else 0):
             keep = np.arange(len(a)) != o
-            sets.append((f"sweeps-but-{o}", {"seg_a": a[keep], "seg_b": b[keep], "seg_radii": r[keep]}, 0.0))
-        sets += [(f"snapshot{t:g}s", {"centres": obstacles.positions(t), "radii": r}, margin)
+            sets.append(("sweeps-but", f"sweeps-but-{o}", {"seg_a": a[keep], "seg_b": b[keep], "seg_radii": r[keep]},
+                         0.0))
+        sets += [("snapshot", f"snapshot{t:g}s", {"centres": obstacles.positions(t), "radii": r}, margin)
                  for t in SNAPSHOT_TIMES[3:]]
-        for k, (name, obs, rrt_margin) in enumerate(sets):
+        for k, (kind, name, obs, rrt_margin) in enumerate(sets):
             key = f"{name}@{rrt_margin}"
             if key not in cache:
                 ck.set_obstacles(**obs)
@@ -142,7 +148,7 @@ class DynamicObstaclesExpert(Expert):
                 path = plan_rrt_connect(ck, start, goal, seed + 7919 * k, max_checks=RRT_CHECKS)
                 cache[key] = path if path is not None and ck.path_valid(path) else None
             if cache[key] is not None:
-                yield name, cache[key]
+                yield kind, name, cache[key]
 
     def desired(self) -> tuple[np.ndarray, bool]:
         k = min(self.env.step_count + 1, len(self.plan) - 1)

@@ -5,8 +5,9 @@
     ...learn...                                   # ... while the learner updates (the processes run apart)
     rounds = pool.receive()                       # -> one `Round` per worker: transitions and finished episodes
 
-Per lane and step (`Lane`): the raw sensors are cleaned with the folder's statistics; the trunk steps with its
-memory (`prior.PretrainedPrior`: features, the pretrained prior and command); the worker's Q-head scores every
+Per step, in each worker (`Worker`): every lane's raw sensors are cleaned with the folder's statistics; the trunk
+steps all its lanes at once, one row of memory per lane, reset as that lane's episode ends (`prior.PretrainedPrior`:
+features, the pretrained prior and command), so a worker's lanes cost little more than one; the Q-head scores every
 lane at once; the command is the greedy one with exploration around it (`Exploration`); the env steps; `NStep`
 turns the rewards into n-step transitions, bootstrapping through a time limit and not through a termination.
 In a demonstration episode the task's scripted expert acts instead (the trunk still sees every observation).
@@ -180,17 +181,15 @@ class Round:
 
 
 class Lane:
-    """One env and the trunk's memory for it; one episode after another on its training seeds."""
+    """One env, its cleaning and n-step bookkeeping; one episode after another on its training seeds. (The trunk's
+    memory of its episode is its row of the worker's `PretrainedPrior`.)"""
 
-    def __init__(self, spec: ActorSpec, policy, stats, index: int, n_lanes: int):
+    def __init__(self, spec: ActorSpec, stats, index: int, n_lanes: int):
         from armdata.cleaning import OnlineCleaner
         from armdata.envs import make_env
-        from policies.dqn.prior import PretrainedPrior
 
         self.env = make_env(spec.env)
-        self.cfg = policy.config
         self.cleaner = OnlineCleaner(stats)
-        self.prior = PretrainedPrior(policy.model, self.cfg.q_prior) if policy.model is not None else None
         self.nstep = NStep(spec.n_step, spec.gamma)
         self.gamma = spec.gamma
         self.index, self.n_lanes = index, n_lanes
@@ -200,6 +199,7 @@ class Lane:
         self.expert = None
         self.obs = None  # the current observation; None: start an episode
         self.mode = "q"
+        self.fresh = False  # started an episode the trunk's memory has not been reset for yet
 
     # --- episodes ------------------------------------------------------------------------------------------------
     def start(self, mode: str, keep: bool = False) -> None:
@@ -212,8 +212,7 @@ class Lane:
         self.obs, _ = self.env.reset(seed=seed)
         self.seed, self.mode, self.keep = seed, mode, keep
         self.cleaner.reset()
-        if self.prior is not None:
-            self.prior.reset()
+        self.fresh = True
         if mode == "expert":
             from armdata.experts import make_expert
 
@@ -223,25 +222,14 @@ class Lane:
         self.rewards, self.qs, self.states, self.actions = [], [], [], []
         self.demo_rows: list[tuple] = []
 
-    def features(self) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
-        """The current observation's (features (F,), prior (C,) or None, pretrained command (A,) or None), the
-        trunk's memory advanced by it."""
-        import torch
+    def clean(self) -> np.ndarray:
+        """The current observation cleaned with the folder's statistics: the state (D,) the trunk steps on."""
+        self.state = self.cleaner(np.asarray(self.obs, dtype=np.float32))
+        return self.state
 
-        state = self.cleaner(np.asarray(self.obs, dtype=np.float32))
-        self.state = state
-        if self.prior is None:
-            return state, None, None
-        h, prior, proposal = self.prior(torch.from_numpy(state)[None], self.cfg)
-        return (h[0].numpy(), None if prior is None else prior[0].numpy(),
-                None if proposal is None else proposal[0].numpy())
-
-    def step(self, x, prior, command: np.ndarray, q: float, out: Round) -> None:
-        """Send `command` for the current observation (whose features are x, prior); collect what follows."""
-        import torch
-
-        if self.prior is not None:
-            self.prior.carry(torch.from_numpy(command)[None])
+    def step(self, x, prior, command: np.ndarray, q: float, out: Round, final) -> None:
+        """Send `command` for the current observation (whose features are x, prior); collect what follows.
+        `final()`: the features of the observation after it, when a time limit ends the episode there."""
         if self.keep:
             self.states.append(self.state)
             self.actions.append(command.copy())
@@ -258,7 +246,7 @@ class Lane:
             return
         xf = pf = None
         if truncated and not terminated:  # a time limit: the state after it still has a value to bootstrap from
-            xf, pf, _ = self.features()
+            xf, pf = final()
         self.nstep.end(terminated, xf, pf)
         rows = self.nstep.take()
         self.finish(bool(info.get("is_success")), str(info.get("reason", "")), truncated and not terminated, out,
@@ -285,20 +273,68 @@ class Lane:
 
 
 class Worker:
-    """A worker process's lanes and Q-head (`worker_main` drives it; it also runs in-process for tests)."""
+    """A worker process's lanes, the trunk stepping all of them at once, and the Q-head (`worker_main` drives it;
+    it also runs in-process for tests)."""
 
     def __init__(self, spec: ActorSpec, index: int, n_workers: int):
         import torch
 
         from policies.dqn.folder import load_folder
+        from policies.dqn.prior import PretrainedPrior
 
         torch.set_num_threads(spec.threads)
         self.policy, pre, _ = load_folder(spec.policy_dir)
+        self.cfg = self.policy.config
         stats = cleaning_stats(pre)
-        self.nvec = list(self.policy.config.action_nvec)
-        self.lanes = [Lane(spec, self.policy, stats, index * spec.lanes + i, n_workers * spec.lanes)
-                      for i in range(spec.lanes)]
+        self.nvec = list(self.cfg.action_nvec)
+        self.lanes = [Lane(spec, stats, index * spec.lanes + i, n_workers * spec.lanes) for i in range(spec.lanes)]
+        # one row per lane, each with the memory of its own episode (reset as its episodes end)
+        self.prior = (PretrainedPrior(self.policy.model, self.cfg.q_prior) if self.policy.model is not None
+                      else None)
         self.rng = np.random.default_rng([spec.seed, index, spec.first_episode, 0xAC7])
+
+    def features(self) -> list[tuple[np.ndarray, np.ndarray | None, np.ndarray | None]]:
+        """Per lane, its current observation's (features (F,), prior (C,) or None, pretrained command (A,) or
+        None): the trunk steps every lane at once, its memory advanced by them. A lane without an episode (its
+        quota done) steps on zeros and gets None."""
+        import torch
+
+        live = [lane.obs is not None for lane in self.lanes]
+        states = [lane.clean() if ok else None for lane, ok in zip(self.lanes, live)]
+        if self.prior is None:
+            return [(x, None, None) if x is not None else None for x in states]
+        fresh = [lane.fresh for lane in self.lanes]
+        if any(fresh):
+            self.prior.reset_lanes(torch.tensor(fresh))
+            for lane in self.lanes:
+                lane.fresh = False
+        zero = np.zeros_like(next(x for x in states if x is not None))
+        h, prior, proposal = self.prior(torch.from_numpy(np.stack([zero if x is None else x for x in states])),
+                                        self.cfg)
+        return [(h[i].numpy(), None if prior is None else prior[i].numpy(),
+                 None if proposal is None else proposal[i].numpy()) if ok else None for i, ok in enumerate(live)]
+
+    def final(self, i: int) -> tuple[np.ndarray, np.ndarray | None]:
+        """Lane i's features and prior of the observation it has just reached, memory untouched (`peek`)."""
+        import torch
+
+        x = self.lanes[i].clean()
+        if self.prior is None:
+            return x, None
+        states = np.zeros((len(self.lanes), x.size), dtype=np.float32)
+        states[i] = x
+        h, prior, _ = self.prior.peek(torch.from_numpy(states), self.cfg)
+        return h[i].numpy(), None if prior is None else prior[i].numpy()
+
+    def step(self, feats: list, commands: np.ndarray, values: np.ndarray, out: Round) -> None:
+        """Every lane with an episode sends its command (the trunk's decoder is told what was sent)."""
+        import torch
+
+        if self.prior is not None:
+            self.prior.carry(torch.from_numpy(commands))
+        for i, (lane, f) in enumerate(zip(self.lanes, feats)):
+            if f is not None:
+                lane.step(f[0], f[1], commands[i], float(values[i]), out, lambda i=i: self.final(i))
 
     def collect(self, q_state: dict | None, explore: Exploration, steps: int, mode: str = "q",
                 keep_episodes: bool = False) -> Round:
@@ -316,13 +352,12 @@ class Worker:
         out = Round()
         eq = total = 0
         for _ in range(steps):
-            feats = []
             for lane in self.lanes:
                 if lane.obs is None:
                     lane.start(mode, keep_episodes)
-                x, prior, proposal = lane.features()
+            feats = self.features()
+            for lane, (x, prior, _) in zip(self.lanes, feats):
                 lane.nstep.observe(x, prior)
-                feats.append((x, prior, proposal))
             with torch.no_grad():
                 x = torch.from_numpy(np.stack([f[0] for f in feats]))
                 prior = None if feats[0][1] is None else torch.from_numpy(np.stack([f[1] for f in feats]))
@@ -330,18 +365,16 @@ class Worker:
                 pretrained = None if feats[0][2] is None else torch.from_numpy(np.stack([f[2] for f in feats]))
                 greedy = self.policy.act(q, pretrained).numpy()
                 values = chosen_q(q, torch.from_numpy(greedy), self.nvec).mean(-1).numpy()
-            sent = explore(greedy, self.nvec, self.rng)
-            for i, (lane, (xi, pi, proposal)) in enumerate(zip(self.lanes, feats)):
+            commands = explore(greedy, self.nvec, self.rng)
+            for i, (lane, (_, _, proposal)) in enumerate(zip(self.lanes, feats)):
                 if lane.mode == "expert":
-                    command = np.asarray(lane.expert.act(), dtype=np.int64)
+                    commands[i] = np.asarray(lane.expert.act(), dtype=np.int64)
                 elif lane.mode == "pretrained":
-                    command = proposal.astype(np.int64)
-                else:
-                    command = sent[i]
-                    if proposal is not None:
-                        eq += int((greedy[i, :-1] == proposal[:-1]).sum())
-                        total += len(self.nvec) - 1
-                lane.step(xi, pi, command, float(values[i]), out)
+                    commands[i] = proposal.astype(np.int64)
+                elif proposal is not None:
+                    eq += int((greedy[i, :-1] == proposal[:-1]).sum())
+                    total += len(self.nvec) - 1
+            self.step(feats, commands, values, out)
         for lane in self.lanes:  # the transitions completed so far of episodes still running (not demonstrations,
             if lane.mode != "expert":  # which are kept only once they succeeded)
                 out.rows += lane.nstep.take()
@@ -351,25 +384,28 @@ class Worker:
         return out
 
     def demos(self, episodes_per_lane: int) -> Round:
-        """`episodes_per_lane` expert episodes on every lane (after the episodes in progress are dropped)."""
+        """`episodes_per_lane` expert episodes on every lane (after the episodes in progress are dropped), the lanes
+        side by side."""
         out = Round()
-        for lane in self.lanes:
-            for _ in range(episodes_per_lane):
-                lane.start("expert")
-                part = self.collect_lane(lane)
-                out.demo_rows += part.demo_rows
-                out.episodes += part.episodes
-                out.demo_steps += part.demo_steps
+        left = [episodes_per_lane] * len(self.lanes)
+        for i, lane in enumerate(self.lanes):
             lane.obs = None
-        return out
-
-    def collect_lane(self, lane: Lane) -> Round:
-        out = Round()
-        while lane.obs is not None:
-            x, prior, _ = lane.features()
-            lane.nstep.observe(x, prior)
-            command = np.asarray(lane.expert.act(), dtype=np.int64)
-            lane.step(x, prior, command, float("nan"), out)
+            lane.nstep.pending.clear()
+            if left[i]:
+                lane.start("expert")
+        while any(lane.obs is not None for lane in self.lanes):
+            feats = self.features()
+            commands = np.zeros((len(self.lanes), len(self.nvec)), dtype=np.int64)
+            for i, (lane, f) in enumerate(zip(self.lanes, feats)):
+                if f is not None:
+                    lane.nstep.observe(f[0], f[1])
+                    commands[i] = np.asarray(lane.expert.act(), dtype=np.int64)
+            self.step(feats, commands, np.full(len(self.lanes), np.nan), out)
+            for i, lane in enumerate(self.lanes):
+                if feats[i] is not None and lane.obs is None:
+                    left[i] -= 1
+                    if left[i]:
+                        lane.start("expert")
         return out
 
     def close(self) -> None:

@@ -66,6 +66,7 @@ class PretrainedPrior:
         self.w_head = model.head.weight.detach().t().contiguous()  # as TXLStepper keeps it
         self.b_head = model.head.bias.detach().clone()
         self._pending: tuple[Tensor, Tensor] | None = None  # this step's (proposal, want) until `carry`
+        self._views = 1  # 2 with the mirror view: the stepper's rows are the lanes, then their reflections
 
     def reset(self) -> None:
         if self.stepper is not None:
@@ -74,11 +75,35 @@ class PretrainedPrior:
         self.decoder.reset()
         self._pending = None
 
+    def reset_lanes(self, lanes: Tensor) -> None:
+        """Lanes (B,) bool start a new episode at the next call while the others go on (an actor's envs end their
+        episodes apart): the same commands as a prior of their own, reset, would give them."""
+        rows = lanes.repeat(self._views)  # with the mirror view, lane b's reflection is row B + b
+        if self.stepper is not None:
+            self.stepper.reset_lanes(rows)
+        self.chunks.reset_lanes(rows)
+        self.decoder.reset_lanes(lanes)
+
+    def peek(self, states: Tensor, cfg: TXLConfig) -> tuple[Tensor, Tensor | None, Tensor | None]:
+        """What `self(states, cfg)` would return, leaving the memory, the chunk votes and the decoder as they were:
+        the value of a state no command follows (the last one of an episode cut by its time limit)."""
+        snap = self.stepper.snapshot() if self.stepper is not None else None
+        votes = None if self.chunks.votes is None else tuple(v.clone() for v in self.chunks.votes)
+        t, pending = self.chunks.t, self._pending
+        out = self(states, cfg)
+        if snap is not None:
+            self.stepper.restore(snap)
+        else:  # the first step: a fresh stepper is where it started
+            self.stepper.reset()
+        self.chunks.votes, self.chunks.t, self._pending = votes, t, pending
+        return out
+
     @no_grad
     def __call__(self, states: Tensor, cfg: TXLConfig) -> tuple[Tensor, Tensor | None, Tensor | None]:
         """states (B, D) -> (h (B, d), prior (B, C) or None, proposal (B, A) or None)."""
         B = states.size(0)
         mirror = cfg.mirror and self.with_prior
+        self._views = 2 if mirror else 1
         if mirror:  # the reflected scene as B more lanes of the same network, each with its own memory
             scale, shift, cols = self.mirror.tools(cfg, states.device)
             states = torch.cat([states, self.mirror.states(states, cfg, (scale, shift))])  # (2B, D)

@@ -115,6 +115,13 @@ class ChunkEnsembler:
     def reset(self) -> None:
         self.votes = None
 
+    def reset_lanes(self, lanes: Tensor) -> None:
+        """Lanes (B,) bool start a new episode: their votes are dropped (the ring's slots carry no episode time, so
+        the lane goes on from the shared slot as a fresh ensembler would from slot 0)."""
+        if self.votes is not None:
+            self.votes[0][lanes] = 0.0
+            self.votes[1][lanes] = 0.0
+
     def tools(self, k: int, decay: float, logits: Tensor) -> None:
         """The weights by age and, per slot of this step, the ring order of a step's offsets (built once)."""
         key = (k, decay, logits.device, logits.dtype)
@@ -216,6 +223,11 @@ class ExpectedDecoder:
 
     def reset(self) -> None:
         self.residual = None
+
+    def reset_lanes(self, lanes: Tensor) -> None:
+        """Lanes (B,) bool start a new episode: no residual carries into it."""
+        if self.residual is not None:
+            self.residual = torch.where(lanes[:, None], 0.0, self.residual)
 
     @no_grad
     def propose(self, scores: Tensor, cfg: TXLConfig) -> tuple[Tensor, Tensor]:

@@ -76,9 +76,46 @@ class TXLStepper:
                                     torch.zeros(W, device=dev, dtype=dt)])
         self.d = cfg.d_model
         self.t = 0
+        self.start: Tensor | None = None  # (B,) the step each lane's episode began, once lanes reset apart
+        self._offsets = torch.arange(W, device=dev)
 
     def reset(self) -> None:
         self.t = 0  # stale buffer entries stay finite and are masked until overwritten
+        self.start = None
+
+    def reset_lanes(self, lanes: Tensor) -> None:
+        """Lanes (B,) bool start a new episode at the next step while the others go on: every lane keeps stepping
+        at the same window slot, and a lane's steps before its reset are masked out of its window (they leave
+        it as the window moves on), which is the window a fresh stepper would have."""
+        if self.start is None:
+            with torch.inference_mode(False):  # an ordinary tensor, which later resets may write outside it
+                self.start = torch.zeros(self.batch_size, dtype=torch.long, device=self._offsets.device)
+        self.start[lanes] = self.t
+
+    def snapshot(self) -> tuple:
+        """What the next `step` overwrites, for `restore` after it (a look at one step without taking it)."""
+        s = self.t % self.W
+        return self.t, [(L["kv"][:, s].clone(), L["kv"][:, s + self.W].clone()) for L in self.layers]
+
+    def restore(self, snap: tuple) -> None:
+        t, slots = snap
+        s = t % self.W
+        for L, (a, b) in zip(self.layers, slots):
+            L["kv"][:, s] = a
+            L["kv"][:, s + self.W] = b
+        self.t = t
+
+    def _mask(self) -> Tensor | None:
+        """The additive mask over the window, (W,) for all lanes or (H*B, 1, W) per lane; None when every lane
+        has W steps or more."""
+        if self.start is None:
+            n = self.t + 1  # steps in the window, once >= W the window is full and unmasked
+            return self._ramp[n:n + self.W] if n < self.W else None
+        n = (self.t + 1 - self.start).clamp_(max=self.W)  # (B,) steps of each lane's episode in the window
+        if bool((n >= self.W).all()):
+            return None
+        m = self._ramp[n[:, None] + self._offsets]  # (B, W)
+        return m.expand(self.H, -1, -1).reshape(self.H * self.batch_size, 1, self.W)  # rows head-major, as buf
 
     def step(self, x: Tensor, images: Tensor | None = None) -> Tensor:
         """x (B, D) (and images (B, N, 3, h, w) with cameras) -> logits (B, chunk * C) of this step; appends the
@@ -86,8 +123,7 @@ class TXLStepper:
         B, H, dh, W, d = self.batch_size, self.H, self.dh, self.W, self.d
         HD = H * dh
         s = self.t % W
-        n = self.t + 1  # steps in the window, once >= W the window is full and unmasked
-        mask = self._ramp[n:n + W] if n < W else None
+        mask = self._mask()
         h = torch.addmm(self.b_inp, self.inputs(x, images), self.w_inp)  # (B, d)
         for L in self.layers:
             hin = F.layer_norm(h, (d,), *L["n1"]) if self.gru else h

@@ -475,3 +475,17 @@ def test_reset_keeping_joint_space_plans_only_classifies_cartesian_scenes_and_pl
     for seed in (5, 1000002):  # plan_kind (closed_loop --by_plan): the kind alone, Cartesian scenes classified
         env.reset(seed=seed)
         assert expert.plan_kind() == plan(seed)[0]
+
+
+def test_the_moving_obstacle_expert_names_the_kind_of_plan_it_executes():
+    env = make_env(EnvConfig(task=task_config("dynamic_obstacles")))
+    expert = make_expert(env)
+    kinds = set()
+    for seed in range(12):
+        env.reset(seed=seed)
+        kind = expert.reset_keeping(("line",))
+        assert kind == expert.method in expert.PLANS
+        assert (kind == "line") == expert.candidate.startswith("line")  # a direct joint-space line, timed
+        assert kind == "none" or expert.candidate.startswith(kind)
+        kinds.add(kind)
+    assert {"line", "sweeps"} <= kinds  # both kinds among the first seeds (as a build with plans=[line] relies on)
