@@ -295,14 +295,22 @@ class Worker:
 
     def features(self) -> list[tuple[np.ndarray, np.ndarray | None, np.ndarray | None]]:
         """Per lane, its current observation's (features (F,), prior (C,) or None, pretrained command (A,) or
-        None): the trunk steps every lane at once, its memory advanced by them. A lane without an episode (its
-        quota done) steps on zeros and gets None."""
+        None), also handed to the lane's n-step bookkeeping: the trunk steps every lane at once, its memory
+        advanced by them. A lane without an episode (its quota done) steps on zeros and gets None."""
+        states = [lane.clean() if lane.obs is not None else None for lane in self.lanes]
+        if self.prior is None:
+            feats = [(x, None, None) if x is not None else None for x in states]
+        else:
+            feats = self._trunk(states)
+        for lane, f in zip(self.lanes, feats):
+            if f is not None:
+                lane.nstep.observe(f[0], f[1])
+        return feats
+
+    def _trunk(self, states: list[np.ndarray | None]) -> list:
+        """The lanes' cleaned states (None: no episode) -> their (h, prior, proposal) from one trunk step."""
         import torch
 
-        live = [lane.obs is not None for lane in self.lanes]
-        states = [lane.clean() if ok else None for lane, ok in zip(self.lanes, live)]
-        if self.prior is None:
-            return [(x, None, None) if x is not None else None for x in states]
         fresh = [lane.fresh for lane in self.lanes]
         if any(fresh):
             self.prior.reset_lanes(torch.tensor(fresh))
@@ -312,7 +320,8 @@ class Worker:
         h, prior, proposal = self.prior(torch.from_numpy(np.stack([zero if x is None else x for x in states])),
                                         self.cfg)
         return [(h[i].numpy(), None if prior is None else prior[i].numpy(),
-                 None if proposal is None else proposal[i].numpy()) if ok else None for i, ok in enumerate(live)]
+                 None if proposal is None else proposal[i].numpy()) if x is not None else None
+                for i, x in enumerate(states)]
 
     def final(self, i: int) -> tuple[np.ndarray, np.ndarray | None]:
         """Lane i's features and prior of the observation it has just reached, memory untouched (`peek`)."""
@@ -356,8 +365,6 @@ class Worker:
                 if lane.obs is None:
                     lane.start(mode, keep_episodes)
             feats = self.features()
-            for lane, (x, prior, _) in zip(self.lanes, feats):
-                lane.nstep.observe(x, prior)
             with torch.no_grad():
                 x = torch.from_numpy(np.stack([f[0] for f in feats]))
                 prior = None if feats[0][1] is None else torch.from_numpy(np.stack([f[1] for f in feats]))
@@ -398,7 +405,6 @@ class Worker:
             commands = np.zeros((len(self.lanes), len(self.nvec)), dtype=np.int64)
             for i, (lane, f) in enumerate(zip(self.lanes, feats)):
                 if f is not None:
-                    lane.nstep.observe(f[0], f[1])
                     commands[i] = np.asarray(lane.expert.act(), dtype=np.int64)
             self.step(feats, commands, np.full(len(self.lanes), np.nan), out)
             for i, lane in enumerate(self.lanes):
