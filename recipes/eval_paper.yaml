@@ -20,10 +20,17 @@ methods:
   - {target: qlearning}  # armdata/baselines/qlearning.py, pretrained/baselines/qlearning_<task>.npz
   - {target: expert}     # the scripted expert (privileged: reads the simulator's scene); an extra row
   # Ours (the paper's "DQL (with Transformer-XL)" row): the shipped policy folders, each alone (no shield).
-  # dynamic_obstacles has no shipped policy (docs/experiments/memory.md): its cell shows as missing.
   - {target: pretrained/grasp, tasks: [grasp], name: txl_grasp, label: "TXL (pretrained, alone)"}
   - {target: pretrained/path_planning, tasks: [path_planning], args: [--policy.shield=false],
      name: txl_path_planning, label: "TXL (pretrained, alone)"}
+  - {target: pretrained/dynamic_obstacles, tasks: [dynamic_obstacles], args: [--policy.shield=false],
+     name: txl_dynamic_obstacles, label: "TXL (pretrained, alone)"}
+  # The same folders acting as their recipes do, through the collision shield (docs/policy.md#shield): a
+  # hand-written check of each command against the obstacles the state shows, moving ones where they are heading.
+  - {target: pretrained/path_planning, tasks: [path_planning], name: txl_path_planning_shielded,
+     label: "TXL (pretrained, shielded)"}
+  - {target: pretrained/dynamic_obstacles, tasks: [dynamic_obstacles], name: txl_dynamic_obstacles_shielded,
+     label: "TXL (pretrained, shielded)"}
   - {target: pretrained/delayed_reach, tasks: [delayed_reach], name: txl_delayed_reach,
      label: "TXL (pretrained, alone)"}
   # Ours fine-tuned as a DQN (`armdata finetune`, pretrained/README.md#fine-tuned-as-a-dqn-finetuned), alone.
@@ -31,11 +38,15 @@ methods:
      label: "TXL + DQN (fine-tuned, alone)"}  # 6,016 env steps
   - {target: pretrained/finetuned/path_planning, tasks: [path_planning], name: txl_dqn_path_planning, family: txl,
      label: "TXL + DQN (fine-tuned, alone)"}  # 20,032 env steps
+  - {target: pretrained/finetuned/dynamic_obstacles, tasks: [dynamic_obstacles], name: txl_dqn_dynamic_obstacles,
+     family: txl, label: "TXL + DQN (fine-tuned, alone)"}  # 50,048 env steps
   # The memoryless MLP DQN baseline (issue 38's, `armdata finetune --init=mlp`, 10,000 env steps from scratch per
-  # task; pretrained/README.md): there is no DynamicObstacles folder to grow it from, so that cell is missing.
+  # task; pretrained/README.md).
   - {target: pretrained/baselines/mlp_dqn_grasp, tasks: [grasp], name: mlp_dqn_grasp, family: mlp_dqn,
      label: "MLP DQN (10,000 env steps)"}
   - {target: pretrained/baselines/mlp_dqn_path_planning, tasks: [path_planning], name: mlp_dqn_path_planning, family: mlp_dqn,
      label: "MLP DQN (10,000 env steps)"}
   - {target: pretrained/baselines/mlp_dqn_delayed_reach, tasks: [delayed_reach], name: mlp_dqn_delayed_reach, family: mlp_dqn,
      label: "MLP DQN (10,000 env steps)"}
+  - {target: pretrained/baselines/mlp_dqn_dynamic_obstacles, tasks: [dynamic_obstacles], name: mlp_dqn_dynamic_obstacles,
+     family: mlp_dqn, label: "MLP DQN (10,000 env steps)"}

@@ -2,8 +2,8 @@
 # features, initialised to the folder's own commands, the expert's demonstrations kept in replay (DQfD margin).
 #   armdata finetune recipes/finetune_dynamic_obstacles.yaml [--env_steps=N] [--output=DIR] [--resume=true] [--field=value ..]
 # Fields: policies/dqn/train.py (FinetuneConfig); docs/finetune.md says what each does.
-# budget: not measured yet (no run of this recipe has finished here; docs/experiments/finetune.md)
-policy: pretrained/dynamic_obstacles   # not shipped: no pretrained DynamicObstacles policy yet (docs/experiments/memory.md)
+# budget: 50,000 env steps in 10 min 28 s here, beside one evaluation (docs/experiments/finetune.md)
+policy: pretrained/dynamic_obstacles
 task: dynamic_obstacles
 output: out/finetune_dynamic_obstacles
 env_steps: 50000

@@ -1,4 +1,6 @@
 # Cross-entropy pretraining of the Transformer-XL policy (paper 3.2.3) on scripted DynamicObstacles: reach the goal while 2-3 obstacles move.
+# pretrained/dynamic_obstacles: 1500 line-scene episodes (recipes/dynamic_obstacles.yaml), 12 epochs in 6 min 37 s on
+# one thread of this machine (29-36 s per epoch, max RSS 1.5 GB).
 #   armdata pretrain recipes/pretrain_dynamic_obstacles.yaml [--dataset=PATH ...] [--epochs=N] [--output=DIR] [--policy.d_model=..]
 # Fields: policies/txl/train.py (PretrainConfig) and policies/txl/configuration_txl.py (TXLConfig).
 # pretrained/README.md has the exact commands of the shipped folder; docs/experiments/memory.md the runs with and
@@ -23,7 +25,9 @@ policy:
   n_heads: 4
   d_head: 32
   d_inner: 512
-  mem_len: 256                # an episode lasts at most 150 steps: the memory holds all of it
+  # memoryless: each step attends to itself only. With mem_len: 256 (the whole 150-step episode) the validation loss
+  # is lower and the closed loop worse (docs/experiments/memory.md)
+  mem_len: 0
   dropout: 0.1
   dropatt: 0.0
   gating: gru                 # GTrXL: LayerNorm on each sublayer's input and gated residuals
@@ -37,3 +41,8 @@ policy:
   set_dim: 64
   kinematics: true            # D-H points of the joint targets, each obstacle's clearance to each link
   kin_goal: goal_pos          # the goal's offset from the TCP and its Jacobian-transpose step
+  # acting: the collision shield against the obstacles where they are and where their velocities take them over the
+  # next 0.3 s (the task's obstacles are spheres of 0.06 m; docs/policy.md#shield)
+  shield: true
+  shield_radius: 0.06
+  shield_lookahead: 0.3

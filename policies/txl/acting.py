@@ -18,6 +18,7 @@ Shapes: B lanes, D state width, C = sum(action_nvec) scores, A = len(action_nvec
 from __future__ import annotations
 
 import functools
+import math
 
 import torch
 from torch import Tensor
@@ -29,6 +30,8 @@ from policies.txl.heads import argmax_commands, head_log_probs, head_offsets, mi
 from policies.txl.kinematics import ArmCapsules
 from policies.txl.network import TransformerXL
 from policies.txl.stepper import TXLStepper
+
+SHIELD_STEP = 0.05  # s between the times at which the shield checks moving obstacles (policy.shield_lookahead)
 
 
 def no_grad(fn):
@@ -318,6 +321,21 @@ class CollisionShield:
         self.singles = single
         self.key = key
 
+    def obstacles(self, states: Tensor, cfg: TXLConfig) -> tuple[Tensor, Tensor]:
+        """The spheres to keep clear of: centres (B, N', 3) m and radii (B, N') m (0: an empty slot). The state's
+        obstacles, of radius shield_radius where the set has no r (an element at the origin is an empty slot), and
+        with shield_lookahead each also where its velocity takes it at most SHIELD_STEP s apart, up to that far ahead."""
+        centres, radii = self.model.sets.spheres(states)  # (B, N, 3), (B, N) or None
+        if radii is None:
+            radii = (centres.abs().amax(-1) > 1e-4).to(centres.dtype) * cfg.shield_radius
+        if cfg.shield_lookahead > 0:
+            n = int(math.ceil(cfg.shield_lookahead / SHIELD_STEP - 1e-9))
+            times = torch.linspace(0.0, cfg.shield_lookahead, n + 1, dtype=centres.dtype, device=centres.device)
+            v = self.model.sets.velocities(states)  # (B, N, 3)
+            centres = (centres.unsqueeze(-3) + times[:, None, None] * v.unsqueeze(-3)).flatten(-3, -2)  # (B, T N, 3)
+            radii = radii.unsqueeze(-2).expand(*radii.shape[:-1], n + 1, radii.size(-1)).flatten(-2)  # (B, T N)
+        return centres, radii
+
     def targets_after(self, q: Tensor, bins: Tensor) -> Tensor:
         """Joint targets q (..., 6) rad and joint bins (..., 6) -> the next joint targets, clipped to the joints'
         ranges as the env clips them."""
@@ -342,7 +360,7 @@ class CollisionShield:
                 back |= (near < cfg.shield_fresh).any(-1)
             return back
 
-        centres, radii = model.sets.spheres(states)  # (B, N, 3), (B, N)
+        centres, radii = self.obstacles(states, cfg)  # (B, N', 3), (B, N')
         then = self.targets_after(q, greedy[:, :6])  # (B, 6)
         T_then = model.kin.transforms(then)  # posed once, for the capsules and the TCP
         passes = self.capsules(then, centres, radii, T_then) >= margin  # (B,)

@@ -30,7 +30,7 @@ GATINGS = ("residual", "gru")
 DECODES = ("argmax", "expected")  # policy.decode
 # fields that change how a trained policy acts, not what it learnt: a saved folder may act with other values
 ACTING_FIELDS = ("decode", "shield", "shield_margin", "shield_topk", "shield_history", "shield_unstick",
-                 "shield_fresh", "chunk_ensemble", "chunk_decay", "mirror")
+                 "shield_fresh", "shield_radius", "shield_lookahead", "chunk_ensemble", "chunk_decay", "mirror")
 KIN_JOINTS = tuple(f"joint_cmd.j{k}" for k in range(1, 7))  # the joint-target channels policy.kinematics reads
 
 # Options measured as no gain and deleted (docs/experiments/txl_options.md), with the value that meant "off". A
@@ -129,7 +129,8 @@ class TXLConfig(PreTrainedConfig):
     mirror: bool = False
     # True: a greedy command whose joint targets bring the arm's collision capsules within shield_margin m of an
     # obstacle is replaced by the most likely command that keeps the margin, among the shield_topk bins of each
-    # joint and the one-joint moves (`acting.CollisionShield`). Needs kinematics and an obstacle set with x, y, z, r
+    # joint and the one-joint moves (`acting.CollisionShield`). Needs kinematics and an obstacle set with x, y, z and
+    # either r or shield_radius
     shield: bool = False
     shield_margin: float = 0.005
     shield_topk: int = 3
@@ -140,6 +141,13 @@ class TXLConfig(PreTrainedConfig):
     # > 0: a candidate whose TCP stays within shield_fresh m of the TCP of one of those targets also counts as going
     # back; 0: the joint targets alone decide
     shield_fresh: float = 0.0
+    # > 0: every obstacle's radius (m) for a set without an r field (all obstacles one size, as in DynamicObstacles);
+    # an element at the origin is an empty slot
+    shield_radius: float = 0.0
+    # > 0: moving obstacles (a set with vx, vy, vz) are also checked where their velocity takes them, at most
+    # acting.SHIELD_STEP s apart, up to this many s ahead (the next control step and the servo lag); 0: where they
+    # are now
+    shield_lookahead: float = 0.0
     # > 1: the folder holds this many networks of this one config, trained apart and joined by `armdata ensemble`;
     # the command is decoded from the mean of their per-head probabilities. Training takes 1
     ensemble: int = 1
@@ -223,6 +231,8 @@ class TXLConfig(PreTrainedConfig):
         integer("shield_history", 1, "an integer >= 1 (joint targets remembered; 1 = only the current one)")
         flag("shield_unstick")
         number("shield_fresh", lambda v: 0 <= v < 1, "a distance in m in [0, 1)")
+        number("shield_radius", lambda v: 0 <= v < 1, "a radius in m in [0, 1) (0: the set's r field)")
+        number("shield_lookahead", lambda v: 0 <= v <= 2, "a time in s in [0, 2] (0: obstacles where they are)")
         check(isinstance(self.action_nvec, list) and all(isinstance(k, int) and k >= 2 for k in self.action_nvec),
               "policy.action_nvec", self.action_nvec, "a list of class counts >= 2 (e.g. [11]*6 + [2])")
         check(isinstance(self.command_deltas, list) and all(isinstance(x, int | float) for x in self.command_deltas),
@@ -345,9 +355,15 @@ class TXLConfig(PreTrainedConfig):
     def shield_problems(self) -> list[str]:
         """What keeps policy.shield from working with this config ([] = nothing)."""
         out = []
-        if not (self.kinematics and self.set_inputs and {"x", "y", "z", "r"} <= set(self.set_fields)):
-            out.append(f"shield needs policy.kinematics=true and an obstacle set with fields x, y, z, r "
-                       f"(kinematics={self.kinematics}, set_inputs={self.set_inputs}, set_fields={self.set_fields})")
+        fields = set(self.set_fields)
+        if not (self.kinematics and self.set_inputs and {"x", "y", "z"} <= fields
+                and ("r" in fields or self.shield_radius > 0)):
+            out.append(f"shield needs policy.kinematics=true and an obstacle set with fields x, y, z and r, or "
+                       f"policy.shield_radius > 0 (kinematics={self.kinematics}, set_inputs={self.set_inputs}, "
+                       f"set_fields={self.set_fields}, shield_radius={self.shield_radius})")
+        if self.shield_lookahead > 0 and not {"vx", "vy", "vz"} <= fields:
+            out.append(f"shield_lookahead={self.shield_lookahead} needs an obstacle set with fields vx, vy, vz "
+                       f"(set_fields={self.set_fields})")
         joints = self.action_nvec[:-1]
         if self.action_nvec and (len(joints) != 6 or len(set(joints)) != 1 or len(self.command_deltas) != joints[0]):
             out.append(f"shield needs 6 joint heads of K bins and command_deltas of K values (action_nvec "

@@ -59,6 +59,10 @@ class SetEncoder(nn.Module):
             radius = self.index[:, f.index("r")] if "r" in f else torch.empty(0, dtype=torch.long)  # empty: points
             register_metric(self, "centre", centre, config.state_range)
             register_metric(self, "radius", radius, config.state_range)
+            moving = {"vx", "vy", "vz"} <= set(f)
+            velocity = (self.index[:, [f.index(a) for a in ("vx", "vy", "vz")]] if moving
+                        else torch.empty(0, dtype=torch.long))  # empty: elements that stand still
+            register_metric(self, "velocity", velocity, config.state_range)
             E += 4 * ArmKinematics.n_segments
         self.elem = nn.Linear(E, n)
         self.ctx = nn.Linear(len(config.set_context_index), n, bias=False)  # once per step, not per element
@@ -90,6 +94,12 @@ class SetEncoder(nn.Module):
         if not self.radius.numel():
             return centre, None
         return centre, torch.addcmul(self.radius_low, states[..., self.radius], self.radius_span)
+
+    def velocities(self, states: Tensor) -> Tensor | None:
+        """-> each element's velocity (..., N, 3) m/s (None for a set without vx, vy, vz)."""
+        if not self.velocity.numel():
+            return None
+        return torch.addcmul(self.velocity_low, states[..., self.velocity], self.velocity_span)
 
     def nearest(self, states: Tensor, points: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """-> per element and link segment, the offset (..., N, S, 3) m from the segment's nearest point to the
