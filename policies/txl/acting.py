@@ -305,7 +305,7 @@ class CollisionShield:
     def tools(self, states: Tensor, cfg: TXLConfig) -> None:
         """The shield's constants for states' device and dtype, checked and built once per setting."""
         k, K, dev = cfg.shield_topk, cfg.action_nvec[0] if cfg.action_nvec else 0, states.device
-        key = (k, tuple(cfg.command_deltas), dev, states.dtype)
+        key = (k, tuple(cfg.command_deltas), cfg.shield_lookahead, dev, states.dtype)
         if self.key == key:
             return
         cfg.check_shield()
@@ -319,6 +319,8 @@ class CollisionShield:
         single = torch.full((6 * K, 6), K // 2, device=dev)  # (S, 6): one joint moves by any bin
         single[torch.arange(6 * K), torch.arange(6 * K) // K] = torch.arange(6 * K, device=dev) % K
         self.singles = single
+        n = int(math.ceil(cfg.shield_lookahead / SHIELD_STEP - 1e-9))  # moving obstacles: checked at n + 1 times
+        self.times = torch.linspace(0.0, cfg.shield_lookahead, n + 1, dtype=states.dtype, device=dev)  # (T,) s
         self.key = key
 
     def obstacles(self, states: Tensor, cfg: TXLConfig) -> tuple[Tensor, Tensor]:
@@ -329,11 +331,11 @@ class CollisionShield:
         if radii is None:
             radii = (centres.abs().amax(-1) > 1e-4).to(centres.dtype) * cfg.shield_radius
         if cfg.shield_lookahead > 0:
-            n = int(math.ceil(cfg.shield_lookahead / SHIELD_STEP - 1e-9))
-            times = torch.linspace(0.0, cfg.shield_lookahead, n + 1, dtype=centres.dtype, device=centres.device)
+            T = len(self.times)
             v = self.model.sets.velocities(states)  # (B, N, 3)
-            centres = (centres.unsqueeze(-3) + times[:, None, None] * v.unsqueeze(-3)).flatten(-3, -2)  # (B, T N, 3)
-            radii = radii.unsqueeze(-2).expand(*radii.shape[:-1], n + 1, radii.size(-1)).flatten(-2)  # (B, T N)
+            ahead = centres.unsqueeze(-3) + self.times[:, None, None] * v.unsqueeze(-3)  # (B, T, N, 3)
+            centres = ahead.flatten(-3, -2)  # (B, T N, 3)
+            radii = radii.unsqueeze(-2).expand(*radii.shape[:-1], T, radii.size(-1)).flatten(-2)  # (B, T N)
         return centres, radii
 
     def targets_after(self, q: Tensor, bins: Tensor) -> Tensor:

@@ -7,6 +7,8 @@ import numpy as np
 import pytest
 import torch
 from policy_helpers import tiny_policy_config
+from test_txl_kinematics import NAMES as STILL_NAMES
+from test_txl_kinematics import _config as still_config
 from test_txl_shield import DELTAS, _next
 
 from armdata.errors import ConfigError
@@ -110,12 +112,7 @@ def test_the_obstacle_radius_and_the_velocities_are_required_and_named():
                                      "set_fields": ["x", "y", "z"], "state_range": RANGE[:18],
                                      "shield_lookahead": 0.2}))
 
-
-
 def test_a_set_without_velocities_has_none_and_one_with_them_reads_them_in_m_per_s():
-    from test_txl_kinematics import NAMES as STILL_NAMES
-    from test_txl_kinematics import _config as still_config
-
     assert TXLPolicy(still_config()).model.sets.velocities(torch.rand(2, len(STILL_NAMES))) is None
     _, centre, v = _approaching(0.3)
     got = _policy().model.sets.velocities(_state(Q, [(*centre, *v)]))[0]  # (3 slots, 3)
