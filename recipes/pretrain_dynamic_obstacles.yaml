@@ -42,7 +42,11 @@ policy:
   kinematics: true            # D-H points of the joint targets, each obstacle's clearance to each link
   kin_goal: goal_pos          # the goal's offset from the TCP and its Jacobian-transpose step
   # acting: the collision shield against the obstacles where they are and where their velocities take them over the
-  # next 0.3 s (the task's obstacles are spheres of 0.06 m; docs/policy.md#shield)
+  # next 0.2 s, taking a command only if the arm can still get away from them over the 4 control steps after it
+  # (the task's obstacles are spheres of 0.06 m; docs/policy.md#shield)
   shield: true
   shield_radius: 0.06
-  shield_lookahead: 0.3
+  shield_lookahead: 0.2
+  shield_escape: 4
+  shield_unstick: true        # a command back to a recent target (or with the TCP within shield_fresh of one) is
+  shield_fresh: 0.01          # replaced too: a memoryless policy blocked once would ask for it again

@@ -32,6 +32,7 @@ from policies.txl.network import TransformerXL
 from policies.txl.stepper import TXLStepper
 
 SHIELD_STEP = 0.05  # s between the times at which the shield checks moving obstacles (policy.shield_lookahead)
+ESCAPE_CHECKS = 48  # policy.shield_escape: candidates (most likely first) checked for an escape before the fallback
 
 
 def no_grad(fn):
@@ -280,6 +281,13 @@ class CollisionShield:
       2. of the 6 K commands that move one joint by any bin and hold the others, likewise;
       3. of the k^6, any (holding still included);
       4. none keeps the margin: the k^6 command with the most room.
+    With shield_escape = n, keeping the margin also asks that the arm can get away afterwards (`escape_room`): from
+    the candidate's joint targets, one steady escape motion keeps the margin at each of the next n control steps,
+    against the obstacles where their velocity takes them then (plus the lookahead). The escape motions are holding
+    still and the largest command step on any mix of joints 1-3 (the arm) or on one wrist joint; they are candidates
+    too (after the 6 K). A greedy command that cannot be escaped is replaced before no command can avoid the
+    obstacle, not after. Where no candidate has an escape, the shield takes, of those that keep the margin now, the
+    one with the most escape room (the ESCAPE_CHECKS most likely and the escape motions are checked).
     Joint targets are clipped to the joints' ranges, as the env clips them, so a command past a limit is checked
     (and counted as a revisit) where it really leaves the arm. The gripper keeps its greedy bin. The check is the
     policy's own: `kinematics.ArmCapsules` at the next joint targets against the obstacle spheres of its state."""
@@ -305,7 +313,8 @@ class CollisionShield:
     def tools(self, states: Tensor, cfg: TXLConfig) -> None:
         """The shield's constants for states' device and dtype, checked and built once per setting."""
         k, K, dev = cfg.shield_topk, cfg.action_nvec[0] if cfg.action_nvec else 0, states.device
-        key = (k, tuple(cfg.command_deltas), cfg.shield_lookahead, dev, states.dtype)
+        key = (k, tuple(cfg.command_deltas), cfg.shield_lookahead, cfg.shield_escape, cfg.control_period, dev,
+               states.dtype)
         if self.key == key:
             return
         cfg.check_shield()
@@ -321,22 +330,80 @@ class CollisionShield:
         self.singles = single
         n = int(math.ceil(cfg.shield_lookahead / SHIELD_STEP - 1e-9))  # moving obstacles: checked at n + 1 times
         self.times = torch.linspace(0.0, cfg.shield_lookahead, n + 1, dtype=states.dtype, device=dev)  # (T,) s
+        # the escape motions: holding, then the largest step (bin 0 or K - 1) on a mix of joints 1-3 or one wrist joint
+        mix = torch.cartesian_prod(*[torch.tensor([K // 2, 0, K - 1])] * 3)  # (27, 3), holding first
+        wrist = torch.full((6, 3), K // 2)
+        wrist[torch.arange(6), torch.arange(6) // 2] = torch.tensor([0, K - 1] * 3)
+        hold3 = torch.full((27, 3), K // 2)
+        flee = torch.cat([torch.cat([mix, hold3], 1), torch.cat([hold3[:6], wrist], 1)])  # (33, 6)
+        self.flees = flee[1:].to(dev)  # (E, 6) bins, holding left out (the k^6 hold already)
+        self.flee_steps = self.deltas[self.flees]  # (E, 6) rad per control step
+        steps = torch.arange(1, cfg.shield_escape + 1, dtype=states.dtype, device=dev)  # (n,)
+        self.escape_steps = steps
+        self.escape_times = (steps[:, None] * cfg.control_period + self.times).flatten()  # (n T,) s after the command
         self.key = key
 
     def obstacles(self, states: Tensor, cfg: TXLConfig) -> tuple[Tensor, Tensor]:
         """The spheres to keep clear of: centres (B, N', 3) m and radii (B, N') m (0: an empty slot). The state's
         obstacles, of radius shield_radius where the set has no r (an element at the origin is an empty slot), and
         with shield_lookahead each also where its velocity takes it at most SHIELD_STEP s apart, up to that far ahead."""
-        centres, radii = self.model.sets.spheres(states)  # (B, N, 3), (B, N) or None
-        if radii is None:
-            radii = (centres.abs().amax(-1) > 1e-4).to(centres.dtype) * cfg.shield_radius
+        centres, radii, v = self.spheres(states, cfg)  # (B, N, 3), (B, N), (B, N, 3)
         if cfg.shield_lookahead > 0:
             T = len(self.times)
-            v = self.model.sets.velocities(states)  # (B, N, 3)
             ahead = centres.unsqueeze(-3) + self.times[:, None, None] * v.unsqueeze(-3)  # (B, T, N, 3)
             centres = ahead.flatten(-3, -2)  # (B, T N, 3)
             radii = radii.unsqueeze(-2).expand(*radii.shape[:-1], T, radii.size(-1)).flatten(-2)  # (B, T N)
         return centres, radii
+
+    def spheres(self, states: Tensor, cfg: TXLConfig) -> tuple[Tensor, Tensor, Tensor | None]:
+        """The state's obstacles now: centres (B, N, 3) m, radii (B, N) m (0: an empty slot) and velocities (B, N, 3)
+        m/s (None for a set without them). One lane keeps only its obstacles: the checks skip its empty slots."""
+        centres, radii = self.model.sets.spheres(states)  # (B, N, 3), (B, N) or None
+        if radii is None:
+            radii = (centres.abs().amax(-1) > 1e-4).to(centres.dtype) * cfg.shield_radius
+        v = self.model.sets.velocities(states)
+        if radii.size(0) == 1 and bool((radii > 0).any()):
+            keep = radii[0] > 0
+            centres, radii, v = centres[:, keep], radii[:, keep], None if v is None else v[:, keep]
+        return centres, radii, v
+
+    def escape_room(self, targets: Tensor, states: Tensor, cfg: TXLConfig) -> Tensor:
+        """Candidate joint targets (B, P, 6) -> their escape room (B, P) m: over the escape motions, the largest of
+        the smallest room along the motion, each of its n steps checked against the obstacles at that step's times
+        (m control periods after the command, plus the lookahead's). Holding still is checked first; a candidate
+        that keeps the margin holding is not checked further (its room is holding's)."""
+        B, P = targets.shape[:2]
+        centres, radii, v = self.spheres(states, cfg)  # (B, N, 3), (B, N), (B, N, 3) m/s
+        n, T, N = len(self.escape_steps), len(self.times), centres.size(-2)
+        ahead = (centres.unsqueeze(-3) + self.escape_times[:, None, None] * v.unsqueeze(-3)).view(B, n, T * N, 3)
+        radii = radii.unsqueeze(-2).expand(B, n * T, N).reshape(B, n, T * N)
+        hold = self.capsules(targets, ahead.view(B, 1, -1, 3).expand(-1, P, -1, -1),
+                             radii.view(B, 1, -1).expand(-1, P, -1))  # (B, P): every step's times at once
+        lane, cand = torch.nonzero(hold < cfg.shield_margin, as_tuple=True)  # (R,) each: not escaped by holding
+        if not len(lane):
+            return hold
+        E = len(self.flees)
+        lo, hi = self.joint_range
+        moved = torch.clamp(targets[lane, cand][:, None, None] + self.escape_steps[:, None]
+                            * self.flee_steps[:, None], lo, hi)  # (R, E, n, 6)
+        room = self.capsules(moved, ahead[lane][:, None].expand(-1, E, -1, -1, -1),
+                             radii[lane][:, None].expand(-1, E, -1, -1))  # (R, E, n)
+        out = hold.clone()
+        out[lane, cand] = torch.maximum(hold[lane, cand], room.amin(-1).amax(-1))
+        return out
+
+    def escaped(self, lane: int, states: Tensor, nxt: Tensor, order: Tensor, cfg: TXLConfig) -> Tensor:
+        """Lane's candidates `order` (R,) (indices into nxt (B, M', 6), most wanted first, all keeping the margin
+        now) -> the first with an escape, checked a few at a time; else the one with the most escape room."""
+        rooms = []
+        for i in range(0, len(order), 16):
+            part = order[i:i + 16]
+            room = self.escape_room(nxt[lane:lane + 1, part], states[lane:lane + 1], cfg)[0]  # (r,)
+            good = torch.nonzero(room >= cfg.shield_margin).flatten()
+            if len(good):
+                return part[good[0]]
+            rooms.append(room)
+        return order[torch.cat(rooms).argmax()]
 
     def targets_after(self, q: Tensor, bins: Tensor) -> Tensor:
         """Joint targets q (..., 6) rad and joint bins (..., 6) -> the next joint targets, clipped to the joints'
@@ -368,6 +435,9 @@ class CollisionShield:
         passes = self.capsules(then, centres, radii, T_then) >= margin  # (B,)
         if unstick:  # going back to a recent target (holding still included) is a stall
             passes &= ~revisits(then.unsqueeze(1), T_then[-1].unsqueeze(1))[:, 0]
+        escape = cfg.shield_escape > 0
+        if escape and bool(passes.any()):
+            passes &= self.escape_room(then.unsqueeze(1), states, cfg)[:, 0] >= margin
         if bool(passes.all()):
             return greedy  # the usual case: one check, not k^6 + 6 K
         lp = torch.log_softmax(logits[:, :6 * K].view(B, 6, K), -1)  # (B, 6, K)
@@ -376,9 +446,12 @@ class CollisionShield:
         top_bin[..., -1] = torch.where(held, top_bin[..., -1], K // 2)
         joint = torch.arange(6, device=dev)
         M = len(self.combos)
-        bins = torch.cat([top_bin[:, joint, self.combos], self.singles.expand(B, -1, -1)], 1)  # (B, M + S, 6)
-        score = lp.gather(-1, bins.transpose(1, 2)).sum(1)  # (B, M + S)
-        nxt = self.targets_after(q.unsqueeze(1), bins)  # (B, M + S, 6)
+        moves = [top_bin[:, joint, self.combos], self.singles.expand(B, -1, -1)]
+        if escape:
+            moves.append(self.flees.expand(B, -1, -1))
+        bins = torch.cat(moves, 1)  # (B, M', 6): M' = M + S [+ E]
+        score = lp.gather(-1, bins.transpose(1, 2)).sum(1)  # (B, M')
+        nxt = self.targets_after(q.unsqueeze(1), bins)  # (B, M', 6)
         n = bins.size(1)
         T_nxt = model.kin.transforms(nxt)
         room = self.capsules(nxt, centres.unsqueeze(1).expand(-1, n, -1, -1),
@@ -390,7 +463,17 @@ class CollisionShield:
         first = tiers.any(-1).float().argmax(-1)  # (B,) the first tier with a candidate
         pick = tiers[torch.arange(B), first]  # (B, M + S)
         best = torch.where(pick.any(-1), torch.where(pick, score, -torch.inf).argmax(-1),
-                           torch.where(top, room, -torch.inf).argmax(-1))
+                           torch.where(top | escape, room, -torch.inf).argmax(-1))
+        if escape:  # of those that keep the margin now, in the tiers' order, the first the arm can escape after
+            rank = torch.where(tiers.any(1), tiers.float().argmax(1), len(tiers[0]))  # (B, M') its tier
+            flee = torch.arange(n, device=dev) >= n - len(self.flees)
+            best = best.clone()
+            for b in torch.nonzero(~passes & ok.any(-1)).flatten().tolist():
+                cand = torch.nonzero(ok[b]).flatten()
+                order = cand[torch.argsort(rank[b, cand] * (score[b, cand].max() - score[b, cand].min() + 1)
+                                           - score[b, cand], stable=True)]
+                order = torch.cat([order[~flee[order]][:ESCAPE_CHECKS], order[flee[order]]])
+                best[b] = self.escaped(b, states, nxt, order, cfg)
         # a lane whose greedy command passed keeps it
         chosen = torch.where(passes[:, None], greedy[:, :6], bins[torch.arange(B), best])  # (B, 6)
         return torch.cat([chosen, greedy[:, 6:]], dim=-1)

@@ -30,7 +30,8 @@ GATINGS = ("residual", "gru")
 DECODES = ("argmax", "expected")  # policy.decode
 # fields that change how a trained policy acts, not what it learnt: a saved folder may act with other values
 ACTING_FIELDS = ("decode", "shield", "shield_margin", "shield_topk", "shield_history", "shield_unstick",
-                 "shield_fresh", "shield_radius", "shield_lookahead", "chunk_ensemble", "chunk_decay", "mirror")
+                 "shield_fresh", "shield_radius", "shield_lookahead", "shield_escape", "chunk_ensemble", "chunk_decay",
+                 "mirror")
 KIN_JOINTS = tuple(f"joint_cmd.j{k}" for k in range(1, 7))  # the joint-target channels policy.kinematics reads
 
 # Options measured as no gain and deleted (docs/experiments/txl_options.md), with the value that meant "off". A
@@ -148,6 +149,11 @@ class TXLConfig(PreTrainedConfig):
     # acting.SHIELD_STEP s apart, up to this many s ahead (the next control step and the servo lag); 0: where they
     # are now
     shield_lookahead: float = 0.0
+    # > 0: with moving obstacles, a command keeps the margin only if the arm can still get away after it: from its
+    # joint targets, one steady escape motion (holding still, or the largest command step on any mix of joints 1-3
+    # or on one wrist joint) keeps the margin at each of this many control steps, against the obstacles where their
+    # velocity takes them (`acting.CollisionShield`); 0: the next joint targets alone are checked
+    shield_escape: int = 0
     # > 1: the folder holds this many networks of this one config, trained apart and joined by `armdata ensemble`;
     # the command is decoded from the mean of their per-head probabilities. Training takes 1
     ensemble: int = 1
@@ -158,6 +164,7 @@ class TXLConfig(PreTrainedConfig):
     set_index: list[list[int]] = field(default_factory=list)  # state indices of each set element, a row each
     set_fields: list[str] = field(default_factory=list)  # the fields of one element (e.g. [x, y, z, r])
     kin_arm: str = ""  # the dataset's D-H table (armdata.sim.dh.TABLES)
+    control_period: float = 0.0  # s per command: 1 / the dataset's fps
     kin_joint_index: list[int] = field(default_factory=list)  # state indices of joint_cmd.j1..j6
     kin_goal_index: list[int] = field(default_factory=list)  # state indices of kin_goal's .x .y .z
     state_range: list[list[float]] = field(default_factory=list)  # every channel's [min, max] of formula 5
@@ -233,6 +240,10 @@ class TXLConfig(PreTrainedConfig):
         number("shield_fresh", lambda v: 0 <= v < 1, "a distance in m in [0, 1)")
         number("shield_radius", lambda v: 0 <= v < 1, "a radius in m in [0, 1) (0: the set's r field)")
         number("shield_lookahead", lambda v: 0 <= v <= 2, "a time in s in [0, 2] (0: obstacles where they are)")
+        v = self.shield_escape
+        check(isinstance(v, int) and not isinstance(v, bool) and 0 <= v <= 20, "policy.shield_escape", v,
+              "an integer in [0, 20] (control steps of escape checked; 0: none)")
+        number("control_period", lambda v: 0 <= v <= 10, "a time in s in [0, 10] (1 / the dataset's fps)")
         check(isinstance(self.action_nvec, list) and all(isinstance(k, int) and k >= 2 for k in self.action_nvec),
               "policy.action_nvec", self.action_nvec, "a list of class counts >= 2 (e.g. [11]*6 + [2])")
         check(isinstance(self.command_deltas, list) and all(isinstance(x, int | float) for x in self.command_deltas),
@@ -361,9 +372,13 @@ class TXLConfig(PreTrainedConfig):
             out.append(f"shield needs policy.kinematics=true and an obstacle set with fields x, y, z and r, or "
                        f"policy.shield_radius > 0 (kinematics={self.kinematics}, set_inputs={self.set_inputs}, "
                        f"set_fields={self.set_fields}, shield_radius={self.shield_radius})")
-        if self.shield_lookahead > 0 and not {"vx", "vy", "vz"} <= fields:
-            out.append(f"shield_lookahead={self.shield_lookahead} needs an obstacle set with fields vx, vy, vz "
-                       f"(set_fields={self.set_fields})")
+        for name in ("shield_lookahead", "shield_escape"):
+            if getattr(self, name) > 0 and not {"vx", "vy", "vz"} <= fields:
+                out.append(f"{name}={getattr(self, name)} needs an obstacle set with fields vx, vy, vz "
+                           f"(set_fields={self.set_fields})")
+        if self.shield_escape > 0 and not self.control_period > 0:
+            out.append(f"shield_escape={self.shield_escape} needs control_period > 0, the dataset's s per command "
+                       f"(got {self.control_period}; armdata pretrain fills it)")
         joints = self.action_nvec[:-1]
         if self.action_nvec and (len(joints) != 6 or len(set(joints)) != 1 or len(self.command_deltas) != joints[0]):
             out.append(f"shield needs 6 joint heads of K bins and command_deltas of K values (action_nvec "

@@ -550,6 +550,7 @@ def pretrain(cfg: PretrainConfig) -> list[dict]:
                           f"classes {ref.nvec} (or leave it empty)")
     pcfg.action_nvec = ref.nvec
     pcfg.command_deltas = [float(x) for x in ref.codec.deltas]
+    pcfg.control_period = 1.0 / ref.fps
     index = set_index_from_names(pcfg.set_inputs, ref.state_names)
     if pcfg.set_index and pcfg.set_index != index:
         raise ConfigError(f"policy.set_index={pcfg.set_index!r} is invalid: allowed the dataset's {index} for "

@@ -336,6 +336,7 @@ def test_a_trained_folder_acts_with_the_shield_from_the_command_line(path_planni
     old = copy_folder(path_planning_policy, tmp_path / "old")
     cfg = json.loads((old / "config.json").read_text())
     assert cfg["command_deltas"] == pytest.approx(DELTAS)  # armdata pretrain fills them
+    assert cfg["control_period"] == pytest.approx(0.1)  # and this: 1 / the dataset's fps (10)
     assert cfg["shield"] is True and cfg["shield_unstick"] is True  # the PathPlanning recipe acts with it
     for k in ("command_deltas", "mirror", "mirror_signs", "mirror_joint_signs"):  # as a folder saved before them
         cfg.pop(k)

@@ -104,13 +104,18 @@ def test_the_obstacle_radius_and_the_velocities_are_required_and_named():
         tiny_policy_config(state_dim=len(NAMES), **{**MOVING, "shield_radius": -0.1})
     with pytest.raises(ConfigError, match="shield_lookahead"):
         tiny_policy_config(state_dim=len(NAMES), **{**MOVING, "shield_lookahead": 5.0})
+
+
+@pytest.mark.parametrize("field, value", [("shield_lookahead", 0.2), ("shield_escape", 3)])
+def test_the_moving_obstacle_checks_need_velocities_and_say_so(field, value):
     still = [f"obstacle{k}.{a}" for k in range(3) for a in "xyz"]
     names = NAMES[:9] + still
-    with pytest.raises(ConfigError, match="vx, vy, vz"):
+    with pytest.raises(ConfigError, match=f"{field}={value} needs an obstacle set with fields vx, vy, vz"):
         TXLPolicy(tiny_policy_config(
             state_dim=len(names), **{**MOVING, "set_index": set_index_from_names(["obstacle"], names),
-                                     "set_fields": ["x", "y", "z"], "state_range": RANGE[:18],
-                                     "shield_lookahead": 0.2}))
+                                     "set_fields": ["x", "y", "z"], "state_range": RANGE[:18], field: value,
+                                     "control_period": 0.1}))
+
 
 def test_a_set_without_velocities_has_none_and_one_with_them_reads_them_in_m_per_s():
     assert TXLPolicy(still_config()).model.sets.velocities(torch.rand(2, len(STILL_NAMES))) is None
