@@ -367,18 +367,28 @@ class CollisionShield:
             centres, radii, v = centres[:, keep], radii[:, keep], None if v is None else v[:, keep]
         return centres, radii, v
 
-    def escape_room(self, targets: Tensor, states: Tensor, cfg: TXLConfig) -> Tensor:
+    def escape_spheres(self, states: Tensor, cfg: TXLConfig) -> tuple[Tensor, Tensor]:
+        """The obstacles at each escape step's times: centres (B, n, T N, 3) m and radii (B, n, T N) m."""
+        centres, radii, v = self.spheres(states, cfg)  # (B, N, 3), (B, N), (B, N, 3) m/s
+        B, N = centres.shape[:2]
+        n, T = len(self.escape_steps), len(self.times)
+        ahead = (centres.unsqueeze(-3) + self.escape_times[:, None, None] * v.unsqueeze(-3)).view(B, n, T * N, 3)
+        return ahead, radii.unsqueeze(-2).expand(B, n * T, N).reshape(B, n, T * N)
+
+    def holding_room(self, targets: Tensor, ahead: Tensor, radii: Tensor) -> Tensor:
+        """Candidate joint targets (B, P, 6) held still -> their smallest room (B, P) m over every escape step."""
+        B, P = targets.shape[:2]
+        return self.capsules(targets, ahead.view(B, 1, -1, 3).expand(-1, P, -1, -1),
+                             radii.view(B, 1, -1).expand(-1, P, -1))
+
+    def escape_room(self, targets: Tensor, states: Tensor, cfg: TXLConfig, hold: Tensor | None = None) -> Tensor:
         """Candidate joint targets (B, P, 6) -> their escape room (B, P) m: over the escape motions, the largest of
         the smallest room along the motion, each of its n steps checked against the obstacles at that step's times
-        (m control periods after the command, plus the lookahead's). Holding still is checked first; a candidate
-        that keeps the margin holding is not checked further (its room is holding's)."""
-        B, P = targets.shape[:2]
-        centres, radii, v = self.spheres(states, cfg)  # (B, N, 3), (B, N), (B, N, 3) m/s
-        n, T, N = len(self.escape_steps), len(self.times), centres.size(-2)
-        ahead = (centres.unsqueeze(-3) + self.escape_times[:, None, None] * v.unsqueeze(-3)).view(B, n, T * N, 3)
-        radii = radii.unsqueeze(-2).expand(B, n * T, N).reshape(B, n, T * N)
-        hold = self.capsules(targets, ahead.view(B, 1, -1, 3).expand(-1, P, -1, -1),
-                             radii.view(B, 1, -1).expand(-1, P, -1))  # (B, P): every step's times at once
+        (m control periods after the command, plus the lookahead's). Holding still is checked first (or given:
+        `holding_room`); a candidate that keeps the margin holding is not checked further (its room is holding's)."""
+        ahead, radii = self.escape_spheres(states, cfg)
+        if hold is None:
+            hold = self.holding_room(targets, ahead, radii)  # (B, P)
         lane, cand = torch.nonzero(hold < cfg.shield_margin, as_tuple=True)  # (R,) each: not escaped by holding
         if not len(lane):
             return hold
@@ -392,18 +402,89 @@ class CollisionShield:
         out[lane, cand] = torch.maximum(hold[lane, cand], room.amin(-1).amax(-1))
         return out
 
-    def escaped(self, lane: int, states: Tensor, nxt: Tensor, order: Tensor, cfg: TXLConfig) -> Tensor:
+    def first_escape(self, lane: int, states: Tensor, nxt: Tensor, order: Tensor, cfg: TXLConfig
+                     ) -> tuple[int | None, Tensor]:
         """Lane's candidates `order` (R,) (indices into nxt (B, M', 6), most wanted first, all keeping the margin
-        now) -> the first with an escape, checked a few at a time; else the one with the most escape room."""
-        rooms = []
-        for i in range(0, len(order), 16):
-            part = order[i:i + 16]
-            room = self.escape_room(nxt[lane:lane + 1, part], states[lane:lane + 1], cfg)[0]  # (r,)
+        now) -> (the first with an escape or None, the escape rooms checked (R,); past the first, holding's). Holding
+        is checked for all at once; the escape motions only for those before the first that holding escapes, four
+        at a time."""
+        state = states[lane:lane + 1]
+        hold = self.holding_room(nxt[lane:lane + 1, order], *self.escape_spheres(state, cfg))[0]  # (R,)
+        held = torch.nonzero(hold >= cfg.shield_margin).flatten()
+        first = int(held[0]) if len(held) else len(order)
+        rooms = hold.clone()
+        for i in range(0, first, 4):
+            j = min(i + 4, first)
+            room = self.escape_room(nxt[lane:lane + 1, order[i:j]], state, cfg, hold[None, i:j])[0]  # (j - i,)
             good = torch.nonzero(room >= cfg.shield_margin).flatten()
             if len(good):
-                return part[good[0]]
-            rooms.append(room)
-        return order[torch.cat(rooms).argmax()]
+                return int(order[i + int(good[0])]), rooms
+            rooms[i:j] = room
+        return (int(order[first]) if first < len(order) else None), rooms
+
+    def escaped(self, lane: int, states: Tensor, nxt: Tensor, order: Tensor, cfg: TXLConfig) -> int:
+        """The first of `order` with an escape (`first_escape`); else the one with the most escape room."""
+        pick, rooms = self.first_escape(lane, states, nxt, order, cfg)
+        return pick if pick is not None else int(order[rooms.argmax()])
+
+    def checked(self, nxt: Tensor, idx: Tensor, centres: Tensor, radii: Tensor, revisits) -> tuple[Tensor, Tensor]:
+        """One lane's candidates idx (c,) of nxt (1, M', 6) -> their room (c,) m now and whether they are fresh (c,)."""
+        sub = nxt[:, idx]  # (1, c, 6)
+        T6 = self.model.kin.transforms(sub)
+        c = len(idx)
+        room = self.capsules(sub, centres.unsqueeze(1).expand(-1, c, -1, -1), radii.unsqueeze(1).expand(-1, c, -1),
+                             T6)[0]
+        return room, ~revisits(sub, T6[-1])[0]
+
+    def quick_pick(self, states: Tensor, nxt: Tensor, score: Tensor, M: int, centres: Tensor, radii: Tensor,
+                   revisits, cfg: TXLConfig) -> tuple[int | None, tuple[Tensor, Tensor] | None]:
+        """One lane: what the full search picks, found by checking the k^6 (the first M of nxt (1, M', 6)) likeliest
+        first, 64 at a time: the first that keeps the margin and is fresh (with shield_escape, the first of those
+        the arm can escape after; past ESCAPE_CHECKS of them, the escape motions, then the most escape room).
+        -> (the pick, None), or where the k^6 do not settle it, (None, every candidate's room and freshness (1, M')
+        each) for the full search."""
+        margin, escape, n = cfg.shield_margin, cfg.shield_escape > 0, nxt.size(1)
+        order = torch.argsort(-score[0, :M], stable=True)  # (M,) likeliest first, ties by index
+        room_all = torch.empty(n, dtype=nxt.dtype, device=nxt.device)
+        fresh_all = torch.empty(n, dtype=torch.bool, device=nxt.device)
+        seen, rooms = [], []
+        for i in range(0, M, 64):
+            idx = order[i:i + 64]
+            room, fresh = self.checked(nxt, idx, centres, radii, revisits)
+            room_all[idx], fresh_all[idx] = room, fresh
+            good = idx[(room >= margin) & fresh]
+            if not escape:
+                if len(good):
+                    return int(good[0]), None
+                continue
+            good = good[:ESCAPE_CHECKS - sum(len(x) for x in seen)]
+            if len(good):
+                pick, r = self.first_escape(0, states, nxt, good, cfg)
+                if pick is not None:
+                    return pick, None
+                seen.append(good)
+                rooms.append(r)
+            if sum(len(x) for x in seen) >= ESCAPE_CHECKS:
+                flees = self.ok_flees(nxt, score, centres, radii, revisits, cfg)
+                pick, r = self.first_escape(0, states, nxt, flees, cfg)
+                if pick is not None:
+                    return pick, None
+                every = torch.cat([*seen, flees])
+                return int(every[torch.cat([*rooms, r]).argmax()]), None
+        rest = torch.arange(M, n, device=nxt.device)
+        room_all[rest], fresh_all[rest] = self.checked(nxt, rest, centres, radii, revisits)
+        return None, (room_all[None], fresh_all[None])
+
+    def ok_flees(self, nxt: Tensor, score: Tensor, centres: Tensor, radii: Tensor, revisits, cfg: TXLConfig) -> Tensor:
+        """One lane: the escape-motion candidates (the last E of nxt (1, M', 6)) that keep the margin, fresh ones
+        first, then likeliest first (their place in the escape check's order)."""
+        n, E = nxt.size(1), len(self.flees)
+        idx = torch.arange(n - E, n, device=nxt.device)
+        room, fresh = self.checked(nxt, idx, centres, radii, revisits)
+        ok = room >= cfg.shield_margin
+        idx, fresh, sc = idx[ok], fresh[ok], score[0, idx[ok]]
+        return idx[torch.argsort(torch.where(fresh, 0, 1) * (sc.max() - sc.min() + 1) - sc, stable=True)] \
+            if len(idx) else idx
 
     def targets_after(self, q: Tensor, bins: Tensor) -> Tensor:
         """Joint targets q (..., 6) rad and joint bins (..., 6) -> the next joint targets, clipped to the joints'
@@ -453,11 +534,19 @@ class CollisionShield:
         score = lp.gather(-1, bins.transpose(1, 2)).sum(1)  # (B, M')
         nxt = self.targets_after(q.unsqueeze(1), bins)  # (B, M', 6)
         n = bins.size(1)
-        T_nxt = model.kin.transforms(nxt)
-        room = self.capsules(nxt, centres.unsqueeze(1).expand(-1, n, -1, -1),
-                             radii.unsqueeze(1).expand(-1, n, -1), T_nxt)  # (B, M + S) m
+        checked = None
+        if B == 1:  # one lane: the k^6 likeliest first, until they settle what the full search would pick
+            pick, checked = self.quick_pick(states, nxt, score, M, centres, radii, revisits, cfg)
+            if pick is not None:
+                return torch.cat([bins[:, pick], greedy[:, 6:]], dim=-1)
+        if checked is None:
+            T_nxt = model.kin.transforms(nxt)
+            room = self.capsules(nxt, centres.unsqueeze(1).expand(-1, n, -1, -1),
+                                 radii.unsqueeze(1).expand(-1, n, -1), T_nxt)  # (B, M') m
+            fresh = ~revisits(nxt, T_nxt[-1])  # (B, M')
+        else:
+            room, fresh = checked
         ok = room >= margin
-        fresh = ~revisits(nxt, T_nxt[-1])  # (B, M + S)
         top = torch.arange(n, device=dev) < M
         tiers = torch.stack([ok & fresh & top, ok & fresh & ~top, ok & top], 1)  # (B, 3, M + S)
         first = tiers.any(-1).float().argmax(-1)  # (B,) the first tier with a candidate

@@ -141,3 +141,30 @@ def test_the_escape_motions_are_candidates_when_the_policy_wants_to_hold():
     moved = chosen != 5
     assert moved.sum() >= 2 and set(chosen[moved]) <= {0, 10}, chosen
     assert _escape_room_plainly(policy, _next(Q, chosen), centre, v) >= policy.config.shield_margin
+
+
+@pytest.mark.parametrize("escape", [0, 3])
+def test_one_lane_chooses_as_the_full_search_over_many_lanes(escape):
+    """A single lane takes a shortcut (the k^6 checked likeliest first, a chunk at a time, until they settle the
+    choice); several lanes run the full search. Both pick the same command, lane by lane, over scenes where the
+    shield steps in: an obstacle at four speeds and three distances coming at the greedy target, the policy's
+    scores perturbed in each."""
+    policy = _policy(shield_lookahead=0.2, shield_escape=escape, control_period=PERIOD, shield_unstick=True,
+                     shield_fresh=0.01)
+    g = torch.Generator().manual_seed(0)
+    states, logits = [], []
+    for speed in (0.15, 0.3, 0.45, 0.6):
+        for back in (0.0, 0.03, 0.06):
+            _, centre, v = _approaching(speed)
+            states.append(_state(Q, [(*(centre - back * v / np.linalg.norm(v)), *v)]))
+            logits.append(_logits() + 0.5 * torch.randn(1, 6 * 11 + 2, generator=g))
+    states, logits = torch.cat(states), torch.cat(logits)
+    policy.collision_shield.reset()
+    together = policy.collision_shield(states, logits, policy.config)
+    alone = []
+    for b in range(len(states)):
+        policy.collision_shield.reset()
+        alone.append(policy.collision_shield(states[b:b + 1], logits[b:b + 1], policy.config))
+    greedy = argmax_commands(logits, policy.config.action_nvec)
+    assert (together != greedy).any(-1).sum() >= 6  # the shield stepped in on half the lanes or more
+    assert torch.equal(torch.cat(alone), together)
