@@ -288,6 +288,8 @@ class CollisionShield:
     too (after the 6 K). A greedy command that cannot be escaped is replaced before no command can avoid the
     obstacle, not after. Where no candidate has an escape, the shield takes, of those that keep the margin now, the
     one with the most escape room (the ESCAPE_CHECKS most likely and the escape motions are checked).
+    With one lane the search checks the k^6 likeliest first until they settle the choice (`quick_pick`): the same
+    command as the full search over every candidate, which several lanes take.
     Joint targets are clipped to the joints' ranges, as the env clips them, so a command past a limit is checked
     (and counted as a revisit) where it really leaves the arm. The gripper keeps its greedy bin. The check is the
     policy's own: `kinematics.ArmCapsules` at the next joint targets against the obstacle spheres of its state."""
