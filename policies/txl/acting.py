@@ -35,6 +35,14 @@ SHIELD_STEP = 0.05  # s between the times at which the shield checks moving obst
 ESCAPE_CHECKS = 48  # policy.shield_escape: candidates (most likely first) checked for an escape before the fallback
 
 
+def by_rank_then_score(idx: Tensor, rank: Tensor, score: Tensor) -> Tensor:
+    """Candidate indices idx (R,) with their rank (R,) and score (R,) -> idx by rank, then the highest score first
+    (ties keep their order)."""
+    if not len(idx):
+        return idx
+    return idx[torch.argsort(rank * (score.max() - score.min() + 1) - score, stable=True)]
+
+
 def no_grad(fn):
     """`torch.no_grad()` as a decorator, without its cost (a context object, two grad-mode switches: a few us) when
     grad mode is already off, as it is inside select_action: these run on every decision."""
@@ -345,21 +353,10 @@ class CollisionShield:
         self.escape_times = (steps[:, None] * cfg.control_period + self.times).flatten()  # (n T,) s after the command
         self.key = key
 
-    def obstacles(self, states: Tensor, cfg: TXLConfig) -> tuple[Tensor, Tensor]:
-        """The spheres to keep clear of: centres (B, N', 3) m and radii (B, N') m (0: an empty slot). The state's
-        obstacles, of radius shield_radius where the set has no r (an element at the origin is an empty slot), and
-        with shield_lookahead each also where its velocity takes it at most SHIELD_STEP s apart, up to that far ahead."""
-        centres, radii, v = self.spheres(states, cfg)  # (B, N, 3), (B, N), (B, N, 3)
-        if cfg.shield_lookahead > 0:
-            T = len(self.times)
-            ahead = centres.unsqueeze(-3) + self.times[:, None, None] * v.unsqueeze(-3)  # (B, T, N, 3)
-            centres = ahead.flatten(-3, -2)  # (B, T N, 3)
-            radii = radii.unsqueeze(-2).expand(*radii.shape[:-1], T, radii.size(-1)).flatten(-2)  # (B, T N)
-        return centres, radii
-
     def spheres(self, states: Tensor, cfg: TXLConfig) -> tuple[Tensor, Tensor, Tensor | None]:
         """The state's obstacles now: centres (B, N, 3) m, radii (B, N) m (0: an empty slot) and velocities (B, N, 3)
-        m/s (None for a set without them). One lane keeps only its obstacles: the checks skip its empty slots."""
+        m/s (None for a set without them), of radius shield_radius where the set has no r (an element at the origin
+        is an empty slot). One lane keeps only its obstacles: the checks skip its empty slots."""
         centres, radii = self.model.sets.spheres(states)  # (B, N, 3), (B, N) or None
         if radii is None:
             radii = (centres.abs().amax(-1) > 1e-4).to(centres.dtype) * cfg.shield_radius
@@ -369,13 +366,25 @@ class CollisionShield:
             centres, radii, v = centres[:, keep], radii[:, keep], None if v is None else v[:, keep]
         return centres, radii, v
 
-    def escape_spheres(self, states: Tensor, cfg: TXLConfig) -> tuple[Tensor, Tensor]:
+    @staticmethod
+    def at_times(spheres: tuple[Tensor, Tensor, Tensor | None], times: Tensor) -> tuple[Tensor, Tensor]:
+        """`spheres`' obstacles where their velocities take them at times (T,) s: centres (B, T N, 3) m and radii
+        (B, T N) m."""
+        centres, radii, v = spheres
+        ahead = centres.unsqueeze(-3) + times[:, None, None] * v.unsqueeze(-3)  # (B, T, N, 3)
+        B, N = radii.shape
+        return ahead.flatten(-3, -2), radii.unsqueeze(-2).expand(B, len(times), N).flatten(-2)
+
+    def obstacles(self, spheres: tuple[Tensor, Tensor, Tensor | None], cfg: TXLConfig) -> tuple[Tensor, Tensor]:
+        """The spheres to keep clear of now: centres (B, N', 3) m and radii (B, N') m, `spheres` where they are and,
+        with shield_lookahead, also where their velocities take them at most SHIELD_STEP s apart, up to that far."""
+        return self.at_times(spheres, self.times) if cfg.shield_lookahead > 0 else spheres[:2]
+
+    def escape_spheres(self, spheres: tuple[Tensor, Tensor, Tensor | None]) -> tuple[Tensor, Tensor]:
         """The obstacles at each escape step's times: centres (B, n, T N, 3) m and radii (B, n, T N) m."""
-        centres, radii, v = self.spheres(states, cfg)  # (B, N, 3), (B, N), (B, N, 3) m/s
-        B, N = centres.shape[:2]
-        n, T = len(self.escape_steps), len(self.times)
-        ahead = (centres.unsqueeze(-3) + self.escape_times[:, None, None] * v.unsqueeze(-3)).view(B, n, T * N, 3)
-        return ahead, radii.unsqueeze(-2).expand(B, n * T, N).reshape(B, n, T * N)
+        ahead, radii = self.at_times(spheres, self.escape_times)  # (B, n T N, 3), (B, n T N)
+        B, n = ahead.size(0), len(self.escape_steps)
+        return ahead.view(B, n, -1, 3), radii.view(B, n, -1)
 
     def holding_room(self, targets: Tensor, ahead: Tensor, radii: Tensor) -> Tensor:
         """Candidate joint targets (B, P, 6) held still -> their smallest room (B, P) m over every escape step."""
@@ -383,15 +392,17 @@ class CollisionShield:
         return self.capsules(targets, ahead.view(B, 1, -1, 3).expand(-1, P, -1, -1),
                              radii.view(B, 1, -1).expand(-1, P, -1))
 
-    def escape_room(self, targets: Tensor, states: Tensor, cfg: TXLConfig, hold: Tensor | None = None) -> Tensor:
+    def escape_room(self, targets: Tensor, escape: tuple[Tensor, Tensor], margin: float,
+                    hold: Tensor | None = None) -> Tensor:
         """Candidate joint targets (B, P, 6) -> their escape room (B, P) m: over the escape motions, the largest of
         the smallest room along the motion, each of its n steps checked against the obstacles at that step's times
-        (m control periods after the command, plus the lookahead's). Holding still is checked first (or given:
-        `holding_room`); a candidate that keeps the margin holding is not checked further (its room is holding's)."""
-        ahead, radii = self.escape_spheres(states, cfg)
+        (m control periods after the command, plus the lookahead's; `escape_spheres`). Holding still is checked
+        first (or given: `holding_room`); a candidate that keeps the margin holding is not checked further (its
+        room is holding's)."""
+        ahead, radii = escape
         if hold is None:
             hold = self.holding_room(targets, ahead, radii)  # (B, P)
-        lane, cand = torch.nonzero(hold < cfg.shield_margin, as_tuple=True)  # (R,) each: not escaped by holding
+        lane, cand = torch.nonzero(hold < margin, as_tuple=True)  # (R,) each: not escaped by holding
         if not len(lane):
             return hold
         E = len(self.flees)
@@ -404,89 +415,90 @@ class CollisionShield:
         out[lane, cand] = torch.maximum(hold[lane, cand], room.amin(-1).amax(-1))
         return out
 
-    def first_escape(self, lane: int, states: Tensor, nxt: Tensor, order: Tensor, cfg: TXLConfig
+    def first_escape(self, lane: int, escape: tuple[Tensor, Tensor], nxt: Tensor, order: Tensor, margin: float
                      ) -> tuple[int | None, Tensor]:
         """Lane's candidates `order` (R,) (indices into nxt (B, M', 6), most wanted first, all keeping the margin
         now) -> (the first with an escape or None, the escape rooms checked (R,); past the first, holding's). Holding
         is checked for all at once; the escape motions only for those before the first that holding escapes, four
         at a time."""
-        state = states[lane:lane + 1]
-        hold = self.holding_room(nxt[lane:lane + 1, order], *self.escape_spheres(state, cfg))[0]  # (R,)
-        held = torch.nonzero(hold >= cfg.shield_margin).flatten()
+        mine = (escape[0][lane:lane + 1], escape[1][lane:lane + 1])
+        hold = self.holding_room(nxt[lane:lane + 1, order], *mine)[0]  # (R,)
+        held = torch.nonzero(hold >= margin).flatten()
         first = int(held[0]) if len(held) else len(order)
         rooms = hold.clone()
         for i in range(0, first, 4):
             j = min(i + 4, first)
-            room = self.escape_room(nxt[lane:lane + 1, order[i:j]], state, cfg, hold[None, i:j])[0]  # (j - i,)
-            good = torch.nonzero(room >= cfg.shield_margin).flatten()
+            room = self.escape_room(nxt[lane:lane + 1, order[i:j]], mine, margin, hold[None, i:j])[0]  # (j - i,)
+            good = torch.nonzero(room >= margin).flatten()
             if len(good):
                 return int(order[i + int(good[0])]), rooms
             rooms[i:j] = room
         return (int(order[first]) if first < len(order) else None), rooms
 
-    def escaped(self, lane: int, states: Tensor, nxt: Tensor, order: Tensor, cfg: TXLConfig) -> int:
+    def escaped(self, lane: int, escape: tuple[Tensor, Tensor], nxt: Tensor, order: Tensor, margin: float) -> int:
         """The first of `order` with an escape (`first_escape`); else the one with the most escape room."""
-        pick, rooms = self.first_escape(lane, states, nxt, order, cfg)
+        pick, rooms = self.first_escape(lane, escape, nxt, order, margin)
         return pick if pick is not None else int(order[rooms.argmax()])
 
-    def checked(self, nxt: Tensor, idx: Tensor, centres: Tensor, radii: Tensor, revisits) -> tuple[Tensor, Tensor]:
-        """One lane's candidates idx (c,) of nxt (1, M', 6) -> their room (c,) m now and whether they are fresh (c,)."""
-        sub = nxt[:, idx]  # (1, c, 6)
+    def checked(self, nxt: Tensor, centres: Tensor, radii: Tensor, revisits, idx: Tensor | None = None
+                ) -> tuple[Tensor, Tensor]:
+        """Candidates idx (c,) of nxt (B, M', 6) (all without idx) -> their room (B, c) m now against the obstacles
+        (B, N', 3), (B, N') and whether they are fresh (B, c)."""
+        sub = nxt if idx is None else nxt[:, idx]  # (B, c, 6)
         T6 = self.model.kin.transforms(sub)
-        c = len(idx)
+        c = sub.size(1)
         room = self.capsules(sub, centres.unsqueeze(1).expand(-1, c, -1, -1), radii.unsqueeze(1).expand(-1, c, -1),
-                             T6)[0]
-        return room, ~revisits(sub, T6[-1])[0]
+                             T6)
+        return room, ~revisits(sub, T6[-1])
 
-    def quick_pick(self, states: Tensor, nxt: Tensor, score: Tensor, M: int, centres: Tensor, radii: Tensor,
-                   revisits, cfg: TXLConfig) -> tuple[int | None, tuple[Tensor, Tensor] | None]:
+    def quick_pick(self, escape: tuple[Tensor, Tensor] | None, nxt: Tensor, score: Tensor, M: int, centres: Tensor,
+                   radii: Tensor, revisits, margin: float) -> tuple[int | None, tuple[Tensor, Tensor] | None]:
         """One lane: what the full search picks, found by checking the k^6 (the first M of nxt (1, M', 6)) likeliest
         first, 64 at a time: the first that keeps the margin and is fresh (with shield_escape, the first of those
         the arm can escape after; past ESCAPE_CHECKS of them, the escape motions, then the most escape room).
         -> (the pick, None), or where the k^6 do not settle it, (None, every candidate's room and freshness (1, M')
         each) for the full search."""
-        margin, escape, n = cfg.shield_margin, cfg.shield_escape > 0, nxt.size(1)
+        n = nxt.size(1)
         order = torch.argsort(-score[0, :M], stable=True)  # (M,) likeliest first, ties by index
         room_all = torch.empty(n, dtype=nxt.dtype, device=nxt.device)
         fresh_all = torch.empty(n, dtype=torch.bool, device=nxt.device)
-        seen, rooms = [], []
+        seen, rooms, count = [], [], 0
         for i in range(0, M, 64):
             idx = order[i:i + 64]
-            room, fresh = self.checked(nxt, idx, centres, radii, revisits)
+            room, fresh = (x[0] for x in self.checked(nxt, centres, radii, revisits, idx))
             room_all[idx], fresh_all[idx] = room, fresh
             good = idx[(room >= margin) & fresh]
-            if not escape:
+            if escape is None:
                 if len(good):
                     return int(good[0]), None
                 continue
-            good = good[:ESCAPE_CHECKS - sum(len(x) for x in seen)]
+            good = good[:ESCAPE_CHECKS - count]
             if len(good):
-                pick, r = self.first_escape(0, states, nxt, good, cfg)
+                pick, r = self.first_escape(0, escape, nxt, good, margin)
                 if pick is not None:
                     return pick, None
                 seen.append(good)
                 rooms.append(r)
-            if sum(len(x) for x in seen) >= ESCAPE_CHECKS:
-                flees = self.ok_flees(nxt, score, centres, radii, revisits, cfg)
-                pick, r = self.first_escape(0, states, nxt, flees, cfg)
+                count += len(good)
+            if count >= ESCAPE_CHECKS:
+                flees = self.ok_flees(nxt, score, centres, radii, revisits, margin)
+                pick, r = self.first_escape(0, escape, nxt, flees, margin)
                 if pick is not None:
                     return pick, None
                 every = torch.cat([*seen, flees])
                 return int(every[torch.cat([*rooms, r]).argmax()]), None
         rest = torch.arange(M, n, device=nxt.device)
-        room_all[rest], fresh_all[rest] = self.checked(nxt, rest, centres, radii, revisits)
+        room_all[rest], fresh_all[rest] = (x[0] for x in self.checked(nxt, centres, radii, revisits, rest))
         return None, (room_all[None], fresh_all[None])
 
-    def ok_flees(self, nxt: Tensor, score: Tensor, centres: Tensor, radii: Tensor, revisits, cfg: TXLConfig) -> Tensor:
+    def ok_flees(self, nxt: Tensor, score: Tensor, centres: Tensor, radii: Tensor, revisits, margin: float) -> Tensor:
         """One lane: the escape-motion candidates (the last E of nxt (1, M', 6)) that keep the margin, fresh ones
         first, then likeliest first (their place in the escape check's order)."""
         n, E = nxt.size(1), len(self.flees)
         idx = torch.arange(n - E, n, device=nxt.device)
-        room, fresh = self.checked(nxt, idx, centres, radii, revisits)
-        ok = room >= cfg.shield_margin
-        idx, fresh, sc = idx[ok], fresh[ok], score[0, idx[ok]]
-        return idx[torch.argsort(torch.where(fresh, 0, 1) * (sc.max() - sc.min() + 1) - sc, stable=True)] \
-            if len(idx) else idx
+        room, fresh = (x[0] for x in self.checked(nxt, centres, radii, revisits, idx))
+        ok = room >= margin
+        return by_rank_then_score(idx[ok], torch.where(fresh[ok], 0, 1), score[0, idx[ok]])
 
     def targets_after(self, q: Tensor, bins: Tensor) -> Tensor:
         """Joint targets q (..., 6) rad and joint bins (..., 6) -> the next joint targets, clipped to the joints'
@@ -512,15 +524,16 @@ class CollisionShield:
                 back |= (near < cfg.shield_fresh).any(-1)
             return back
 
-        centres, radii = self.obstacles(states, cfg)  # (B, N', 3), (B, N')
+        now = self.spheres(states, cfg)
+        centres, radii = self.obstacles(now, cfg)  # (B, N', 3), (B, N')
+        escape = self.escape_spheres(now) if cfg.shield_escape > 0 else None  # built once a decision
         then = self.targets_after(q, greedy[:, :6])  # (B, 6)
         T_then = model.kin.transforms(then)  # posed once, for the capsules and the TCP
         passes = self.capsules(then, centres, radii, T_then) >= margin  # (B,)
         if unstick:  # going back to a recent target (holding still included) is a stall
             passes &= ~revisits(then.unsqueeze(1), T_then[-1].unsqueeze(1))[:, 0]
-        escape = cfg.shield_escape > 0
-        if escape and bool(passes.any()):
-            passes &= self.escape_room(then.unsqueeze(1), states, cfg)[:, 0] >= margin
+        if escape is not None and bool(passes.any()):
+            passes &= self.escape_room(then.unsqueeze(1), escape, margin)[:, 0] >= margin
         if bool(passes.all()):
             return greedy  # the usual case: one check, not k^6 + 6 K
         lp = torch.log_softmax(logits[:, :6 * K].view(B, 6, K), -1)  # (B, 6, K)
@@ -530,7 +543,7 @@ class CollisionShield:
         joint = torch.arange(6, device=dev)
         M = len(self.combos)
         moves = [top_bin[:, joint, self.combos], self.singles.expand(B, -1, -1)]
-        if escape:
+        if escape is not None:
             moves.append(self.flees.expand(B, -1, -1))
         bins = torch.cat(moves, 1)  # (B, M', 6): M' = M + S [+ E]
         score = lp.gather(-1, bins.transpose(1, 2)).sum(1)  # (B, M')
@@ -538,33 +551,26 @@ class CollisionShield:
         n = bins.size(1)
         checked = None
         if B == 1:  # one lane: the k^6 likeliest first, until they settle what the full search would pick
-            pick, checked = self.quick_pick(states, nxt, score, M, centres, radii, revisits, cfg)
+            pick, checked = self.quick_pick(escape, nxt, score, M, centres, radii, revisits, margin)
             if pick is not None:
                 return torch.cat([bins[:, pick], greedy[:, 6:]], dim=-1)
-        if checked is None:
-            T_nxt = model.kin.transforms(nxt)
-            room = self.capsules(nxt, centres.unsqueeze(1).expand(-1, n, -1, -1),
-                                 radii.unsqueeze(1).expand(-1, n, -1), T_nxt)  # (B, M') m
-            fresh = ~revisits(nxt, T_nxt[-1])  # (B, M')
-        else:
-            room, fresh = checked
+        room, fresh = checked if checked is not None else self.checked(nxt, centres, radii, revisits)  # (B, M')
         ok = room >= margin
         top = torch.arange(n, device=dev) < M
         tiers = torch.stack([ok & fresh & top, ok & fresh & ~top, ok & top], 1)  # (B, 3, M + S)
         first = tiers.any(-1).float().argmax(-1)  # (B,) the first tier with a candidate
         pick = tiers[torch.arange(B), first]  # (B, M + S)
         best = torch.where(pick.any(-1), torch.where(pick, score, -torch.inf).argmax(-1),
-                           torch.where(top | escape, room, -torch.inf).argmax(-1))
-        if escape:  # of those that keep the margin now, in the tiers' order, the first the arm can escape after
+                           torch.where(top | (escape is not None), room, -torch.inf).argmax(-1))
+        if escape is not None:  # of those keeping the margin now, in the tiers' order, the first with an escape
             rank = torch.where(tiers.any(1), tiers.float().argmax(1), len(tiers[0]))  # (B, M') its tier
             flee = torch.arange(n, device=dev) >= n - len(self.flees)
             best = best.clone()
             for b in torch.nonzero(~passes & ok.any(-1)).flatten().tolist():
                 cand = torch.nonzero(ok[b]).flatten()
-                order = cand[torch.argsort(rank[b, cand] * (score[b, cand].max() - score[b, cand].min() + 1)
-                                           - score[b, cand], stable=True)]
+                order = by_rank_then_score(cand, rank[b, cand], score[b, cand])
                 order = torch.cat([order[~flee[order]][:ESCAPE_CHECKS], order[flee[order]]])
-                best[b] = self.escaped(b, states, nxt, order, cfg)
+                best[b] = self.escaped(b, escape, nxt, order, margin)
         # a lane whose greedy command passed keeps it
         chosen = torch.where(passes[:, None], greedy[:, :6], bins[torch.arange(B), best])  # (B, 6)
         return torch.cat([chosen, greedy[:, 6:]], dim=-1)

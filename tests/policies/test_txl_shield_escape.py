@@ -70,9 +70,11 @@ def test_escape_room_is_the_best_steady_motion_of_the_documented_set(speed):
     policy = _escaping(shield_lookahead=0.1)
     state = _state(Q, [(*centre, *v)])
     q1 = _next(Q, greedy[0, :6].numpy())
-    policy.collision_shield.tools(state, policy.config)
-    got = float(policy.collision_shield.escape_room(torch.tensor(q1, dtype=torch.float32)[None, None], state,
-                                                    policy.config)[0, 0])
+    shield = policy.collision_shield
+    shield.tools(state, policy.config)
+    escape = shield.escape_spheres(shield.spheres(state, policy.config))
+    got = float(shield.escape_room(torch.tensor(q1, dtype=torch.float32)[None, None], escape,
+                                   policy.config.shield_margin)[0, 0])
     want = _escape_room_plainly(policy, q1, centre, v)
     if want >= policy.config.shield_margin:  # escaped: the room of the first motion that escapes may be returned
         assert got >= policy.config.shield_margin
