@@ -38,8 +38,11 @@ methods:
      label: "TXL + DQN (fine-tuned, alone)"}  # 6,016 env steps
   - {target: pretrained/finetuned/path_planning, tasks: [path_planning], name: txl_dqn_path_planning, family: txl,
      label: "TXL + DQN (fine-tuned, alone)"}  # 20,032 env steps
-  - {target: pretrained/finetuned/dynamic_obstacles, tasks: [dynamic_obstacles], name: txl_dqn_dynamic_obstacles,
-     family: txl, label: "TXL + DQN (fine-tuned, alone)"}  # 50,048 env steps
+  - {target: pretrained/finetuned/dynamic_obstacles, tasks: [dynamic_obstacles], args: [--policy.shield=false],
+     name: txl_dqn_dynamic_obstacles, family: txl, label: "TXL + DQN (fine-tuned, alone)"}  # 50,048 env steps
+  # ... and as saved: fine-tuned acting through the collision shield (recipes/finetune_dynamic_obstacles.yaml)
+  - {target: pretrained/finetuned/dynamic_obstacles, tasks: [dynamic_obstacles], name: txl_dqn_dynamic_obstacles_shielded,
+     family: txl, label: "TXL + DQN (fine-tuned, shielded)"}
   # The memoryless MLP DQN baseline (issue 38's, `armdata finetune --init=mlp`, 10,000 env steps from scratch per
   # task; pretrained/README.md).
   - {target: pretrained/baselines/mlp_dqn_grasp, tasks: [grasp], name: mlp_dqn_grasp, family: mlp_dqn,

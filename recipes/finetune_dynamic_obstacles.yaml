@@ -2,9 +2,10 @@
 # features, initialised to the folder's own commands, the expert's demonstrations kept in replay (DQfD margin).
 #   armdata finetune recipes/finetune_dynamic_obstacles.yaml [--env_steps=N] [--output=DIR] [--resume=true] [--field=value ..]
 # Fields: policies/dqn/train.py (FinetuneConfig); docs/finetune.md says what each does.
-# budget: 50,000 env steps in 10 min 28 s here, beside one evaluation (docs/experiments/finetune.md)
+# budget: 50,000 env steps in 22 min 23 s here, the shield checking every command (docs/experiments/finetune.md)
 policy: pretrained/dynamic_obstacles
 task: dynamic_obstacles
+shield: true             # act through the pretrained folder's collision shield (its shield_* fields), as that folder acts
 output: out/finetune_dynamic_obstacles
 env_steps: 50000
 gamma: 0.98              # 0.99 fails the discount check (penalised past 10 s)

@@ -8,7 +8,8 @@
 Per step, in each worker (`Worker`): every lane's raw sensors are cleaned with the folder's statistics; the trunk
 steps all its lanes at once, one row of memory per lane, reset as that lane's episode ends (`prior.PretrainedPrior`:
 features, the pretrained prior and command), so a worker's lanes cost little more than one; the Q-head scores every
-lane at once; the command is the greedy one with exploration around it (`Exploration`); the env steps; `NStep`
+lane at once; the command is the greedy one with exploration around it (`Exploration`), through the collision shield
+with policy.shield (`DQNPolicy.shielded`: replay holds the command sent); the env steps; `NStep`
 turns the rewards into n-step transitions, bootstrapping through a time limit and not through a termination.
 In a demonstration episode the task's scripted expert acts instead (the trunk still sees every observation).
 
@@ -297,7 +298,7 @@ class Worker:
         """Per lane, its current observation's (features (F,), prior (C,) or None, pretrained command (A,) or
         None), also handed to the lane's n-step bookkeeping: the trunk steps every lane at once, its memory
         advanced by them. A lane without an episode (its quota done) steps on zeros and gets None."""
-        states = [lane.clean() if lane.obs is not None else None for lane in self.lanes]
+        self.states = states = [lane.clean() if lane.obs is not None else None for lane in self.lanes]
         if self.prior is None:
             feats = [(x, None, None) if x is not None else None for x in states]
         else:
@@ -314,6 +315,7 @@ class Worker:
         fresh = [lane.fresh for lane in self.lanes]
         if any(fresh):
             self.prior.reset_lanes(torch.tensor(fresh))
+            self.policy.reset_lanes(torch.tensor(fresh))
             for lane in self.lanes:
                 lane.fresh = False
         zero = np.zeros_like(next(x for x in states if x is not None))
@@ -373,6 +375,8 @@ class Worker:
                 greedy = self.policy.act(q, pretrained).numpy()
                 values = chosen_q(q, torch.from_numpy(greedy), self.nvec).mean(-1).numpy()
             commands = explore(greedy, self.nvec, self.rng)
+            if self.cfg.shield:
+                commands = self.shielded(q, commands)
             for i, (lane, (_, _, proposal)) in enumerate(zip(self.lanes, feats)):
                 if lane.mode == "expert":
                     commands[i] = np.asarray(lane.expert.act(), dtype=np.int64)
@@ -389,6 +393,16 @@ class Worker:
         out.seconds = time.perf_counter() - t0
         out.lane_episodes = max(lane.episode for lane in self.lanes)
         return out
+
+    def shielded(self, q, commands: np.ndarray) -> np.ndarray:
+        """Every lane's command (B, A) through the collision shield, against the observations `features` cleaned
+        (a lane without an episode is checked on zeros, and its command is never sent)."""
+        import torch
+
+        zero = np.zeros_like(next(x for x in self.states if x is not None))
+        states = torch.from_numpy(np.stack([zero if x is None else x for x in self.states]))
+        with torch.no_grad():
+            return self.policy.shielded(states, q, torch.from_numpy(commands), self.prior.scores).numpy()
 
     def demos(self, episodes_per_lane: int) -> Round:
         """`episodes_per_lane` expert episodes on every lane (after the episodes in progress are dropped), the lanes

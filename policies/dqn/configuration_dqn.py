@@ -12,8 +12,11 @@ gripper of 2) and bin a, action branching with a shared state value (Tavakoli et
 
 with `prior` the pretrained folder's own acting pipeline (its decoding, chunk ensembling and mirror view: what it
 does alone) and `c` a correction whose last layer starts at zero, so the greedy action is the pretrained one at
-step 0. `q_trunk` picks the features s is read from: "txl", the Transformer-XL trunk's per-step output computed
-with the full memory; "mlp", a memoryless MLP on the current state (a baseline, no trunk and no prior).
+step 0. With `shield`, the greedy command passes the pretrained folder's collision shield (its `shield_*` fields),
+which ranks the commands it may send instead as the pretrained folder's shield does (by the pretrained network's
+scores: `DQNPolicy.shielded`). `q_trunk` picks the features s is read from: "txl", the Transformer-XL trunk's
+per-step output computed with the full memory; "mlp", a memoryless MLP on the current state (a baseline, no trunk
+and no prior).
 """
 
 from __future__ import annotations
@@ -23,9 +26,12 @@ from dataclasses import dataclass
 from lerobot.configs import PreTrainedConfig
 
 from armdata.errors import ConfigError, check, check_choice
-from policies.txl.configuration_txl import TXLConfig
+from policies.txl.configuration_txl import ACTING_FIELDS, TXLConfig
 
 Q_TRUNKS = ("txl", "mlp")
+# what a fine-tuned folder may act with other values of (`armdata eval FOLDER --policy.shield=false`): the collision
+# shield's fields. The pretrained acting fields (decoding, chunk ensembling, mirror view) make the prior Q reads.
+Q_ACTING_FIELDS = tuple(f for f in ACTING_FIELDS if f.startswith("shield"))
 
 
 @PreTrainedConfig.register_subclass("txl_dqn")
@@ -68,9 +74,9 @@ class DQNConfig(TXLConfig):
         if self.q_prior and self.q_trunk != "txl":
             problems.append(f"policy.q_prior=true needs policy.q_trunk='txl' (the prior is the pretrained "
                             f"Transformer-XL's acting pipeline), got q_trunk={self.q_trunk!r}")
-        if self.shield:
-            problems.append("policy.shield=true is invalid for a Q-policy: it acts by its Q-values alone (the shield "
-                            "would overrule them where the TD targets assume they acted); allowed false")
+        if self.shield and self.q_trunk != "txl":
+            problems.append("policy.shield=true needs policy.q_trunk='txl' (the shield reads the state through the "
+                            f"Transformer-XL's arm kinematics and obstacle set), got q_trunk={self.q_trunk!r}")
         if self.ensemble != 1:
             problems.append(f"policy.ensemble={self.ensemble} is invalid for a Q-policy: allowed 1 (fine-tune one "
                             "network)")

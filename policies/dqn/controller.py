@@ -1,8 +1,9 @@
 """A fine-tuned folder as an `armdata.eval.controller.Controller`: raw sensor readings in, one command out.
 
 `load_controller(path, acting)` is the `ControllerLoader` `armdata eval FOLDER` is handed for folders of type
-"txl_dqn" (armdata/cli.py dispatches on the folder's config type). A Q-policy has no acting-only fields: it acts
-by the per-branch argmax of its Q-values (the pretrained acting pipeline is inside Q, as its prior).
+"txl_dqn" (armdata/cli.py dispatches on the folder's config type). A Q-policy acts by the per-branch argmax of its
+Q-values (the pretrained acting pipeline is inside Q, as its prior); its acting-only fields are the collision
+shield's (`Q_ACTING_FIELDS`: e.g. `--policy.shield=false`, the Q-policy alone).
 """
 
 from __future__ import annotations
@@ -32,10 +33,21 @@ class DQNController(FolderController):
         self.sensor_names = list(self.fused.clean.stats.names_in) if self.fused is not None else None
 
     @classmethod
-    def from_folder(cls, path: str | Path) -> DQNController:
+    def from_folder(cls, path: str | Path, overrides: dict | None = None) -> DQNController:
+        """`overrides`: shield fields (`Q_ACTING_FIELDS`) set on the loaded policy (ConfigError naming any other)."""
+        import dataclasses
+
+        from policies.dqn.configuration_dqn import Q_ACTING_FIELDS
         from policies.dqn.folder import load_folder
 
-        return cls(*load_folder(path))
+        policy, pre, post = load_folder(path)
+        if overrides:
+            bad = sorted(set(overrides) - set(Q_ACTING_FIELDS))
+            if bad:
+                raise ConfigError(f"--policy.{bad[0]} is invalid for the Q-policy folder {str(path)!r}: allowed "
+                                  f"{', '.join(Q_ACTING_FIELDS)} (the others make the prior its Q-values read)")
+            policy.config = dataclasses.replace(policy.config, **overrides)  # checked as any config
+        return cls(policy, pre, post)
 
     @property
     def keep_output(self) -> bool:
@@ -68,8 +80,6 @@ class DQNController(FolderController):
 
 
 def load_controller(path: str | Path, acting: dict | None = None) -> DQNController:
-    """The `ControllerLoader` of fine-tuned folders (module-level: it pickles by reference into eval workers)."""
-    if acting:
-        raise ConfigError(f"--policy.{next(iter(acting))} is invalid for the Q-policy folder {str(path)!r}: it has no "
-                          "acting-only fields (it acts by the argmax of its Q-values)")
-    return DQNController.from_folder(path)
+    """The `ControllerLoader` of fine-tuned folders, acting with the shield fields `acting` (module-level: it
+    pickles by reference into eval workers)."""
+    return DQNController.from_folder(path, acting)

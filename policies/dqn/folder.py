@@ -113,16 +113,16 @@ def save_folder(path: str | Path, policy, pre, post, training: dict[str, object]
     return write_atomically(Path(path), fill)
 
 
-def q_config(txl: TXLConfig, init: str, **q_fields) -> DQNConfig:
-    """The DQNConfig grown from a pretrained folder's TXLConfig: its fields (without the shield: the Q-policy acts
-    alone), and for `init`:
+def q_config(txl: TXLConfig, init: str, shield: bool = False, **q_fields) -> DQNConfig:
+    """The DQNConfig grown from a pretrained folder's TXLConfig: its fields, the shield on only with `shield` (then
+    with the folder's shield_* fields; ConfigError where the folder's cannot shield), and for `init`:
       "pretrained"  the Transformer-XL trunk and its acting pipeline as the prior
       "scratch"     the same trunk size with GRU gating (GTrXL) at a seeded random init, no prior
       "mlp"         no trunk: an MLP on the current state, no prior"""
     if init not in INITS:
         raise ConfigError(f"init={init!r} is invalid: choose one of {', '.join(map(repr, INITS))}")
     base = {f.name: getattr(txl, f.name) for f in dataclasses.fields(TXLConfig) if f.init}
-    base["shield"] = False
+    base["shield"] = bool(shield)
     base["ensemble"] = 1
     if init == "scratch":
         base.update(gating="gru", mirror=False, decode="argmax", mixture=1, chunk=1)
@@ -133,7 +133,7 @@ def q_config(txl: TXLConfig, init: str, **q_fields) -> DQNConfig:
     return DQNConfig(**base, **q_fields)
 
 
-def grow_from_txl(txl_dir: str | Path, init: str = "pretrained", seed: int = 0, **q_fields):
+def grow_from_txl(txl_dir: str | Path, init: str = "pretrained", seed: int = 0, shield: bool = False, **q_fields):
     """(DQNPolicy, pre, post): the untrained Q-policy of pretrained folder `txl_dir` (see `q_config`)."""
     import torch
 
@@ -144,7 +144,7 @@ def grow_from_txl(txl_dir: str | Path, init: str = "pretrained", seed: int = 0, 
     if txl.config.ensemble != 1:
         raise ConfigError(f"policy={str(txl_dir)!r} is invalid: an ensemble folder ({txl.config.ensemble} networks)"
                           " cannot be fine-tuned; allowed a one-network folder")
-    cfg = q_config(txl.config, init, **q_fields)
+    cfg = q_config(txl.config, init, shield, **q_fields)
     torch.manual_seed(seed)
     policy = DQNPolicy(cfg)
     if init == "pretrained":

@@ -3,7 +3,7 @@
 Read top to bottom:
   DQNPolicy     LeRobot interface (reset / select_action, hub-style loading): the trunk (frozen) and the prior
                 (`prior.PretrainedPrior`) make each step's features, `QNetwork` its Q-values, the command is their
-                per-branch argmax
+                per-branch argmax (`greedy`), through the collision shield with policy.shield (`shielded`)
   QNetwork      features (+ prior) -> Q (B, C): an optional state encoder (the memoryless MLP baseline), then
   QHead         action branching with a shared state value (BDQ, Tavakoli et al. 2018), LayerNorm in the body
                 (RLPD, Ball et al. 2023), the pretrained prior scaled by a learnt tau, and a correction whose last
@@ -27,7 +27,7 @@ from torch import Tensor, nn
 from armdata.constants import OBS_STATE
 from policies.dqn.configuration_dqn import DQNConfig
 from policies.dqn.prior import PretrainedPrior
-from policies.txl.acting import no_grad
+from policies.txl.acting import CollisionShield, no_grad
 from policies.txl.heads import argmax_commands
 from policies.txl.network import TransformerXL
 
@@ -36,8 +36,10 @@ class DQNPolicy(PreTrainedPolicy):
     """Greedy per-branch argmax of `QNetwork` on the trunk's per-step features.
 
     `select_action` steps the frozen Transformer-XL with its cached memory (O(mem_len) per decision) and the
-    pretrained acting pipeline beside it (`PretrainedPrior`), then the Q-head. Call `reset()` at every episode
-    start. The trunk and its command head are never trained here: `armdata finetune` trains `q` alone."""
+    pretrained acting pipeline beside it (`PretrainedPrior`), then the Q-head; with policy.shield the greedy command
+    passes `CollisionShield` (policies/txl/acting.py), which ranks what it may send instead as the pretrained
+    folder's shield does. Call `reset()` at every episode start. The trunk and its command head are never trained
+    here: `armdata finetune` trains `q` alone."""
 
     config_class = DQNConfig
     name = "txl_dqn"
@@ -52,6 +54,7 @@ class DQNPolicy(PreTrainedPolicy):
             self.model.requires_grad_(False)
         self.q = QNetwork(config)
         self.prior = PretrainedPrior(self.model, config.q_prior) if self.model is not None else None
+        self.shield = CollisionShield(self.model) if self.model is not None else None
         self.agreement = [0, 0]  # joint commands equal to the pretrained one, joint commands (with a prior)
         self.keep_q, self.last_q = False, None  # keep_q: select_action keeps its Q-values in last_q
 
@@ -62,6 +65,14 @@ class DQNPolicy(PreTrainedPolicy):
     def reset(self) -> None:
         if self.prior is not None:
             self.prior.reset()
+        if self.shield is not None:
+            self.shield.reset()
+
+    def reset_lanes(self, lanes: Tensor) -> None:
+        """Lanes (B,) bool start a new episode at the next step while the others go on (the prior's own lanes are
+        reset by its owner)."""
+        if self.shield is not None:
+            self.shield.reset_lanes(lanes)
 
     @no_grad
     def features(self, states: Tensor) -> tuple[Tensor, Tensor | None, Tensor | None]:
@@ -82,17 +93,31 @@ class DQNPolicy(PreTrainedPolicy):
     @no_grad
     def select_action(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
         """batch[OBS_STATE] (B, D) -> command bins (B, A) int64: per branch, the argmax of Q, or the pretrained
-        command unless the argmax beats it by more than policy.q_deviate (`greedy`)."""
-        x, prior, pretrained = self.features(batch[OBS_STATE])
+        command unless the argmax beats it by more than policy.q_deviate (`greedy`); with policy.shield, through
+        the collision shield (`shielded`)."""
+        states = batch[OBS_STATE]
+        x, prior, pretrained = self.features(states)
         q = self.q(x, prior)
         if self.keep_q:  # a recording keeps the Q-values (B, C) it acted on
             self.last_q = q
-        action = self.act(q, pretrained)
+        scores = None if self.prior is None else self.prior.scores  # the pretrained network's, this step
+        action = self.shielded(states, q, self.act(q, pretrained), scores)
         if pretrained is not None:
             self.agreement[0] += int((action[:, :-1] == pretrained[:, :-1]).sum())
             self.agreement[1] += action[:, :-1].numel()
         self.commit(action)
         return action
+
+    def shielded(self, states: Tensor, q: Tensor, command: Tensor, scores: Tensor | None = None) -> Tensor:
+        """States (B, D), their Q-values (B, C) and the command about to be sent (B, A) -> the command sent: with
+        policy.shield, `command` unless it brings the arm too close to an obstacle (or, with shield_unstick, back
+        to a recent target), else the shield's pick of the commands that keep the margin, ranked by `scores`
+        (B, C): the pretrained network's own (`PretrainedPrior.scores`), so that the grown Q-policy acts as the
+        shielded pretrained folder at step 0; None (no prior): by Q, the sum over branches of Q_d. Call once per
+        step (the shield keeps each lane's recent joint targets)."""
+        if not self.config.shield:
+            return command
+        return self.shield(states, q if scores is None else scores, self.config, command)
 
     def act(self, q: Tensor, pretrained: Tensor | None) -> Tensor:
         """Q (B, C) and the pretrained command (B, A) (None without a prior) -> the greedy command (B, A)."""
@@ -127,6 +152,7 @@ class DQNPolicy(PreTrainedPolicy):
         """After the trunk's weights change (loading): the prior copies the command head when it is built."""
         if self.model is not None:
             self.prior = PretrainedPrior(self.model, self.config.q_prior)
+            self.shield = CollisionShield(self.model)
 
 
 class QNetwork(nn.Module):

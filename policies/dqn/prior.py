@@ -7,6 +7,9 @@ exposing what `TXLPolicy.select_action` keeps inside:
     h        (B, d)  the trunk's per-step output (the command head's input), this scene's view
     prior    (B, C)  per-bin scores whose per-head argmax is exactly the pretrained command (`prior_scores`)
     proposal (B, A)  that command
+    scores   (B, C)  the network's own scores the command was decoded from (log-probabilities after chunk
+                     ensembling and the mirror view), kept as `.scores` after each call: what the collision
+                     shield ranks the commands it may send instead by
 
 The trunk runs in a `TXLStepper` built on the same network with an identity head, so the stepper returns h itself
 (h @ I + 0 is h, bit for bit); the command head is then applied as the stepper applies it (the same addmm on the
@@ -66,6 +69,7 @@ class PretrainedPrior:
         self.w_head = model.head.weight.detach().t().contiguous()  # as TXLStepper keeps it
         self.b_head = model.head.bias.detach().clone()
         self._pending: tuple[Tensor, Tensor] | None = None  # this step's (proposal, want) until `carry`
+        self.scores: Tensor | None = None  # (B, C) the last call's scores (None without a prior)
         self._views = 1  # 2 with the mirror view: the stepper's rows are the lanes, then their reflections
 
     def reset(self) -> None:
@@ -89,13 +93,14 @@ class PretrainedPrior:
         the value of a state no command follows (the last one of an episode cut by its time limit)."""
         snap = self.stepper.snapshot() if self.stepper is not None else None
         votes = None if self.chunks.votes is None else tuple(v.clone() for v in self.chunks.votes)
-        t, pending = self.chunks.t, self._pending
+        t, pending, scores = self.chunks.t, self._pending, self.scores
         out = self(states, cfg)
         if snap is not None:
             self.stepper.restore(snap)
         else:  # the first step: a fresh stepper is where it started
             self.stepper.reset()
         self.chunks.votes, self.chunks.t, self._pending = votes, t, pending
+        self.scores = scores
         return out
 
     @no_grad
@@ -125,6 +130,7 @@ class PretrainedPrior:
         if mirror:  # the mean of the two views' per-head probabilities, in this scene's frame (step_scores)
             p = head_log_probs(scores, cfg.action_nvec).exp()
             scores = (0.5 * (p[:B] + p[B:, cols])).clamp_min(1e-30).log()
+        self.scores = scores
         if cfg.decode == "expected":
             proposal, want = self.decoder.propose(scores, cfg)
             self._pending = (proposal, want)

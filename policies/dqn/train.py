@@ -82,6 +82,9 @@ class FinetuneConfig:
     # "pretrained": Q on the folder's trunk, initialised to its actions; "scratch": a GTrXL trunk of the same size
     # at a random init (frozen: its memory features), no prior; "mlp": a memoryless MLP on the current state
     init: str = "pretrained"
+    # act (while training and in the saved folder) through the pretrained folder's collision shield, with its
+    # shield_* fields: the command sent is the shielded one, and replay holds what was sent
+    shield: bool = False
     env_steps: int = 20_000  # online env steps (demonstration steps are counted apart)
     env_overrides: list[str] = field(default_factory=list)  # --field=value on the folder's env, e.g. [--task.delay_s=90]
     gamma: float = 0.98  # per task: checked against its rewards (policies/dqn/discount.py)
@@ -168,6 +171,7 @@ class FinetuneConfig:
         for name in ("eps_start", "eps_end", "eps_gripper"):
             number(name, lambda v: 0 <= v <= 1, "a probability in [0, 1]")
         check(isinstance(self.resume, bool), "resume", self.resume, "true or false")
+        check(isinstance(self.shield, bool), "shield", self.shield, "true or false")
         check(isinstance(self.progress, bool), "progress", self.progress, "true or false")
         for name in ("hidden", "branch_hidden", "mlp_hidden", "mlp_layers"):
             v = getattr(self.q, name)
@@ -194,6 +198,10 @@ class FinetuneConfig:
                             f"({self.batch_size}) online transitions before the first update")
         if self.replay_size < self.batch_size:
             problems.append(f"replay_size={self.replay_size} is invalid: allowed >= batch_size ({self.batch_size})")
+        if self.shield and (self.init == "mlp" or self.method == "self_imitation"):
+            problems.append(f"shield=true is invalid with init={self.init!r}, method={self.method!r}: allowed with "
+                            "method='dqn' and init='pretrained' or 'scratch' (the shield reads the state through the "
+                            "Transformer-XL's arm kinematics; the self-imitation bar acts as the pretrained folder)")
         if self.method == "self_imitation" and self.init != "pretrained":
             problems.append(f"method='self_imitation' is invalid with init={self.init!r}: allowed init='pretrained' "
                             "(it imitates the pretrained policy's own successes)")
@@ -507,7 +515,7 @@ def finetune(cfg: FinetuneConfig) -> list[dict]:
     torch.set_num_threads(cfg.threads)
     out = Path(cfg.output)
     setup = Setup.of(cfg)
-    policy, pre, post = grow_from_txl(cfg.policy, cfg.init, cfg.seed, **cfg.q_fields())
+    policy, pre, post = grow_from_txl(cfg.policy, cfg.init, cfg.seed, cfg.shield, **cfg.q_fields())
     qcfg = policy.config
     learner = Learner(policy.q, cfg, qcfg.action_nvec, qcfg.q_deviate if qcfg.q_prior else 0.0)
     state = {"env_steps": 0, "demo_env_steps": 0, "updates": 0, "lane_episodes": 0, "seeds": [], "history": [],

@@ -305,10 +305,17 @@ class CollisionShield:
     def __init__(self, model: TransformerXL):
         self.model = model  # its ArmKinematics and SetEncoder read the state
         self.history: Tensor | None = None  # (B, h, 6) the last joint targets, this episode
+        self.fresh: Tensor | None = None  # (B,) bool: lanes whose episode starts at the next call
         self.key: tuple | None = None
 
     def reset(self) -> None:
-        self.history = None
+        self.history = self.fresh = None
+
+    def reset_lanes(self, lanes: Tensor) -> None:
+        """Lanes (B,) bool start a new episode at the next call while the others go on: their history is then
+        their first joint targets alone (each of the h slots holds them), as a reset shield's would be."""
+        if self.history is not None:
+            self.fresh = lanes.clone() if self.fresh is None else self.fresh | lanes
 
     @no_grad
     def __call__(self, states: Tensor, logits: Tensor, cfg: TXLConfig, proposal: Tensor | None = None) -> Tensor:
@@ -316,6 +323,9 @@ class CollisionShield:
         q = self.model.kin.joint_angles(states)  # (B, 6) rad
         B = states.size(0)
         hist = self.history
+        if hist is not None and hist.size(0) == B and self.fresh is not None:
+            hist = torch.where(self.fresh[:, None, None], q[:, None], hist)
+        self.fresh = None
         hist = q[:, None] if hist is None or hist.size(0) != B else torch.cat([hist, q[:, None]], 1)
         self.history = hist = hist[:, -cfg.shield_history:]  # (B, h, 6), now included
         return self.choose(states, logits, q, hist, cfg, proposal)

@@ -27,3 +27,28 @@ def raw_episodes(root: Path) -> list[np.ndarray]:
         for i, e in enumerate(t.column("episode_index").to_pylist()):
             rows.setdefault(int(e), []).append(sensors[i])
     return [np.stack(rows[e]) for e in sorted(rows)]
+
+
+def closed_loop_differ(ref, ours, folder, seeds) -> tuple[int, int]:
+    """(joint-steps that differ, joint-steps): controller `ref` drives the env of pretrained `folder` on `seeds`,
+    `ours` sees the same observations and answers at every step."""
+    from armdata.envs import make_env
+    from armdata.eval.loop import policy_env_config
+
+    env = make_env(policy_env_config(folder))
+    differ = total = 0
+    try:
+        for seed in seeds:
+            obs, _ = env.reset(seed=seed)
+            ref.reset()
+            ours.reset()
+            done = False
+            while not done:
+                a, b = ref(obs), ours(obs)
+                differ += int((a != b).sum())
+                total += a.size
+                obs, _, terminated, truncated, _ = env.step(a)
+                done = terminated or truncated
+    finally:
+        env.close()
+    return differ, total

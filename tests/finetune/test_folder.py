@@ -74,8 +74,10 @@ def test_armdata_eval_runs_a_fine_tuned_folder(tmp_path):
                  str(tmp_path / "eval")]) == 0
     info = json.loads((tmp_path / "eval" / "eval_info.json").read_text())
     assert len(info["per_episode"]) == 2
+    assert main(["eval", str(out), "--task", "grasp", "--episodes", "1", "--policy.decode=argmax", "--output",
+                 str(tmp_path / "eval2")]) == 2  # a Q-policy's acting-only fields are the shield's alone
     assert main(["eval", str(out), "--task", "grasp", "--episodes", "1", "--policy.shield=true", "--output",
-                 str(tmp_path / "eval2")]) == 2  # a Q-policy has no acting-only fields
+                 str(tmp_path / "eval2")]) == 2  # and Grasp has no obstacles to shield against
     rrd = tmp_path / "q.rrd"  # --rerun records the Q-values it acted on, one series per bin of each branch
     assert main(["eval", str(out), "--task", "grasp", "--episodes", "1", "--workers", "1", "--output",
                  str(tmp_path / "eval3"), "--rerun", str(rrd)]) == 0
@@ -119,15 +121,14 @@ def test_bad_folders_are_named(tmp_path):
         load_folder(out)
 
 
-def test_a_q_policy_refuses_the_shield_and_a_prior_without_a_trunk():
+def test_a_q_policy_acts_alone_unless_asked_and_refuses_a_prior_without_a_trunk():
     from policies.dqn.folder import q_config
     from policies.txl.folder import load_config as load_txl_config
 
     txl = load_txl_config(REPO / "pretrained" / "path_planning")
-    assert txl.shield  # the shipped PathPlanning config has one; the Q-policy acts alone
+    assert txl.shield  # the shipped PathPlanning config has one; the Q-policy acts alone unless shield=True
     assert not q_config(txl, "pretrained").shield
-    with pytest.raises(ConfigError, match="policy.shield=true is invalid for a Q-policy"):
-        q_config(txl, "pretrained").__class__(**{**q_config(txl, "pretrained").__dict__, "shield": True})
+    assert q_config(txl, "pretrained", shield=True).shield
     with pytest.raises(ConfigError, match="q_prior=true needs policy.q_trunk='txl'"):
         q_config(txl, "mlp", q_prior=True)
 

@@ -11,7 +11,7 @@ import shutil
 
 import numpy as np
 import pytest
-from finetune_helpers import REPO, raw_episodes
+from finetune_helpers import REPO, closed_loop_differ, raw_episodes
 
 from policies.dqn.controller import DQNController
 from policies.dqn.folder import grow_from_txl
@@ -48,28 +48,10 @@ def test_greedy_commands_equal_the_pretrained_path_planning_folders_in_its_own_c
     """The shipped PathPlanning folder: a mixture of 4 chunk heads, chunk ensembling, the mirror view, expected
     decoding (acting alone, without its collision shield). The pretrained policy drives; the Q-policy sees the
     same observations and must answer the same command at every step."""
-    from armdata.envs import make_env
-    from armdata.eval.loop import policy_env_config
-
     folder = REPO / "pretrained" / "path_planning"
     ref = TXLController(folder, overrides={"shield": False})
     ours = DQNController(*grow_from_txl(folder))
-    env = make_env(policy_env_config(folder))
-    differ = total = 0
-    try:
-        for seed in range(1_000_000, 1_000_010):
-            obs, _ = env.reset(seed=seed)
-            ref.reset()
-            ours.reset()
-            done = False
-            while not done:
-                a, b = ref(obs), ours(obs)
-                differ += int((a != b).sum())
-                total += a.size
-                obs, _, terminated, truncated, _ = env.step(a)
-                done = terminated or truncated
-    finally:
-        env.close()
+    differ, total = closed_loop_differ(ref, ours, folder, range(1_000_000, 1_000_010))
     assert total >= 7 * 500 and differ == 0, f"{differ} of {total} joint commands differ"
 
 

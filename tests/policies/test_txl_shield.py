@@ -240,6 +240,39 @@ def test_unstick_moves_a_policy_that_holds_still_and_is_off_by_default():
     assert TXLPolicy(_config(**SHIELD)).config.shield_unstick is False
 
 
+def test_a_lane_reset_apart_acts_as_a_fresh_shield_and_the_others_go_on():
+    """Two lanes (an actor's envs end their episodes apart), a policy that asks to hold still, shield_unstick: each
+    lane chooses as a one-lane shield of its own. Lane 0 then starts a new episode where its first began: after
+    reset_lanes it takes its first command again (a fresh history), which its old history would count as a revisit;
+    lane 1 goes on with its history."""
+    torch.manual_seed(4)
+    logits = torch.randn(1, 6 * 11 + 2) * 0.1
+    logits[0, :66].view(6, 11)[:, 5] += 4.0  # hold, every joint
+    obstacles = [(0.2, 0.6, 0.3, 0.05)]  # far to the side: only the revisits decide
+    both, one = (TXLPolicy(_config(**SHIELD, shield_unstick=True)).eval() for _ in range(2))
+    alone = [TXLPolicy(_config(**SHIELD, shield_unstick=True)).eval() for _ in range(2)]
+    q = [np.array([0.0, 1.8, -0.9, 0.0, 0.9, 0.0]), np.array([0.5, 1.5, -0.6, 0.2, 0.7, 0.1])]
+    first = None
+    for _ in range(3):
+        got = _shielded(both, torch.cat([_scene(x, obstacles) for x in q]), logits.expand(2, -1))
+        for lane in range(2):
+            assert got[lane].tolist() == _shielded(alone[lane], _scene(q[lane], obstacles), logits)[0].tolist()
+        first = got[0, :6].clone() if first is None else first
+        q = [x + np.array(DELTAS)[got[i, :6].numpy()] for i, x in enumerate(q)]
+    q[0] = np.array([0.0, 1.8, -0.9, 0.0, 0.9, 0.0])
+    both.collision_shield.reset_lanes(torch.tensor([True, False]))
+    alone[0].reset()
+    got = _shielded(both, torch.cat([_scene(x, obstacles) for x in q]), logits.expand(2, -1))
+    assert got[0, :6].tolist() == first.tolist()
+    assert got[0].tolist() == _shielded(alone[0], _scene(q[0], obstacles), logits)[0].tolist()
+    assert got[1].tolist() == _shielded(alone[1], _scene(q[1], obstacles), logits)[0].tolist()
+    # without the reset, lane 0's history holds where its first command led: that command is a revisit now
+    q_back = np.array([0.0, 1.8, -0.9, 0.0, 0.9, 0.0])
+    assert _shielded(one, _scene(q_back, obstacles), logits)[0, :6].tolist() == first.tolist()
+    _shielded(one, _scene(q_back + np.array(DELTAS)[first.numpy()], obstacles), logits)
+    assert _shielded(one, _scene(q_back, obstacles), logits)[0, :6].tolist() != first.tolist()
+
+
 def test_a_command_past_a_joint_limit_counts_as_holding_still():
     """At joint 1's upper limit the env clips a command that turns it further to no move at all: with
     shield_unstick the shield sees that as holding still and takes a command that moves."""
