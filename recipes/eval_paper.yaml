@@ -40,6 +40,8 @@ methods:
      label: "TXL + DQN (fine-tuned, alone)"}  # 20,032 env steps
   - {target: pretrained/finetuned/dynamic_obstacles, tasks: [dynamic_obstacles], args: [--policy.shield=false],
      name: txl_dqn_dynamic_obstacles, family: txl, label: "TXL + DQN (fine-tuned, alone)"}  # 50,048 env steps
+  - {target: pretrained/finetuned/delayed_reach, tasks: [delayed_reach], name: txl_dqn_delayed_reach, family: txl,
+     label: "TXL + DQN (fine-tuned, alone)"}  # 10,048 env steps at 30 s
   # ... and as saved: fine-tuned acting through the collision shield (recipes/finetune_dynamic_obstacles.yaml)
   - {target: pretrained/finetuned/dynamic_obstacles, tasks: [dynamic_obstacles], name: txl_dqn_dynamic_obstacles_shielded,
      family: txl, label: "TXL + DQN (fine-tuned, shielded)"}

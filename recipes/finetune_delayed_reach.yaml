@@ -2,8 +2,9 @@
 # features, initialised to the folder's own commands, the expert's demonstrations kept in replay (DQfD margin).
 #   armdata finetune recipes/finetune_delayed_reach.yaml [--env_steps=N] [--output=DIR] [--resume=true] [--field=value ..]
 # Fields: policies/dqn/train.py (FinetuneConfig); docs/finetune.md says what each does.
-# budget: 10,000 env steps with --workers=1 took 5 min 40 s here (3 evaluations of 20 episodes included); the
-# 100,000 below, about an hour by that rate, has not been run (docs/experiments/finetune.md)
+# budget: 10,000 env steps with --workers=1 took 3 min 15 s to 5 min 40 s here (3 evaluations of 20 episodes
+# included; pretrained/finetuned/delayed_reach is such a run, pretrained/README.md has its command); the 100,000
+# below, about an hour by that rate, has not been run (docs/experiments/finetune.md)
 policy: pretrained/delayed_reach
 task: delayed_reach
 output: out/finetune_delayed_reach
