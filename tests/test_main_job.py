@@ -1,7 +1,7 @@
 """The README's main job (`./run.sh` -> scripts/main_job.sh), end to end at a tiny size: build the four datasets,
 pretrain, fine-tune as a DQN (and the memoryless MLP DQN baseline), evaluate the policies and the baselines, and
 report. The contract: it exits 0, prints the report, and the report holds every cell the pipeline ran, each with
-its episodes and interval, the paper's tables' missing cells (DelayedReach fine-tuned) shown missing."""
+its episodes and interval, the paper's tables' missing cells (DelayedReach shielded) shown missing."""
 
 from __future__ import annotations
 
@@ -36,9 +36,10 @@ def test_the_main_job_runs_the_whole_pipeline_and_reports_every_cell(tmp_path):
     report = json.loads((out / "eval" / "report.json").read_text())
     cells = {(c["method"], c["task"], c["delay_s"]): c for c in report["cells"]}
     expected = [(m, t, d) for m in ("PID", "fuzzy", "Q-learning", "expert (privileged)") for t, d in ALL_CELLS]
-    expected += [(m, t, d) for m in ("TXL (pretrained, alone)", "MLP DQN (10,000 env steps)") for t, d in ALL_CELLS]
-    expected += [(m, t, None) for m in ("TXL (pretrained, shielded)", "TXL + DQN (fine-tuned, alone)") for t in TABLE3
-                 if (m, t) != ("TXL (pretrained, shielded)", "grasp")]
+    expected += [(m, t, d) for m in ("TXL (pretrained, alone)", "MLP DQN (10,000 env steps)",
+                                     "TXL + DQN (fine-tuned, alone)") for t, d in ALL_CELLS]
+    expected += [("TXL (pretrained, shielded)", t, None) for t in ("path_planning", "dynamic_obstacles")]
+    expected += [("TXL + DQN (fine-tuned, shielded)", "dynamic_obstacles", None)]
     expected += [("TXL (policies)", "grasp", None), ("TXL (policies)", "path_planning", None),
                  ("TXL + DQN (tuned)", "grasp", None), ("MLP DQN (tuned)", "grasp", None)]
     missing = [k for k in expected if k not in cells]
@@ -50,9 +51,9 @@ def test_the_main_job_runs_the_whole_pipeline_and_reports_every_cell(tmp_path):
         assert c["decision_ms"]["steps"] > 0 and c["decision_ms"]["p50"] > 0, key
     assert cells[("MLP DQN (tuned)", "grasp", None)]["family"] == "mlp_dqn"
     assert cells[("TXL + DQN (tuned)", "grasp", None)]["family"] == "txl"
-    # no DelayedReach folder was fine-tuned: those cells are shown missing, never filled
-    assert not any(m == "TXL + DQN (fine-tuned, alone)" and t == "delayed_reach" for m, t, _ in cells)
+    # no DelayedReach folder acts through a shield: those cells are shown missing, never filled
+    assert not any(m.endswith("shielded)") and t == "delayed_reach" for m, t, _ in cells)
     md = (out / "eval" / "report.md").read_text()
     table4 = md[md.index("## Table 4"):]
-    row = next(line for line in table4.splitlines() if line.startswith("| TXL + DQN (fine-tuned, alone) |"))
+    row = next(line for line in table4.splitlines() if line.startswith("| TXL + DQN (fine-tuned, shielded) |"))
     assert row.count("—") >= 3
