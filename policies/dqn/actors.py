@@ -298,7 +298,9 @@ class Worker:
         """Per lane, its current observation's (features (F,), prior (C,) or None, pretrained command (A,) or
         None), also handed to the lane's n-step bookkeeping: the trunk steps every lane at once, its memory
         advanced by them. A lane without an episode (its quota done) steps on zeros and gets None."""
-        self.states = states = [lane.clean() if lane.obs is not None else None for lane in self.lanes]
+        states = [lane.clean() if lane.obs is not None else None for lane in self.lanes]
+        zero = np.zeros_like(next(x for x in states if x is not None))
+        self.batch = np.stack([zero if x is None else x for x in states])  # (B, D): what the trunk and shield read
         if self.prior is None:
             feats = [(x, None, None) if x is not None else None for x in states]
         else:
@@ -309,7 +311,8 @@ class Worker:
         return feats
 
     def _trunk(self, states: list[np.ndarray | None]) -> list:
-        """The lanes' cleaned states (None: no episode) -> their (h, prior, proposal) from one trunk step."""
+        """The lanes' cleaned states (None: no episode; `self.batch` with zeros there) -> their (h, prior,
+        proposal) from one trunk step."""
         import torch
 
         fresh = [lane.fresh for lane in self.lanes]
@@ -318,9 +321,7 @@ class Worker:
             self.policy.reset_lanes(torch.tensor(fresh))
             for lane in self.lanes:
                 lane.fresh = False
-        zero = np.zeros_like(next(x for x in states if x is not None))
-        h, prior, proposal = self.prior(torch.from_numpy(np.stack([zero if x is None else x for x in states])),
-                                        self.cfg)
+        h, prior, proposal = self.prior(torch.from_numpy(self.batch), self.cfg)
         return [(h[i].numpy(), None if prior is None else prior[i].numpy(),
                  None if proposal is None else proposal[i].numpy()) if x is not None else None
                 for i, x in enumerate(states)]
@@ -399,10 +400,9 @@ class Worker:
         (a lane without an episode is checked on zeros, and its command is never sent)."""
         import torch
 
-        zero = np.zeros_like(next(x for x in self.states if x is not None))
-        states = torch.from_numpy(np.stack([zero if x is None else x for x in self.states]))
         with torch.no_grad():
-            return self.policy.shielded(states, q, torch.from_numpy(commands), self.prior.scores).numpy()
+            return self.policy.shielded(torch.from_numpy(self.batch), q, torch.from_numpy(commands),
+                                        self.prior.scores).numpy()
 
     def demos(self, episodes_per_lane: int) -> Round:
         """`episodes_per_lane` expert episodes on every lane (after the episodes in progress are dropped), the lanes

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from armdata.errors import ConfigError
-from policies.txl.controller import FolderController
+from policies.txl.controller import FolderController, acting_config
 
 
 class DQNController(FolderController):
@@ -35,8 +35,6 @@ class DQNController(FolderController):
     @classmethod
     def from_folder(cls, path: str | Path, overrides: dict | None = None) -> DQNController:
         """`overrides`: shield fields (`Q_ACTING_FIELDS`) set on the loaded policy (ConfigError naming any other)."""
-        import dataclasses
-
         from policies.dqn.configuration_dqn import Q_ACTING_FIELDS
         from policies.dqn.folder import load_folder
 
@@ -46,7 +44,7 @@ class DQNController(FolderController):
             if bad:
                 raise ConfigError(f"--policy.{bad[0]} is invalid for the Q-policy folder {str(path)!r}: allowed "
                                   f"{', '.join(Q_ACTING_FIELDS)} (the others make the prior its Q-values read)")
-            policy.config = dataclasses.replace(policy.config, **overrides)  # checked as any config
+            policy.config = acting_config(policy.config, overrides, post)
         return cls(policy, pre, post)
 
     @property

@@ -152,7 +152,6 @@ class DQNPolicy(PreTrainedPolicy):
         """After the trunk's weights change (loading): the prior copies the command head when it is built."""
         if self.model is not None:
             self.prior = PretrainedPrior(self.model, self.config.q_prior)
-            self.shield = CollisionShield(self.model)
 
 
 class QNetwork(nn.Module):
