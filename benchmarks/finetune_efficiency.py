@@ -1,8 +1,9 @@
 """Sample efficiency of fine-tuning: held-out success against online env steps, for
 
   pretrained_dqn   `armdata finetune` from the pretrained folder (the recipe as shipped)
-  scratch_dqn      the same loop, a GTrXL trunk of the same size at a random init (frozen), no prior, uniform
-                   epsilon-greedy from 1 (CleanRL's schedule, shortened to the budget)
+  scratch_dqn      the same loop, a GTrXL trunk of the same size at a random init, trained with Q from sequence
+                   replay (policies/dqn/sequences.py), no prior, uniform epsilon-greedy from 1 (CleanRL's schedule,
+                   shortened to the budget)
   mlp_dqn          the same loop, a memoryless MLP on the current state, uniform epsilon-greedy from 1
   self_imitation   the pretrained policy's own successful rollouts of the same env steps, behaviour-cloned
 

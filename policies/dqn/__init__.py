@@ -9,6 +9,7 @@ Importing this package registers policy type "txl_dqn" with LeRobot (`PreTrained
   prior.py              the pretrained acting pipeline, step by step: trunk features, prior, its command
   losses.py             double-DQN n-step targets, Huber TD loss, DQfD's large-margin loss
   replay.py             n-step transitions on frozen-trunk features; the demonstrations beside them
+  sequences.py          init=scratch: whole episodes, sampled as sequences, for a trunk that learns with Q
   actors.py             simulator lanes in worker processes; exploration; n-step returns; training seeds
   train.py              `armdata finetune RECIPE`: the loop (FinetuneConfig)
   self_imitation.py     the self-imitation baseline (behaviour cloning on the policy's own successes)

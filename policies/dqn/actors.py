@@ -1,7 +1,7 @@
 """Acting: simulator instances in worker processes, each lane stepping its env with the Q-policy.
 
     pool = ActorPool(spec, workers=2)             # spawn'ed processes, each with spec.lanes envs
-    pool.send_collect(q_state, explore, steps)    # every lane takes `steps` steps with these Q weights ...
+    pool.send_collect(weights, explore, steps)    # every lane takes `steps` steps with these weights ...
     ...learn...                                   # ... while the learner updates (the processes run apart)
     rounds = pool.receive()                       # -> one `Round` per worker: transitions and finished episodes
 
@@ -48,6 +48,9 @@ class ActorSpec:
     exclude_seeds: tuple[int, ...] = ()  # the pretrained folder's training seeds (never trained on again)
     first_episode: int = 0  # each lane's first online episode index (a resumed run goes on from its checkpoint)
     threads: int = 1
+    # send each finished episode whole (`sequences.Trace`: cleaned states, commands, rewards) instead of n-step
+    # transitions on features: the sequence replay of a trunk that learns (init=scratch)
+    episodes: bool = False
 
 
 @dataclass(frozen=True)
@@ -173,6 +176,8 @@ class Round:
 
     rows: list[tuple] = field(default_factory=list)
     demo_rows: list[tuple] = field(default_factory=list)
+    traces: list = field(default_factory=list)  # with ActorSpec.episodes: finished online episodes (sequences.Trace)
+    demo_traces: list = field(default_factory=list)  # ... and successful demonstrations
     episodes: list[EpisodeStats] = field(default_factory=list)
     steps: int = 0
     demo_steps: int = 0
@@ -193,6 +198,7 @@ class Lane:
         self.cleaner = OnlineCleaner(stats)
         self.nstep = NStep(spec.n_step, spec.gamma)
         self.gamma = spec.gamma
+        self.trace = spec.episodes
         self.index, self.n_lanes = index, n_lanes
         self.online_seeds, self.demo_seeds = run_seeds(spec.seed, spec.exclude_seeds)
         self.episode = spec.first_episode  # this lane's online episodes started (counting a resumed run's)
@@ -231,7 +237,7 @@ class Lane:
     def step(self, x, prior, command: np.ndarray, q: float, out: Round, final) -> None:
         """Send `command` for the current observation (whose features are x, prior); collect what follows.
         `final()`: the features of the observation after it, when a time limit ends the episode there."""
-        if self.keep:
+        if self.keep or self.trace:
             self.states.append(self.state)
             self.actions.append(command.copy())
         self.obs, reward, terminated, truncated, info = self.env.step(command)
@@ -247,9 +253,13 @@ class Lane:
             return
         xf = pf = None
         if truncated and not terminated:  # a time limit: the state after it still has a value to bootstrap from
-            xf, pf = final()
+            xf, pf = final()  # (cleans the last observation: self.state)
+        elif self.trace:
+            self.clean()
         self.nstep.end(terminated, xf, pf)
         rows = self.nstep.take()
+        if self.trace:
+            self.states.append(self.state)  # the last observation's, after the last command
         self.finish(bool(info.get("is_success")), str(info.get("reason", "")), truncated and not terminated, out,
                     rows)
         self.obs = None
@@ -263,7 +273,18 @@ class Lane:
         out.episodes.append(EpisodeStats(
             seed=self.seed, demo=demo, success=success, reason=reason, steps=len(self.rewards),
             ret=float(np.sum(self.rewards)), mc=float(mc.mean()), q=float(np.mean(self.qs)), truncated=truncated,
-            states=np.stack(self.states) if keep else None, actions=np.stack(self.actions) if keep else None))
+            states=np.stack(self.states[:len(self.actions)]) if keep else None,
+            actions=np.stack(self.actions) if keep else None))
+        if self.trace:
+            from policies.dqn.sequences import Trace
+
+            tr = Trace(states=np.stack(self.states).astype(np.float32), actions=np.stack(self.actions).astype(np.int64),
+                       rewards=np.asarray(self.rewards, np.float32), truncated=truncated, demo=demo)
+            if not demo:
+                out.traces.append(tr)
+            elif success:
+                out.demo_traces.append(tr)
+            return
         if demo:
             self.demo_rows += rows
             if success:  # DQfD keeps demonstrations; a failed expert episode is not one
@@ -348,7 +369,7 @@ class Worker:
             if f is not None:
                 lane.step(f[0], f[1], commands[i], float(values[i]), out, lambda i=i: self.final(i))
 
-    def collect(self, q_state: dict | None, explore: Exploration, steps: int, mode: str = "q",
+    def collect(self, weights: dict | None, explore: Exploration, steps: int, mode: str = "q",
                 keep_episodes: bool = False) -> Round:
         """Every lane takes `steps` env steps (episodes continue across calls; `mode` applies to episodes started
         in this call)."""
@@ -359,8 +380,8 @@ class Worker:
         from policies.dqn.losses import chosen_q
 
         t0 = time.perf_counter()
-        if q_state is not None:
-            self.policy.q.load_state_dict(q_state)
+        if weights is not None:
+            self.load(weights)
         out = Round()
         eq = total = 0
         for _ in range(steps):
@@ -388,12 +409,20 @@ class Worker:
                     total += len(self.nvec) - 1
             self.step(feats, commands, values, out)
         for lane in self.lanes:  # the transitions completed so far of episodes still running (not demonstrations,
-            if lane.mode != "expert":  # which are kept only once they succeeded)
-                out.rows += lane.nstep.take()
+            if lane.mode != "expert" and not lane.trace:  # which are kept only once they succeeded; not traces,
+                out.rows += lane.nstep.take()  # sent whole when they end)
         out.agree = (eq, total)
         out.seconds = time.perf_counter() - t0
         out.lane_episodes = max(lane.episode for lane in self.lanes)
         return out
+
+    def load(self, weights: dict) -> None:
+        """The learner's weights: {"q": the Q-head's state dict, and with a trunk that learns "model": the trunk's}.
+        The lanes' memory is kept across new trunk weights (`PretrainedPrior.reload`)."""
+        self.policy.q.load_state_dict(weights["q"])
+        if "model" in weights:
+            self.policy.model.load_state_dict(weights["model"])
+            self.prior.reload()
 
     def shielded(self, q, commands: np.ndarray) -> np.ndarray:
         """Every lane's command (B, A) through the collision shield, against the observations `features` cleaned
@@ -498,10 +527,10 @@ class ActorPool:
             raise ActorError(f"a worker process failed:\n{value}")
         return value
 
-    def send_collect(self, q_state: dict | None, explore: Exploration, steps: int, mode: str = "q",
+    def send_collect(self, weights: dict | None, explore: Exploration, steps: int, mode: str = "q",
                      keep_episodes: bool = False) -> None:
         for c in self.conns:
-            c.send(("collect", q_state, explore, steps, mode, keep_episodes))
+            c.send(("collect", weights, explore, steps, mode, keep_episodes))
 
     def send_demos(self, episodes_per_lane: int) -> None:
         for c in self.conns:

@@ -2,8 +2,9 @@
 
     out/tuned/
       config.json                 DQNConfig (type "txl_dqn"): the pretrained TXLConfig's fields + the Q-head's
-      model.safetensors           model.* (the frozen Transformer-XL and its command head; absent for the MLP
-                                  baseline), q.* (the Q-network)
+      model.safetensors           model.* (the Transformer-XL and its command head: the pretrained folder's, or
+                                  with init=scratch the trunk trained with Q; absent for the MLP baseline), q.*
+                                  (the Q-network)
       policy_preprocessor.json    policy_postprocessor.json   the pretrained folder's (cleaning, command bins)
       training/dataset_meta.json  the pretrained folder's, with the env it was fine-tuned in and every seed it
                                   trained on (so evaluation holds them out); finetune_config.json, history.json,
@@ -117,7 +118,8 @@ def q_config(txl: TXLConfig, init: str, shield: bool = False, **q_fields) -> DQN
     """The DQNConfig grown from a pretrained folder's TXLConfig: its fields, the shield on only with `shield` (then
     with the folder's shield_* fields; ConfigError where the folder's cannot shield), and for `init`:
       "pretrained"  the Transformer-XL trunk and its acting pipeline as the prior
-      "scratch"     the same trunk size with GRU gating (GTrXL) at a seeded random init, no prior
+      "scratch"     the same trunk size with GRU gating (GTrXL) at a seeded random init, no dropout (it learns by
+                    TD: policies/dqn/sequences.py), no prior
       "mlp"         no trunk: an MLP on the current state, no prior"""
     if init not in INITS:
         raise ConfigError(f"init={init!r} is invalid: choose one of {', '.join(map(repr, INITS))}")
@@ -125,7 +127,7 @@ def q_config(txl: TXLConfig, init: str, shield: bool = False, **q_fields) -> DQN
     base["shield"] = bool(shield)
     base["ensemble"] = 1
     if init == "scratch":
-        base.update(gating="gru", mirror=False, decode="argmax", mixture=1, chunk=1)
+        base.update(gating="gru", mirror=False, decode="argmax", mixture=1, chunk=1, dropout=0.0, dropatt=0.0)
     if init == "mlp":
         base.update(mirror=False, decode="argmax", mixture=1, chunk=1)
     q_fields.setdefault("q_trunk", "mlp" if init == "mlp" else "txl")

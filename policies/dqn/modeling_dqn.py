@@ -1,7 +1,7 @@
 """The fine-tuned Q-policy: Transformer-XL features -> factorised Q-values (paper 3.3, formulas 18-21).
 
 Read top to bottom:
-  DQNPolicy     LeRobot interface (reset / select_action, hub-style loading): the trunk (frozen) and the prior
+  DQNPolicy     LeRobot interface (reset / select_action, hub-style loading): the trunk and the prior
                 (`prior.PretrainedPrior`) make each step's features, `QNetwork` its Q-values, the command is their
                 per-branch argmax (`greedy`), through the collision shield with policy.shield (`shielded`)
   QNetwork      features (+ prior) -> Q (B, C): an optional state encoder (the memoryless MLP baseline), then
@@ -35,11 +35,11 @@ from policies.txl.network import TransformerXL
 class DQNPolicy(PreTrainedPolicy):
     """Greedy per-branch argmax of `QNetwork` on the trunk's per-step features.
 
-    `select_action` steps the frozen Transformer-XL with its cached memory (O(mem_len) per decision) and the
+    `select_action` steps the Transformer-XL trunk with its cached memory (O(mem_len) per decision) and the
     pretrained acting pipeline beside it (`PretrainedPrior`), then the Q-head; with policy.shield the greedy command
     passes `CollisionShield` (policies/txl/acting.py), which ranks what it may send instead as the pretrained
-    folder's shield does. Call `reset()` at every episode start. The trunk and its command head are never trained
-    here: `armdata finetune` trains `q` alone."""
+    folder's shield does. Call `reset()` at every episode start. `armdata finetune` trains `q` alone on a pretrained
+    trunk; a trunk grown from scratch (no prior) learns with it (policies/dqn/sequences.py)."""
 
     config_class = DQNConfig
     name = "txl_dqn"

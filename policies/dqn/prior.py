@@ -88,6 +88,20 @@ class PretrainedPrior:
         self.chunks.reset_lanes(rows)
         self.decoder.reset_lanes(lanes)
 
+    def reload(self) -> None:
+        """After the trunk's weights changed mid-episode (a trunk that learns, its actors sent new weights): a stepper
+        on the new weights that keeps every lane's memory. The cached keys and values were projected by the old
+        weights, so the memory is stale until the window has moved past it (R2D2's stale recurrent state); the
+        command head is not reread (a Q-policy trained from scratch has no prior)."""
+        old = self.stepper
+        if old is None:
+            return
+        new = TXLStepper(self.trunk, batch_size=old.batch_size)
+        for a, b in zip(new.layers, old.layers):
+            a["kv"] = b["kv"]
+        new.t, new.start = old.t, old.start
+        self.stepper = new
+
     def peek(self, states: Tensor, cfg: TXLConfig) -> tuple[Tensor, Tensor | None, Tensor | None]:
         """What `self(states, cfg)` would return, leaving the memory, the chunk votes and the decoder as they were:
         the value of a state no command follows (the last one of an episode cut by its time limit)."""

@@ -10,6 +10,8 @@ What a run does, top to bottom (`finetune`):
 
 1. The Q-policy is grown from the pretrained folder (`folder.grow_from_txl`): its trunk frozen, Q initialised so
    that the greedy command is the folder's own (the prior), the discount checked against the task's rewards.
+   (`init=scratch` instead trains a fresh GTrXL trunk with Q: replay holds whole episodes and the learner
+   recomputes the features over sequences, policies/dqn/sequences.py.)
 2. `workers` processes with `lanes` envs each act (`actors.ActorPool`). First the task's expert plays
    `demo_episodes` per lane (the trunk sees every observation); its successful episodes are the demonstrations,
    kept in their own replay for the whole run (DQfD).
@@ -79,8 +81,9 @@ class FinetuneConfig:
     # "dqn": deep Q-learning; "self_imitation": the baseline, behaviour cloning of the pretrained policy on its own
     # successful rollouts of the same env steps (policies/dqn/self_imitation.py)
     method: str = "dqn"
-    # "pretrained": Q on the folder's trunk, initialised to its actions; "scratch": a GTrXL trunk of the same size
-    # at a random init (frozen: its memory features), no prior; "mlp": a memoryless MLP on the current state
+    # "pretrained": Q on the folder's trunk (frozen), initialised to its actions; "scratch": a GTrXL trunk of the
+    # same size at a random init, trained with Q from sequence replay, no prior; "mlp": a memoryless MLP on the
+    # current state
     init: str = "pretrained"
     # act (while training and in the saved folder) through the pretrained folder's collision shield, with its
     # shield_* fields: the command sent is the shielded one, and replay holds what was sent
@@ -103,6 +106,11 @@ class FinetuneConfig:
     margin: float = 0.8  # DQfD's large margin
     margin_weight: float = 1.0  # its weight (lambda_2)
     value_warmup: int = 500  # first updates in which only the state value learns
+    # init=scratch (policies/dqn/sequences.py): a batch is batch_size // seq_len sequences of seq_len learning steps
+    # each, with up to burn_in steps of context before them (from the episode's start at most; 0 for a memoryless
+    # trunk) and n_step after them for the bootstrap
+    seq_len: int = 16
+    burn_in: int = 32
     # exploration around the greedy command: "nudge" (one-bin moves of each joint with chance eps, a gripper flip
     # with chance eps_gripper); "uniform" (the whole command uniform with chance eps: the from-scratch baselines)
     explore: str = "nudge"
@@ -154,7 +162,8 @@ class FinetuneConfig:
         for name in ("n_step", "batch_size", "replay_size", "workers", "lanes", "round_steps", "eval_every",
                      "eval_episodes", "keep_checkpoints", "self_imitation_epochs", "learning_starts"):
             integer(name, 1)
-        for name in ("demo_episodes", "value_warmup", "eps_decay_steps", "seed", "eval_seed"):
+        integer("seq_len", 1)
+        for name in ("demo_episodes", "value_warmup", "eps_decay_steps", "seed", "eval_seed", "burn_in"):
             integer(name, 0)
         integer("threads", 1)
         number("lr", lambda v: v > 0, "> 0")
@@ -202,6 +211,9 @@ class FinetuneConfig:
             problems.append(f"shield=true is invalid with init={self.init!r}, method={self.method!r}: allowed with "
                             "method='dqn' and init='pretrained' or 'scratch' (the shield reads the state through the "
                             "Transformer-XL's arm kinematics; the self-imitation bar acts as the pretrained folder)")
+        if self.init == "scratch" and self.seq_len > self.batch_size:
+            problems.append(f"seq_len={self.seq_len} is invalid with batch_size={self.batch_size}: allowed "
+                            "seq_len <= batch_size (a batch is batch_size // seq_len sequences)")
         if self.method == "self_imitation" and self.init != "pretrained":
             problems.append(f"method='self_imitation' is invalid with init={self.init!r}: allowed init='pretrained' "
                             "(it imitates the pretrained policy's own successes)")
@@ -242,22 +254,36 @@ class Learner:
         self.advantage_params = [p for p in q.parameters() if id(p) not in value_ids]
         self.updates = 0
 
-    def update(self, batch, env_steps: int) -> dict[str, float]:
-        """One update on `batch` (replay.Batch) -> {"td": ..., "margin": ...}."""
+    def rows(self, batch):
+        """batch (replay.Batch) -> (Q of its states (B, C), with gradient; their double-DQN n-step targets (B,))."""
         import torch
 
-        from policies.dqn.losses import chosen_q, margin_loss, td_loss, td_target
+        from policies.dqn.losses import td_target
         from policies.dqn.modeling_dqn import greedy
         from policies.txl.heads import argmax_commands
 
+        q = self.q(batch.x, batch.prior)  # (B, C)
+        with torch.no_grad():  # double DQN: the online network picks by its acting rule, the target network values
+            pretrained = None if batch.prior_next is None else argmax_commands(batch.prior_next, self.nvec)
+            pick = greedy(self.q(batch.x_next, batch.prior_next), pretrained, self.nvec, self.deviate)
+            y = td_target(self.target(batch.x_next, batch.prior_next), pick, batch.ret, batch.disc, self.nvec)
+        return q, y
+
+    def state_values(self, batch):
+        """V (B, 1) of the batch's states."""
+        head = self.q.head
+        return head.value(head.body(self.q.encoder(batch.x)))
+
+    def update(self, batch, env_steps: int) -> dict[str, float]:
+        """One update on `batch` (replay.Batch, or sequences.SequenceBatch) -> {"td": ..., "margin": ...}."""
+        import torch
+
+        from policies.dqn.losses import chosen_q, margin_loss, td_loss
+
         cfg, nvec = self.cfg, self.nvec
         self.q.train()
-        q = self.q(batch.x, batch.prior)  # (B, C)
+        q, y = self.rows(batch)  # (B, C), (B,)
         q_sa = chosen_q(q, batch.action, nvec)  # (B, A)
-        with torch.no_grad():  # double DQN: the online network picks by its acting rule, the target network values
-            pretrained = None if batch.prior_next is None else argmax_commands(batch.prior_next, nvec)
-            pick = greedy(self.q(batch.x_next, batch.prior_next), pretrained, nvec, self.deviate)
-            y = td_target(self.target(batch.x_next, batch.prior_next), pick, batch.ret, batch.disc, nvec)  # (B,)
         td = td_loss(q_sa, y, cfg.huber_delta).mean()
         warm = self.updates < cfg.value_warmup
         margin = torch.zeros(())
@@ -290,8 +316,8 @@ class Learner:
         import torch
 
         with torch.no_grad():
+            v = self.state_values(batch)  # (B, 1)
             head = self.q.head
-            v = head.value(head.body(self.q.encoder(batch.x)))  # (B, 1)
             shift = float(value) - float(v.mean())
             head.value.bias += shift
             self.target.head.value.bias += shift
@@ -508,6 +534,7 @@ def finetune(cfg: FinetuneConfig) -> list[dict]:
     import torch
     from tqdm import tqdm
 
+    from policies.dqn import sequences
     from policies.dqn.actors import ActorPool, ActorSpec, Exploration, stack_rows
     from policies.dqn.folder import grow_from_txl, load_folder, save_folder
     from policies.dqn.replay import MixedSampler, Replay
@@ -517,7 +544,13 @@ def finetune(cfg: FinetuneConfig) -> list[dict]:
     setup = Setup.of(cfg)
     policy, pre, post = grow_from_txl(cfg.policy, cfg.init, cfg.seed, cfg.shield, **cfg.q_fields())
     qcfg = policy.config
-    learner = Learner(policy.q, cfg, qcfg.action_nvec, qcfg.q_deviate if qcfg.q_prior else 0.0)
+    # init=scratch trains its trunk: whole episodes in replay, the trunk recomputing features over sequences
+    trunk_learns = cfg.init == "scratch"
+    if trunk_learns:
+        burn_in = sequences.check_window(qcfg.mem_len, cfg.burn_in, cfg.seq_len, cfg.n_step)
+        learner = sequences.SequenceLearner(sequences.TrunkQ(policy), cfg, qcfg.action_nvec)
+    else:
+        learner = Learner(policy.q, cfg, qcfg.action_nvec, qcfg.q_deviate if qcfg.q_prior else 0.0)
     state = {"env_steps": 0, "demo_env_steps": 0, "updates": 0, "lane_episodes": 0, "seeds": [], "history": [],
              "wall_s": 0.0, "config": _comparable(cfg)}
     if cfg.resume:
@@ -532,6 +565,8 @@ def finetune(cfg: FinetuneConfig) -> list[dict]:
                               f"{diff}; only env_steps may change)")
         loaded, _, _ = load_folder(ckpt / POLICY_DIR)
         policy.q.load_state_dict(loaded.q.state_dict())
+        if trunk_learns:
+            policy.model.load_state_dict(loaded.model.state_dict())
         learner.load(ckpt / STATE_DIR, saved["updates"])
         state = saved
         print(f"[finetune] resuming from {ckpt} ({state['env_steps']} env steps, {state['updates']} updates done)",
@@ -551,14 +586,26 @@ def finetune(cfg: FinetuneConfig) -> list[dict]:
     save_folder(out / ACTOR_DIR, policy, pre, post)  # what the actor processes load (then get Q weights per round)
     spec = ActorSpec(policy_dir=str(out / ACTOR_DIR), env=setup.env, gamma=cfg.gamma, n_step=cfg.n_step,
                      lanes=cfg.lanes, seed=cfg.seed, exclude_seeds=tuple(setup.exclude),
-                     first_episode=state["lane_episodes"])
+                     first_episode=state["lane_episodes"], episodes=trunk_learns)
     with_prior = qcfg.q_prior
-    online = Replay(cfg.replay_size, qcfg.feature_dim, sum(qcfg.action_nvec) if with_prior else 0,
-                    len(qcfg.action_nvec))
+
+    def new_replay(capacity: int):
+        if trunk_learns:
+            return sequences.EpisodeReplay(capacity, cfg.n_step, cfg.gamma)
+        return Replay(capacity, qcfg.feature_dim, sum(qcfg.action_nvec) if with_prior else 0, len(qcfg.action_nvec))
+
+    def add(replay, rows: list, traces: list) -> None:
+        if trunk_learns:
+            replay.add(traces)
+        elif rows:
+            replay.add(stack_rows(rows, with_prior))
+
+    online = new_replay(cfg.replay_size)
     demos = None
     print(f"[finetune] {cfg.init} Q-policy from {cfg.policy} on {cfg.task}: {cfg.env_steps} online env steps, "
           f"{cfg.workers} actor process(es) x {cfg.lanes} lanes; Q-head "
-          f"{sum(p.numel() for p in policy.q.parameters()) / 1e3:.0f}k parameters; "
+          f"{sum(p.numel() for p in policy.q.parameters()) / 1e3:.0f}k parameters"
+          f"{trunk_note(learner) if trunk_learns else ''}; "
           f"{check_summary(setup.env, cfg.gamma)}", file=sys.stderr)
     t_run = time.perf_counter() - state["wall_s"]
     with ActorPool(spec, cfg.workers) as pool:
@@ -566,18 +613,23 @@ def finetune(cfg: FinetuneConfig) -> list[dict]:
             pool.send_demos(cfg.demo_episodes)
             rounds = pool.receive()
             rows = [r for rd in rounds for r in rd.demo_rows]
+            traces = [t for rd in rounds for t in rd.demo_traces]
             eps = [e for rd in rounds for e in rd.episodes]
             seeds_seen |= {e.seed for e in eps}
-            if rows:
-                demos = Replay(len(rows), qcfg.feature_dim, sum(qcfg.action_nvec) if with_prior else 0,
-                               len(qcfg.action_nvec))
-                demos.add(stack_rows(rows, with_prior))
+            kept = sum(len(t) for t in traces) if trunk_learns else len(rows)
+            if kept:
+                demos = new_replay(kept)
+                add(demos, rows, traces)
             n_ok = sum(e.success for e in eps)
-            print(f"[finetune] demonstrations: {n_ok}/{len(eps)} expert episodes succeeded, {len(rows)} transitions "
+            print(f"[finetune] demonstrations: {n_ok}/{len(eps)} expert episodes succeeded, {kept} transitions "
                   f"kept ({sum(rd.demo_steps for rd in rounds)} env steps)", file=sys.stderr)
             if not state["history"]:
                 state["demo_env_steps"] = sum(rd.demo_steps for rd in rounds)
-        sampler = MixedSampler(online, demos, cfg.batch_size, cfg.demo_ratio, seed=[cfg.seed, state["updates"]])
+        if trunk_learns:
+            sampler = sequences.SequenceSampler(online, demos, cfg.batch_size, cfg.demo_ratio, cfg.seq_len, burn_in,
+                                                seed=[cfg.seed, state["updates"]])
+        else:
+            sampler = MixedSampler(online, demos, cfg.batch_size, cfg.demo_ratio, seed=[cfg.seed, state["updates"]])
         interval = Interval()
 
         def log_eval() -> None:
@@ -603,8 +655,10 @@ def finetune(cfg: FinetuneConfig) -> list[dict]:
         while state["env_steps"] < cfg.env_steps:
             t0 = time.perf_counter()
             explore = Exploration(cfg.explore, cfg.epsilon(state["env_steps"]), cfg.eps_gripper)
-            q_state = {k: v.detach().clone() for k, v in policy.q.state_dict().items()}
-            pool.send_collect(q_state, explore, cfg.round_steps)
+            weights = {"q": {k: v.detach().clone() for k, v in policy.q.state_dict().items()}}
+            if trunk_learns:
+                weights["model"] = {k: v.detach().clone() for k, v in policy.model.state_dict().items()}
+            pool.send_collect(weights, explore, cfg.round_steps)
             # the learner works while the actors act (on the replay as it was before this round)
             n = int(pending_updates)
             pending_updates -= n
@@ -619,9 +673,7 @@ def finetune(cfg: FinetuneConfig) -> list[dict]:
                     interval.td.append(losses["td"])
                     interval.margin.append(losses["margin"])
             rounds = pool.receive()
-            rows = [r for rd in rounds for r in rd.rows]
-            if rows:
-                online.add(stack_rows(rows, with_prior))
+            add(online, [r for rd in rounds for r in rd.rows], [t for rd in rounds for t in rd.traces])
             steps = sum(rd.steps for rd in rounds)
             for e in (e for rd in rounds for e in rd.episodes if not e.demo):  # the mean MC return per state
                 returns[0] += e.mc * e.steps
@@ -662,6 +714,11 @@ def _install(src: Path, out: Path) -> None:
             shutil.rmtree(dest)
         os.replace(f, dest)
     src.rmdir()
+
+
+def trunk_note(learner) -> str:
+    n = sum(p.numel() for p in learner.q.trunk.parameters() if p.requires_grad)
+    return f", its trunk {n / 1e3:.0f}k more, trained (sequence replay)"
 
 
 def check_summary(env, gamma: float) -> str:

@@ -143,7 +143,8 @@ def test_every_shipped_recipe_parses(task):
     assert cfg.task == task and cfg.policy == f"pretrained/{task}" and cfg.init == "pretrained"
 
 
-@pytest.mark.parametrize("extra", [["--init=scratch", "--explore=uniform", "--eps_start=1.0"],
+@pytest.mark.parametrize("extra", [["--init=scratch", "--explore=uniform", "--eps_start=1.0", "--burn_in=4",
+                                    "--seq_len=8"],
                                    ["--init=mlp", "--explore=uniform", "--eps_start=1.0"],
                                    ["--method=self_imitation"]])
 def test_the_baselines_run_in_the_same_loop_and_write_folders_armdata_eval_loads(tiny_policy, tmp_path, extra):

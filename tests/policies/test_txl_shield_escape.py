@@ -10,13 +10,12 @@ import pytest
 import torch
 from policy_helpers import tiny_policy_config
 from test_txl_shield import DELTAS, HIGH, LOW, _next
-from test_txl_shield_moving import MOVING, NAMES, RADIUS, Q, _approaching, _logits, _policy, _room, _state
+from test_txl_shield_moving import MOVING, NAMES, Q, _approaching, _logits, _policy, _room, _room_at, _state
 
 from armdata.errors import ConfigError
 from policies.txl import TXLPolicy
 from policies.txl.acting import SHIELD_STEP
 from policies.txl.heads import argmax_commands
-from policies.txl.kinematics import ArmCapsules
 
 PERIOD = 0.1  # s per command, as the datasets record at 10 Hz
 
@@ -34,14 +33,8 @@ def _rooms_along(policy, targets: np.ndarray, centre: np.ndarray, v: np.ndarray)
     rooms = []
     for m, q in enumerate(targets, 1):
         qt = torch.as_tensor(q, dtype=torch.float32)
-        rooms += [_room_at(policy, qt, centre + (m * PERIOD + t) * v) for t in times]
+        rooms += [_room_at(policy, qt, [centre + (m * PERIOD + t) * v]) for t in times]
     return min(rooms)
-
-
-def _room_at(policy, q: torch.Tensor, centre: np.ndarray) -> float:
-    """Room (m) at joint targets q (6,) rad against one sphere of RADIUS at `centre`."""
-    c = torch.tensor(centre[None], dtype=torch.float32)
-    return float(ArmCapsules(policy.model.kin, "spherical_wrist")(q, c, torch.full((1,), RADIUS)))
 
 
 def _escape_room_plainly(policy, q1: np.ndarray, centre: np.ndarray, v: np.ndarray) -> float:

@@ -57,7 +57,11 @@ def _logits() -> torch.Tensor:
 
 def _room(policy: TXLPolicy, bins: torch.Tensor, centres: list[np.ndarray]) -> float:
     """Room (m) at the joint targets that bins (1, 6) lead to, against spheres of RADIUS at `centres`."""
-    q = torch.as_tensor(_next(Q, bins[0].numpy()), dtype=torch.float32)
+    return _room_at(policy, torch.as_tensor(_next(Q, bins[0].numpy()), dtype=torch.float32), centres)
+
+
+def _room_at(policy: TXLPolicy, q: torch.Tensor, centres: list[np.ndarray]) -> float:
+    """Room (m) at joint targets q (6,) rad against spheres of RADIUS at `centres`."""
     c = torch.tensor(np.array(centres), dtype=torch.float32)
     return float(ArmCapsules(policy.model.kin, "spherical_wrist")(q, c, torch.full((len(c),), RADIUS)))
 
