@@ -80,7 +80,6 @@ class EpisodeReplay:
         self.capacity, self.n_step, self.gamma = capacity, n_step, gamma
         self.episodes: deque[Trace] = deque()
         self.steps = 0
-        self.added = 0  # steps ever added
         self._ends: np.ndarray | None = None  # each episode's end in the steps held, rebuilt after a change
 
     def __len__(self) -> int:
@@ -92,7 +91,6 @@ class EpisodeReplay:
                 continue
             self.episodes.append(returns(tr, self.n_step, self.gamma))
             self.steps += len(tr)
-            self.added += len(tr)
         while self.steps > self.capacity and len(self.episodes) > 1:
             self.steps -= len(self.episodes.popleft())
         self._ends = None
@@ -119,10 +117,6 @@ class SequenceBatch:
     disc: Tensor  # (N,)
     boot: Tensor  # (N,) int64
     demo: Tensor  # (N,) bool: a demonstration's step
-
-    @property
-    def size(self) -> int:
-        return int(self.ret.numel())
 
 
 class SequenceSampler:
