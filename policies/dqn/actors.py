@@ -196,9 +196,10 @@ class Lane:
 
         self.env = make_env(spec.env)
         self.cleaner = OnlineCleaner(stats)
-        self.nstep = NStep(spec.n_step, spec.gamma)
-        self.gamma = spec.gamma
         self.trace = spec.episodes
+        # n-step rows for the replay of transitions; None when whole episodes are sent (a trace sums its own)
+        self.nstep = None if self.trace else NStep(spec.n_step, spec.gamma)
+        self.gamma = spec.gamma
         self.index, self.n_lanes = index, n_lanes
         self.online_seeds, self.demo_seeds = run_seeds(spec.seed, spec.exclude_seeds)
         self.episode = spec.first_episode  # this lane's online episodes started (counting a resumed run's)
@@ -241,7 +242,8 @@ class Lane:
             self.states.append(self.state)
             self.actions.append(command.copy())
         self.obs, reward, terminated, truncated, info = self.env.step(command)
-        self.nstep.act(x, prior, command, float(reward))
+        if self.nstep is not None:
+            self.nstep.act(x, prior, command, float(reward))
         self.rewards.append(float(reward))
         self.qs.append(q)
         if self.mode == "expert":
@@ -251,15 +253,15 @@ class Lane:
         done = terminated or truncated
         if not done:
             return
-        xf = pf = None
-        if truncated and not terminated:  # a time limit: the state after it still has a value to bootstrap from
-            xf, pf = final()  # (cleans the last observation: self.state)
-        elif self.trace:
-            self.clean()
-        self.nstep.end(terminated, xf, pf)
-        rows = self.nstep.take()
+        rows = []
         if self.trace:
-            self.states.append(self.state)  # the last observation's, after the last command
+            self.states.append(self.clean())  # the last observation's, after the last command
+        else:
+            xf = pf = None
+            if truncated and not terminated:  # a time limit: the state after it still has a value to bootstrap from
+                xf, pf = final()
+            self.nstep.end(terminated, xf, pf)
+            rows = self.nstep.take()
         self.finish(bool(info.get("is_success")), str(info.get("reason", "")), truncated and not terminated, out,
                     rows)
         self.obs = None
@@ -327,7 +329,7 @@ class Worker:
         else:
             feats = self._trunk(states)
         for lane, f in zip(self.lanes, feats):
-            if f is not None:
+            if f is not None and lane.nstep is not None:
                 lane.nstep.observe(f[0], f[1])
         return feats
 
@@ -409,8 +411,8 @@ class Worker:
                     total += len(self.nvec) - 1
             self.step(feats, commands, values, out)
         for lane in self.lanes:  # the transitions completed so far of episodes still running (not demonstrations,
-            if lane.mode != "expert" and not lane.trace:  # which are kept only once they succeeded; not traces,
-                out.rows += lane.nstep.take()  # sent whole when they end)
+            if lane.mode != "expert" and lane.nstep is not None:  # which are kept only once they succeeded; not
+                out.rows += lane.nstep.take()  # traces, sent whole when they end)
         out.agree = (eq, total)
         out.seconds = time.perf_counter() - t0
         out.lane_episodes = max(lane.episode for lane in self.lanes)
@@ -440,7 +442,8 @@ class Worker:
         left = [episodes_per_lane] * len(self.lanes)
         for i, lane in enumerate(self.lanes):
             lane.obs = None
-            lane.nstep.pending.clear()
+            if lane.nstep is not None:
+                lane.nstep.pending.clear()
             if left[i]:
                 lane.start("expert")
         while any(lane.obs is not None for lane in self.lanes):
