@@ -110,8 +110,8 @@ class SetEncoder(nn.Module):
         dist = off.norm(dim=-1)  # (..., N, S)
         if r is not None:
             # an empty slot (radius 0, centre at the origin) reads as nothing near: no offset, 1 m clear. A set
-            # without radii (DynamicObstacles) keeps its all-zero empty slots as points at the origin, as it was
-            # trained (docs/experiments/memory.md, "Empty obstacle slots in the set encoder")
+            # without radii (DynamicObstacles) reads its all-zero empty slots as points at the origin
+            # (docs/experiments/memory.md, "Empty obstacle slots in the set encoder")
             present = (r > 0).unsqueeze(-1)
             off = off * present.unsqueeze(-1)
             dist = torch.where(present, dist - r.unsqueeze(-1), torch.ones_like(dist))
